@@ -1,0 +1,48 @@
+"""``python -m boxpush_ros <executable> [args...]``: run a package executable.
+
+The same executables are installed as console scripts (``ros2 run
+boxpush_ros <executable>``); see :mod:`boxpush_ros.executables`.
+"""
+import importlib
+import sys
+
+from boxpush_ros.executables import EXECUTABLES
+
+PROG = "python -m boxpush_ros"
+
+
+def usage():
+    lines = ["usage: %s <executable> [args...]" % PROG, "",
+             "executables:"]
+    lines += ["  %-12s %s" % (name, target)
+              for name, target in sorted(EXECUTABLES.items())]
+    lines += ["", "Run '%s <executable> --help' for its options." % PROG]
+    return "\n".join(lines)
+
+
+def resolve(name):
+    """Return the main function of executable ``name`` (imported lazily)."""
+    module_name, _, func_name = EXECUTABLES[name].partition(":")
+    return getattr(importlib.import_module(module_name), func_name)
+
+
+def main(argv=None):
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    name, rest = args[0], args[1:]
+    if name not in EXECUTABLES:
+        print("%s: unknown executable %r (known: %s)"
+              % (PROG, name, ", ".join(sorted(EXECUTABLES))), file=sys.stderr)
+        return 2
+    func = resolve(name)
+    # argparse derives its prog from argv[0]: make usage name the executable,
+    # as it does when run as a console script / via `ros2 run`.
+    sys.argv = [name] + rest
+    rc = func(rest)
+    return 0 if rc is None else rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
