@@ -222,3 +222,14 @@ def test_only_registered_executables_installed(colcon_install):
     installed = {f for f in os.listdir(base)
                  if os.access(os.path.join(base, f), os.X_OK)}
     assert installed == set(EXECUTABLES)
+
+
+@pytest.mark.parametrize("subdir", ["config", "msg_docs"])
+def test_data_dirs_installed(subdir, colcon_install):
+    src = os.path.join(REPO, subdir)
+    files = sorted(f for f in os.listdir(src)
+                   if os.path.isfile(os.path.join(src, f))) \
+        if os.path.isdir(src) else []
+    for f in files:
+        assert os.path.isfile(os.path.join(
+            colcon_install, "share", PKG, subdir, f)), f
