@@ -1,0 +1,262 @@
+"""rosbag2-compatible (Jazzy, MCAP storage) bag writer, pure Python.
+
+Layout produced, as ``ros2 bag record -s mcap`` does::
+
+    <path>/<name>_0.mcap      MCAP, profile "ros2", chunked, zstd/lz4 chunks
+    <path>/metadata.yaml      rosbag2 metadata version 9 (written on close)
+
+MCAP content mirrors ``rosbag2_storage_mcap/src/mcap_storage.cpp``:
+schema name ``pkg/msg/Type``, schema encoding ``ros2msg`` (full definition from
+:mod:`.schema`), channel message encoding ``cdr``, channel metadata
+``offered_qos_profiles`` (YAML string) and ``topic_type_hash`` (RIHS01),
+log_time = receive time, publish_time = send time (ns), and on close a
+Metadata record ``rosbag2`` with key ``serialized_metadata`` (the bag metadata
+YAML, what ``update_metadata`` writes in Jazzy).
+
+Crash safety: the MCAP writer's output goes straight to the file descriptor
+(no user-space buffering), one ``write()`` per finished chunk, so when the
+process dies (even SIGKILL) every chunk completed before is in the file and
+:class:`~boxpush_ros.bag.reader.BagReader` recovers it without footer/summary.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any, Dict, Optional
+
+from .errors import BagError, BagExistsError
+from .metadata import build_bag_metadata, dump_metadata_yaml, qos_profiles_yaml as _qos_yaml
+from .schema import full_message_definition, normalize_type_name, type_description_hash
+
+__all__ = ["BagWriter", "DEFAULT_CHUNK_SIZE"]
+
+# rosbag2's MCAP default (mcap::McapWriterOptions::chunkSize = 768 KiB)
+DEFAULT_CHUNK_SIZE = 768 * 1024
+
+
+class _DirectSink:
+    """Minimal binary stream for mcap.Writer: unbuffered writes to an fd."""
+
+    def __init__(self, path: str, fsync: bool = False):
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self._pos = 0
+        self._fsync = fsync
+        self.closed = False
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        total = len(view)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+        self._pos += total
+        if self._fsync and total:
+            os.fsync(self._fd)
+        return total
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        if self._fsync and not self.closed:
+            os.fsync(self._fd)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            os.close(self._fd)
+
+
+def _library_string() -> str:
+    try:
+        from importlib.metadata import version
+
+        mcap_version = version("mcap")
+    except Exception:  # pragma: no cover - metadata missing
+        mcap_version = "unknown"
+    return f"boxpush_ros.bag (mcap-python {mcap_version})"
+
+
+class BagWriter:
+    """Write a rosbag2 MCAP bag directory.
+
+    >>> with BagWriter("/tmp/run1") as bag:
+    ...     bag.add_topic("/chatter", "std_msgs/msg/String")
+    ...     bag.write("/chatter", cdr_bytes, log_time_ns)
+    """
+
+    def __init__(
+        self,
+        path: "os.PathLike[str] | str",
+        compression: Optional[str] = "zstd",
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        *,
+        custom_data: Optional[Dict[str, str]] = None,
+        fsync: bool = False,
+    ):
+        from mcap.writer import CompressionType, Writer  # lazy: keep import light
+
+        self.path = os.fspath(path)
+        comp = (compression or "none").lower()
+        comp_map = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                    "none": CompressionType.NONE, "": CompressionType.NONE}
+        if comp not in comp_map:
+            raise ValueError(f"unsupported chunk compression {compression!r} (zstd, lz4, none)")
+        if chunk_size <= 0:
+            raise ValueError("chunk_size must be positive")
+        if os.path.lexists(self.path):
+            raise BagExistsError(f"{self.path}: already exists; refusing to overwrite a bag")
+        parent = os.path.dirname(os.path.abspath(self.path))
+        if not os.path.isdir(parent):
+            raise BagError(f"{self.path}: parent directory {parent} does not exist")
+        try:
+            os.mkdir(self.path)
+        except FileExistsError:
+            raise BagExistsError(
+                f"{self.path}: already exists; refusing to overwrite a bag") from None
+        except OSError as exc:
+            raise BagError(f"{self.path}: cannot create bag directory: {exc.strerror}") from None
+
+        name = os.path.basename(os.path.normpath(self.path)) or "bag"
+        self.file_name = f"{name}_0.mcap"
+        self.mcap_path = os.path.join(self.path, self.file_name)
+        self._sink = _DirectSink(self.mcap_path, fsync=fsync)
+        self._writer = Writer(self._sink, chunk_size=int(chunk_size),
+                              compression=comp_map[comp])
+        self._writer.start(profile="ros2", library=_library_string())
+        self._custom_data = dict(custom_data or {})
+        self._schemas: Dict[str, int] = {}
+        self._topics: Dict[str, Dict[str, Any]] = {}
+        self._min_t: Optional[int] = None
+        self._max_t: Optional[int] = None
+        self._count = 0
+        self._closed = False
+
+    # -- topics --------------------------------------------------------------
+    def add_topic(self, name: str, type_name: str, qos_profiles_yaml: Any = None) -> int:
+        """Register a topic; returns its MCAP channel id.
+
+        ``qos_profiles_yaml``: rosbag2 offered_qos_profiles YAML string, or QoS
+        profile object(s)/mapping(s) (see :func:`.metadata.qos_profiles_yaml`);
+        ``None`` stores what ``ros2 bag record`` stores for a default publisher.
+        Adding the same topic again with the same type returns the same id."""
+        self._check_open()
+        if not isinstance(name, str) or not name:
+            raise ValueError("topic name must be a non-empty string")
+        full_type = normalize_type_name(type_name)
+        if name in self._topics:
+            existing = self._topics[name]
+            if existing["type"] != full_type:
+                raise ValueError(
+                    f"topic {name!r} already added with type {existing['type']}, not {full_type}")
+            return existing["channel_id"]
+        qos = _qos_yaml(qos_profiles_yaml)  # validates / normalises
+        if isinstance(qos_profiles_yaml, str):
+            qos = qos_profiles_yaml  # keep the caller's exact string in the channel
+        if full_type not in self._schemas:
+            encoding, text = full_message_definition(full_type)  # ValueError if unknown
+            self._schemas[full_type] = self._writer.register_schema(
+                name=full_type, encoding=encoding, data=text.encode("utf-8"))
+        type_hash = type_description_hash(full_type) or ""
+        channel_id = self._writer.register_channel(
+            topic=name,
+            message_encoding="cdr",
+            schema_id=self._schemas[full_type],
+            metadata={"offered_qos_profiles": qos, "topic_type_hash": type_hash},
+        )
+        self._topics[name] = {
+            "channel_id": channel_id, "type": full_type, "qos": qos, "hash": type_hash,
+            "count": 0, "seq": 0,
+        }
+        return channel_id
+
+    @property
+    def topics(self) -> Dict[str, str]:
+        return {k: v["type"] for k, v in self._topics.items()}
+
+    @property
+    def message_count(self) -> int:
+        return self._count
+
+    # -- messages ------------------------------------------------------------
+    def write(self, topic: str, cdr_bytes, log_time_ns: int,
+              publish_time_ns: Optional[int] = None) -> None:
+        """Append one CDR-serialised message (bytes-like) at ``log_time_ns``."""
+        self._check_open()
+        info = self._topics.get(topic)
+        if info is None:
+            raise KeyError(f"topic {topic!r} was not added (call add_topic first)")
+        log_time_ns = int(log_time_ns)
+        if log_time_ns < 0:
+            raise ValueError("log_time_ns must be >= 0")
+        pub = log_time_ns if publish_time_ns is None else int(publish_time_ns)
+        info["seq"] = (info["seq"] + 1) & 0xFFFFFFFF
+        self._writer.add_message(channel_id=info["channel_id"], log_time=log_time_ns,
+                                 data=bytes(cdr_bytes), publish_time=pub,
+                                 sequence=info["seq"])
+        info["count"] += 1
+        self._count += 1
+        if self._min_t is None or log_time_ns < self._min_t:
+            self._min_t = log_time_ns
+        if self._max_t is None or log_time_ns > self._max_t:
+            self._max_t = log_time_ns
+
+    def write_message(self, topic: str, msg: Any, log_time_ns: Optional[int] = None,
+                      publish_time_ns: Optional[int] = None) -> None:
+        """Serialise an rclpy message object (lazy rclpy import) and write it."""
+        from rclpy.serialization import serialize_message
+
+        if log_time_ns is None:
+            log_time_ns = time.time_ns()
+        self.write(topic, serialize_message(msg), log_time_ns, publish_time_ns)
+
+    def flush(self) -> None:
+        """Close the current chunk and push it to the file (also a crash checkpoint)."""
+        self._check_open()
+        self._writer.flush()
+
+    # -- closing -------------------------------------------------------------
+    def _metadata(self) -> Dict[str, Any]:
+        start = self._min_t or 0
+        duration = (self._max_t - self._min_t) if self._count else 0
+        topics = [
+            {"name": n, "type": t["type"], "offered_qos_profiles": t["qos"],
+             "type_description_hash": t["hash"], "message_count": t["count"]}
+            for n, t in self._topics.items()
+        ]
+        return build_bag_metadata(
+            relative_file_paths=[self.file_name],
+            files=[{"path": self.file_name, "starting_time_ns": start,
+                    "duration_ns": duration, "message_count": self._count}],
+            topics=topics, starting_time_ns=start, duration_ns=duration,
+            message_count=self._count, custom_data=self._custom_data,
+        )
+
+    def close(self) -> None:
+        """Finish the MCAP file (summary, indexes, footer) and write metadata.yaml."""
+        if self._closed:
+            return
+        self._closed = True
+        info = self._metadata()
+        try:
+            self._writer.add_metadata(
+                "rosbag2", {"serialized_metadata": dump_metadata_yaml(info, wrap=False)})
+            self._writer.finish()
+        finally:
+            self._sink.close()
+        meta_path = os.path.join(self.path, "metadata.yaml")
+        tmp = meta_path + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(dump_metadata_yaml(info))
+        os.replace(tmp, meta_path)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BagError(f"{self.path}: bag writer is closed")
+
+    def __enter__(self) -> "BagWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
