@@ -1,0 +1,92 @@
+"""Tabular Q-learning rules (Section 2.1), shared by the headless engine and the nodes.
+
+Every rule is a compiled scalar function, so a learner node holding one table and the
+engine holding many perform the same floating-point operations in the same order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .jit import njit
+from .state import N_STATES
+from .world import N_ACTIONS
+
+
+def new_q_table(n_tables: int = 1) -> np.ndarray:
+    """Zero-initialised Q-tables, shape (n_tables, 8192, 6), float64."""
+    return np.zeros((n_tables, N_STATES, N_ACTIONS))
+
+
+@njit
+def select_action(q_row, u_explore, u_pick, epsilon):
+    """Epsilon-greedy choice from one Q row (6,).
+
+    With probability epsilon a uniformly random action; otherwise a greedy one, ties
+    broken uniformly at random.  ``u_pick`` serves both cases (they exclude each
+    other), so every decision consumes exactly two draws.
+    """
+    n = q_row.shape[0]
+    if u_explore < epsilon:
+        return int(u_pick * n)
+    best = q_row[0]
+    for k in range(1, n):
+        if q_row[k] > best:
+            best = q_row[k]
+    n_best = 0
+    for k in range(n):
+        if q_row[k] == best:
+            n_best += 1
+    pick = int(u_pick * n_best)
+    for k in range(n):
+        if q_row[k] == best:
+            if pick == 0:
+                return k
+            pick -= 1
+    return n - 1  # not reached: q_row has no NaN (checked where tables enter)
+
+
+@njit
+def row_max(q_row):
+    best = q_row[0]
+    for k in range(1, q_row.shape[0]):
+        if q_row[k] > best:
+            best = q_row[k]
+    return best
+
+
+@njit
+def td_target(reward, next_q_row, gamma, terminal):
+    """r + gamma max_a' Q(s', a'), or r alone for a terminal transition."""
+    if terminal:
+        return reward
+    return reward + gamma * row_max(next_q_row)
+
+
+@njit
+def td_update(q_sa, target, alpha):
+    """Q(s, a) + alpha (target - Q(s, a)): Eq. 1, and Eqs. 2-3 rearranged."""
+    return q_sa + alpha * (target - q_sa)
+
+
+@njit
+def cooperative_update(q_own, neighbor_sum, n_neighbors, omega, normalize):
+    """Eq. 4: omega Q_i(s_i, a_i) + (1 - omega) * (mean, or sum, of Q_j(s_j, a_j)).
+
+    ``neighbor_sum`` is accumulated in robot order.  Without neighbours the value is
+    unchanged.  ``normalize=False`` is the paper's literal sum.
+    """
+    if n_neighbors == 0:
+        return q_own
+    pooled = neighbor_sum / n_neighbors if normalize else neighbor_sum
+    return omega * q_own + (1.0 - omega) * pooled
+
+
+def epsilon_for_episode(params, episode: int, evaluating: bool = False) -> float:
+    """Exploration rate of an episode (0-based); 0 in the greedy evaluation."""
+    if evaluating or episode >= params.episodes:
+        return 0.0
+    if params.epsilon_schedule == "constant" or params.episodes == 1:
+        return float(params.epsilon)
+    frac = episode / (params.episodes - 1)
+    return float(params.epsilon + (params.epsilon_final - params.epsilon) * frac)
