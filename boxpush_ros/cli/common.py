@@ -1,0 +1,97 @@
+"""Shared pieces of the command-line front-ends: one-line errors, --set, progress."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from ..core.params import ALGORITHMS, ModelParams
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message (and exit code 2) instead of usage + error."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, default_algorithm="all") -> None:
+    parser.add_argument("--algorithm", default=default_algorithm,
+                        help=f"{' | '.join(ALGORITHMS)} | all, or a comma list "
+                             f"(default: {default_algorithm})")
+    parser.add_argument("--seeds", type=int, default=1, metavar="N",
+                        help="number of trials; trial k gets layout and learning seeds derived "
+                             "from --seed and k (default: 1)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
+    parser.add_argument("--episodes", type=int, help="training episodes (paper: 80)")
+    parser.add_argument("--max-iterations", type=int, help="iteration cap per episode (paper: 2000)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="set any model parameter (see docs/MODEL.md); repeatable")
+    parser.add_argument("--out", metavar="DIR", help="output directory")
+
+
+def parse_algorithms(text: str) -> list:
+    names = list(ALGORITHMS) if text == "all" else [a.strip() for a in text.split(",") if a.strip()]
+    for a in names:
+        if a not in ALGORITHMS:
+            raise CliError(f"unknown algorithm '{a}' (allowed: {', '.join(ALGORITHMS)}, all)")
+    if not names:
+        raise CliError("--algorithm is empty")
+    return names
+
+
+def params_from_args(args, base: ModelParams | None = None) -> ModelParams:
+    overrides = {}
+    for item in args.set:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise CliError(f"--set expects NAME=VALUE, got '{item}'")
+        overrides[name.strip()] = value
+    if args.episodes is not None:
+        overrides["episodes"] = str(args.episodes)
+    if args.max_iterations is not None:
+        overrides["max_iterations"] = str(args.max_iterations)
+    if args.seeds < 1:
+        raise CliError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.seed < 0:
+        raise CliError(f"--seed must be >= 0, got {args.seed}")
+    try:
+        return (base or ModelParams()).with_overrides(overrides)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
+class Progress:
+    """Progress on stderr for runs longer than a couple of seconds, at most once a second."""
+
+    def __init__(self, label: str, delay: float = 2.0, stream=None):
+        self.label, self.delay = label, delay
+        self.stream = stream or sys.stderr
+        self.t0 = self.last = time.monotonic()
+        self.shown = False
+
+    def __call__(self, done, total, detail=""):
+        now = time.monotonic()
+        if now - self.t0 < self.delay or (now - self.last < 1.0 and done < total):
+            return
+        self.last, self.shown = now, True
+        pct = 100.0 * done / total if total else 100.0
+        print(f"{self.label}: {pct:5.1f}% ({done}/{total}) {now - self.t0:6.1f} s {detail}",
+              file=self.stream, flush=True)
+
+
+def run_cli(main_fn, argv, prog):
+    """Run ``main_fn(argv)`` turning user errors into one line on stderr and exit code 2."""
+    try:
+        return main_fn(argv)
+    except CliError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,119 @@
+"""Run outputs: ``episodes.csv`` (one row per algorithm, trial, episode) and ``run.json``.
+
+Both ``train`` (headless) and ``experiment`` (ROS 2 graph) write these files, and
+``analyze`` reads them, so their format is defined once, here.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import sys
+
+import numpy as np
+
+EPISODE_COLUMNS = ("algorithm", "trial", "layout_seed", "learning_seed", "episode", "phase",
+                   "iterations", "rounds", "reached_goal", "return", "collisions")
+_INT_COLUMNS = ("trial", "layout_seed", "learning_seed", "episode", "iterations", "rounds",
+                "reached_goal", "collisions")
+
+
+def table_from_batch(result, trials) -> dict:
+    """Episode table (column -> array) of an engine ``BatchResult``."""
+    n_runs, n_eps = result.episodes["iterations"].shape
+    run = np.repeat(np.arange(n_runs), n_eps)
+    ep = np.tile(np.arange(n_eps), n_runs)
+    table = {
+        "algorithm": np.asarray(result.algorithms, dtype=object)[run],
+        "trial": np.asarray(trials)[run],
+        "layout_seed": result.layout_seeds[run],
+        "learning_seed": result.learning_seeds[run],
+        "episode": ep,
+        "phase": np.where(ep >= result.train_episodes, "eval", "train").astype(object),
+    }
+    for name in ("iterations", "rounds", "reached_goal", "return", "collisions"):
+        table[name] = result.episodes[name].reshape(-1)
+    return table
+
+
+def write_episodes_csv(path, table: dict) -> None:
+    """Write atomically: a reader never sees half a file, a crash leaves the old one."""
+    tmp = f"{path}.partial"
+    n = len(table["episode"])
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(EPISODE_COLUMNS)
+        cols = [table[c] for c in EPISODE_COLUMNS]
+        for k in range(n):
+            w.writerow([_cell(col[k]) for col in cols])
+    os.replace(tmp, path)
+
+
+def _cell(v):
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))  # shortest exact representation: bags and CSV compare equal
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    return v.item() if isinstance(v, np.generic) else v
+
+
+def read_episodes_csv(path) -> dict:
+    """Episode table of an ``episodes.csv``; ValueError naming the file when malformed."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror})") from None
+    if not rows or set(EPISODE_COLUMNS) - set(rows[0]):
+        raise ValueError(f"{path}: not an episodes.csv (need columns {', '.join(EPISODE_COLUMNS)})")
+    table = {}
+    try:
+        for c in EPISODE_COLUMNS:
+            values = [r[c] for r in rows]
+            if c in _INT_COLUMNS:
+                table[c] = np.array([int(v) for v in values], dtype=np.int64)
+            elif c == "return":
+                table[c] = np.array([float(v) for v in values])
+            else:
+                table[c] = np.array(values, dtype=object)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: column '{c}' has a malformed value") from None
+    return table
+
+
+def _json_safe(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    if isinstance(v, tuple):
+        return [_json_safe(x) for x in v]
+    return v
+
+
+def versions() -> dict:
+    out = {"python": sys.version.split()[0], "platform": platform.platform(),
+           "machine": platform.machine(), "cpu_count": os.cpu_count()}
+    for mod in ("numpy", "numba", "rclpy", "mcap", "matplotlib"):
+        m = sys.modules.get(mod)
+        if m is None and mod in ("numpy", "numba"):
+            try:
+                m = __import__(mod)
+            except ImportError:
+                m = None
+        if m is not None:
+            out[mod] = getattr(m, "__version__", "unknown")
+    from . import __version__
+    out["boxpush_ros"] = __version__
+    return out
+
+
+def write_run_json(path, params, **extra) -> None:
+    doc = {"parameters": {k: _json_safe(v) for k, v in params.to_dict().items()},
+           "versions": versions(), **extra}
+    tmp = f"{path}.partial"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=2, default=str)
+        f.write("\n")
+    os.replace(tmp, path)
