@@ -86,7 +86,7 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
         tables[k, :r] = spec.table_of_robot
         contacts[k, :r] = np.asarray(p.contacts(name), dtype=np.float64).reshape(r, 2)
         neighbors[k, :r, :r] = neighbor_matrix(contacts[k, :r], p.neighbor_range)
-        keys[k, :r] = [rng.stream_key(learning_seeds[k], i) for i in range(r)]
+        keys[k, :r] = [rng.stream_key(np.uint64(learning_seeds[k]), np.uint64(i)) for i in range(r)]
         obstacles[k] = world.generate_obstacles(p, layout_seeds[k])
         world.check_start_pose(obstacles[k], p, c)
 

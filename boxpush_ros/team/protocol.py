@@ -1,0 +1,127 @@
+"""The boxpush topic contract, without rclpy: names, field layouts, packing.
+
+msg_docs/ describes the same contract for people; this module is its single source
+in code.  Messages that have no meaningful standard type are ``Float64MultiArray``
+whose ``data`` fields are listed here (and named in ``layout.dim[0].label``).
+Every per-step message identifies its step by the world's simulated-time stamp
+(``stamp_ns``), which also appears as fields of the step message.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..core.state import N_SECTORS, N_STATES
+from ..core.world import N_ACTIONS
+
+NAMESPACE = "/boxpush"
+CLOCK_TOPIC = "/clock"
+SCENE_TOPIC = f"{NAMESPACE}/scene"              # visualization_msgs/MarkerArray
+BOX_POSE_TOPIC = f"{NAMESPACE}/box_pose"        # geometry_msgs/PoseStamped
+STEP_TOPIC = f"{NAMESPACE}/step"                # std_msgs/Float64MultiArray (STEP_FIELDS)
+EPISODE_TOPIC = f"{NAMESPACE}/episode"          # std_msgs/Float64MultiArray (EPISODE_FIELDS)
+WORLD_FRAME = "world"
+
+
+def robot_topic(robot_id: int, leaf: str) -> str:
+    """Per-robot topics: scan (LaserScan), cmd (TwistStamped), q_delta, q_table, ready."""
+    return f"{NAMESPACE}/robot_{robot_id}/{leaf}"
+
+
+def robot_frame(robot_id: int) -> str:
+    return f"robot_{robot_id}"
+
+
+def parse_robot_frame(frame: str):
+    """Robot id named by a frame 'robot_<i>', or None."""
+    if not frame.startswith("robot_"):
+        return None
+    try:
+        return int(frame[6:])
+    except ValueError:
+        return None
+
+
+STEP_FIELDS = ("stamp_sec", "stamp_nanosec", "tick", "trial", "episode", "step", "phase",
+               "acting_robot", "reward", "collided", "reached_goal", "episode_over", "done")
+DELTA_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "episode", "step", "robot", "state",
+                "action", "next_state", "reward", "terminal", "value")
+EPISODE_FIELDS = ("trial", "episode", "phase", "iterations", "rounds", "reached_goal",
+                  "return", "collisions", "layout_seed", "learning_seed")
+SNAPSHOT_HEADER = ("trial", "episode", "robot", "decisions", "n_tables")
+ALL_ROBOTS = -1     # acting_robot when every robot acts (joint move)
+PHASE_TRAIN, PHASE_EVAL = 0, 1
+
+
+class MessageError(ValueError):
+    """A message that breaks the contract; the receiver drops and counts it."""
+
+
+def stamp_ns(sec: int, nanosec: int) -> int:
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+def split_stamp(ns: int):
+    return divmod(int(ns), 1_000_000_000)
+
+
+def pack(fields, values: dict) -> list:
+    return [float(values[f]) for f in fields]
+
+
+def unpack(fields, data, what: str) -> dict:
+    """Field dict of a flat record; MessageError on a wrong length or NaN."""
+    if len(data) != len(fields):
+        raise MessageError(f"{what}: expected {len(fields)} values, got {len(data)}")
+    out = dict(zip(fields, (float(v) for v in data)))
+    bad = [f for f, v in out.items() if math.isnan(v) and f != "value"]
+    if bad:
+        raise MessageError(f"{what}: NaN in {', '.join(bad)}")
+    return out
+
+
+def as_int(values: dict, name: str) -> int:
+    v = values[name]
+    if not math.isfinite(v) or v != int(v):
+        raise MessageError(f"field '{name}' must be an integer, got {v}")
+    return int(v)
+
+
+def pack_snapshot(q_tables: np.ndarray, header: dict) -> list:
+    """Header values (data_offset of them) followed by the tables, row-major."""
+    head = np.array(pack(SNAPSHOT_HEADER, header))
+    return np.concatenate([head, np.asarray(q_tables, dtype=np.float64).ravel()])
+
+
+def unpack_snapshot(data, expected_tables: int | None = None):
+    """(header dict, tables (n, 8192, 6)) of a snapshot; MessageError when malformed."""
+    data = np.asarray(data, dtype=np.float64)
+    n_head = len(SNAPSHOT_HEADER)
+    if data.size < n_head:
+        raise MessageError(f"Q-table snapshot too short ({data.size} values)")
+    header = dict(zip(SNAPSHOT_HEADER, data[:n_head].tolist()))
+    n_tables = header["n_tables"]
+    if not math.isfinite(n_tables) or n_tables < 1 or n_tables != int(n_tables):
+        raise MessageError(f"Q-table snapshot: bad n_tables {n_tables}")
+    n_tables = int(n_tables)
+    if expected_tables is not None and n_tables != expected_tables:
+        raise MessageError(f"Q-table snapshot has {n_tables} tables, expected {expected_tables}")
+    size = n_tables * N_STATES * N_ACTIONS
+    if data.size != n_head + size:
+        raise MessageError(f"Q-table snapshot has {data.size - n_head} values, expected {size} "
+                           f"({n_tables} x {N_STATES} x {N_ACTIONS})")
+    tables = data[n_head:].reshape(n_tables, N_STATES, N_ACTIONS)
+    if not np.isfinite(tables).all():
+        raise MessageError("Q-table snapshot contains NaN or inf")
+    return header, tables
+
+
+def validate_scan(ranges) -> np.ndarray:
+    r = np.asarray(ranges, dtype=np.float64)
+    if r.shape != (N_SECTORS,):
+        raise MessageError(f"scan: expected {N_SECTORS} ranges, got {r.size}")
+    if np.isnan(r).any() or (r < 0).any():
+        raise MessageError("scan: NaN or negative range")
+    return r

@@ -1,0 +1,180 @@
+"""WorldSim: the simulation authority of the distributed run, without rclpy.
+
+It owns the box, obstacles and goal, runs trials and episodes, says which robots act
+in each step, takes their actions and applies them with the same compiled functions
+as the headless engine.  The ``world_sim`` node only moves its outputs to topics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..core import state, world
+from ..core.algorithms import get_spec
+from ..core.engine import rounds_of
+from ..core.params import ModelParams, constants
+from ..core.trials import trial_seeds
+from . import protocol as P
+
+
+@dataclass
+class Observation:
+    """What the world publishes for one tick."""
+    stamp_ns: int
+    step: dict                 # STEP_FIELDS values
+    pose: tuple                # x, y, qz, qw
+    phi: float
+    ranges: np.ndarray         # (n_robots, 8) sector ranges, +inf where empty
+
+
+@dataclass
+class WorldSim:
+    params: ModelParams
+    algorithm: str
+    trials: int = 1
+    first_trial: int = 0
+    base_seed: int = 0
+    tick_ns: int = 100_000_000
+    episodes_done: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.spec = get_spec(self.algorithm)
+        self.c = constants(self.params)
+        self.effects = world.action_effects(self.params)
+        self.contacts = np.asarray(self.params.contacts(self.algorithm), dtype=np.float64) \
+            .reshape(self.spec.n_robots, 2)
+        self.n_episodes = self.params.episodes + (1 if self.params.greedy_eval else 0)
+        self.tick = 0
+        self.trial = self.first_trial
+        self.done = False
+        self._start_trial()
+
+    # --- lifecycle ---------------------------------------------------------------
+    def _start_trial(self):
+        self.layout_seed, self.learning_seed = trial_seeds(self.base_seed, self.trial)
+        self.obstacles = np.ascontiguousarray(world.generate_obstacles(self.params, self.layout_seed))
+        world.check_start_pose(self.obstacles, self.params, self.c)
+        self.episode = 0
+        self._start_episode()
+
+    def _start_episode(self):
+        p = self.params
+        self.x, self.y, self.phi = float(p.start_x), float(p.start_y), float(np.radians(p.start_phi_deg))
+        self.step_index = 0
+        self.ret, self.coll = 0.0, 0
+        self.last = {"reward": 0.0, "collided": 0, "reached_goal": 0}
+        self.over = False
+        self.actions = {}
+
+    @property
+    def phase(self) -> int:
+        return P.PHASE_EVAL if self.episode >= self.params.episodes else P.PHASE_TRAIN
+
+    def acting_robots(self) -> list:
+        if self.done or self.over:
+            return []
+        if self.spec.turn_taking:
+            return [self.step_index % self.spec.n_robots]
+        return list(range(self.spec.n_robots))
+
+    # --- outputs -----------------------------------------------------------------
+    def observation(self) -> Observation:
+        sec, nsec = P.split_stamp(self.tick * self.tick_ns)
+        acting = self.acting_robots()
+        step = {"stamp_sec": sec, "stamp_nanosec": nsec, "tick": self.tick, "trial": self.trial,
+                "episode": self.episode, "step": self.step_index, "phase": self.phase,
+                "acting_robot": (acting[0] if self.spec.turn_taking and acting else P.ALL_ROBOTS),
+                "episode_over": int(self.over), "done": int(self.done), **self.last}
+        qz, qw = state.quaternion_from_yaw(self.phi)
+        ranges = np.empty((self.spec.n_robots, state.N_SECTORS))
+        for i, (cx, cy) in enumerate(self.contacts):
+            px, py = state.contact_point(self.x, self.y, self.phi, cx, cy)
+            state.sector_ranges(px, py, self.phi, self.obstacles, self.c.obstacle_radius,
+                                self.c.sensing_radius, ranges[i])
+        return Observation(self.tick * self.tick_ns, step, (self.x, self.y, qz, qw), self.phi, ranges)
+
+    # --- inputs ------------------------------------------------------------------
+    def action_of_effect(self, tx: float, ty: float, rot: float):
+        """Action index whose effect is exactly (tx, ty, rot), or None."""
+        for a in range(world.N_ACTIONS):
+            if (self.effects[a, 0], self.effects[a, 1], self.effects[a, 2]) == (tx, ty, rot):
+                return a
+        return None
+
+    def submit(self, robot: int, stamp: int, action) -> str:
+        """Take robot's action for the step stamped ``stamp``: 'ok' or why it was dropped."""
+        if not 0 <= robot < self.spec.n_robots:
+            return "unknown_robot"
+        if stamp != self.tick * self.tick_ns:
+            return "stale" if stamp < self.tick * self.tick_ns else "future"
+        if robot not in self.acting_robots():
+            return "not_acting"
+        if robot in self.actions:
+            return "duplicate"
+        if action is None:
+            return "bad_action"
+        self.actions[robot] = action
+        return "ok"
+
+    def ready(self) -> bool:
+        acting = self.acting_robots()
+        return bool(acting) and all(r in self.actions for r in acting)
+
+    def missing(self) -> list:
+        return [r for r in self.acting_robots() if r not in self.actions]
+
+    def advance(self, skip_missing: bool = False):
+        """Apply the step's actions (or, with an episode over, start the next one).
+
+        Returns an episode summary dict when an episode ended, else None.
+        """
+        summary = None
+        if self.over:
+            self._next_episode()
+        else:
+            summary = self._move(skip_missing)
+        self.tick += 1
+        return summary
+
+    def _move(self, skip_missing):
+        n = self.spec.n_robots
+        acts = np.zeros(n, dtype=np.int64)
+        acting = np.zeros(n, dtype=np.bool_)
+        for r in self.acting_robots():
+            if r in self.actions:
+                acts[r], acting[r] = self.actions[r], True
+            elif not skip_missing:
+                raise RuntimeError(f"robot {r} has not acted at tick {self.tick}")
+        tx, ty, rot = world.combined_effect(acts, acting, self.effects, self.c.combine_mean)
+        self.x, self.y, self.phi, reward, collided, reached = world.step_world(
+            self.x, self.y, self.phi, tx, ty, rot, self.obstacles, self.c)
+        self.step_index += 1
+        self.ret += reward
+        self.coll += int(collided)
+        self.last = {"reward": reward, "collided": int(collided), "reached_goal": int(reached)}
+        self.actions = {}
+        if reached or self.step_index >= self.params.max_iterations:
+            self.over = True
+            summary = {"trial": self.trial, "episode": self.episode, "phase": self.phase,
+                       "iterations": self.step_index,
+                       "rounds": rounds_of(self.step_index, self.spec.turn_taking, n),
+                       "reached_goal": int(reached), "return": self.ret,
+                       "collisions": self.coll, "layout_seed": self.layout_seed,
+                       "learning_seed": self.learning_seed}
+            self.episodes_done.append(summary)
+            return summary
+        return None
+
+    def _next_episode(self):
+        self.episode += 1
+        if self.episode < self.n_episodes:
+            self._start_episode()
+            return
+        self.trial += 1
+        if self.trial < self.first_trial + self.trials:
+            self._start_trial()
+        else:
+            self.done = True
+            self.over = False

@@ -1,0 +1,88 @@
+"""The team protocol (WorldSim + LearnerCore, no DDS) equals the headless engine."""
+
+import random
+
+import numpy as np
+import pytest
+
+from boxpush_ros.core.params import ALGORITHMS, ModelParams
+from boxpush_ros.core.trials import run_comparison
+from boxpush_ros.team import protocol as P
+from boxpush_ros.team.learner import LearnerCore
+from boxpush_ros.team.loopback import run_loopback
+
+SHORT = dict(episodes=4, max_iterations=400)
+
+
+def assert_equivalent(params, algorithm, trials=2, interleave=None, tamper=None):
+    world, learners, finals = run_loopback(params, algorithm, trials=trials,
+                                           interleave=interleave, tamper=tamper)
+    ref = run_comparison(params, [algorithm], trials, 0)
+    iterations = np.array([e["iterations"] for e in world.episodes_done]).reshape(trials, -1)
+    assert np.array_equal(iterations, ref.episodes["iterations"])
+    returns = np.array([e["return"] for e in world.episodes_done]).reshape(trials, -1)
+    assert np.array_equal(returns, ref.episodes["return"])
+    for i in range(world.spec.n_robots):   # last trial's final tables
+        assert np.array_equal(finals[i], ref.q_tables[trials - 1, world.spec.table_of_robot[i]])
+    return learners
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_in_order_delivery_equals_engine(algorithm):
+    learners = assert_equivalent(ModelParams().with_overrides(SHORT), algorithm)
+    assert all(not l.dropped for l in learners)
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_interleaved_delivery_equals_engine(algorithm):
+    assert_equivalent(ModelParams().with_overrides(SHORT), algorithm, interleave=random.Random(7))
+
+
+@pytest.mark.parametrize("overrides", [
+    dict(coop_reset_each_episode="false"), dict(coop_normalize="false", omega="0.6"),
+    dict(neighbor_range="75"), dict(combine="sum"), dict(eval_learn="true"),
+])
+def test_model_choices_stay_equivalent(overrides):
+    params = ModelParams().with_overrides({**SHORT, **overrides})
+    for algorithm in ("shared", "cooperative"):
+        assert_equivalent(params, algorithm, interleave=random.Random(3))
+
+
+def test_duplicates_and_strays_are_dropped_and_counted():
+    """Duplicated deltas and steps, and a delta claiming another robot, change nothing."""
+    def tamper(dest, kind, payload):
+        key, value = payload
+        if kind == "delta":
+            forged = list(value)
+            forged[P.DELTA_FIELDS.index("robot")] = (key + 1) % 3   # claims another robot
+            unknown = list(value)
+            unknown[P.DELTA_FIELDS.index("robot")] = 7
+            return [(dest, kind, payload), (dest, kind, (key, forged)), (dest, kind, (key, unknown))]
+        if kind == "step":
+            return [(dest, kind, payload)]
+        return []
+    learners = assert_equivalent(ModelParams().with_overrides(SHORT), "cooperative",
+                                 interleave=random.Random(5), tamper=tamper)
+    totals = sum((l.dropped for l in learners), start=__import__("collections").Counter())
+    assert totals["duplicate"] > 0 and totals["foreign"] > 0 and totals["unknown_robot"] > 0
+
+
+def test_malformed_inputs_are_counted():
+    core = LearnerCore(ModelParams(), "cooperative", 1)
+    core.on_step([1.0, 2.0])                       # wrong length
+    core.on_pose(0, float("nan"), 0.0, 0.0, 1.0)   # NaN pose
+    core.on_scan(0, "robot_1", [1.0] * 7)          # 7 beams
+    core.on_scan(0, "robot_2", [np.inf] * 8)       # another robot's scan
+    bad_value = [0, 0, 0, 0, 0, 0, 3, 1, 3, 0.5, 0, float("nan")]
+    core.on_delta(0, bad_value)                    # NaN value from a cooperative peer
+    assert core.dropped == {"malformed": 4, "foreign": 1}
+    assert core.on_snapshot([0, 0, 0, 0, 1] + [0.0] * 10) is None
+    table = np.zeros(8192 * 6)
+    table[5] = np.nan
+    assert core.on_snapshot([0, 0, 0, 0, 1, *table]) is None
+    assert core.dropped["bad_table"] == 2
+
+
+def test_unknown_robot_id_is_an_error():
+    with pytest.raises(ValueError, match="robot_id"):
+        LearnerCore(ModelParams(), "separate", 3)
