@@ -12,4 +12,6 @@ value is the process exit code, None meaning 0).
 
 EXECUTABLES = {
     "train": "boxpush_ros.cli.train:main",
+    "world_sim": "boxpush_ros.nodes.world_sim:main",
+    "learner": "boxpush_ros.nodes.learner:main",
 }

@@ -1,0 +1,253 @@
+"""Start a team (world_sim + one learner per robot) without launch files.
+
+``run_team_in_process`` spins every node on one executor in this process;
+``run_team_processes`` starts them as separate OS processes exactly as ``ros2 run``
+does (the executables under ``<prefix>/lib/boxpush_ros``) and watches the run from
+here.  Both return the episode summaries and the final Q-tables.  Each run takes a
+ROS domain of its own (an flock-ed lock file per domain id), so concurrent runs on
+one machine never cross.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+from ..core.algorithms import get_spec
+from ..core.params import ModelParams, _tuple_to_str
+
+DOMAIN_RANGE = range(1, 102)
+_LOCK_DIR = os.path.join(tempfile.gettempdir(), "boxpush_ros_domains")
+
+
+class DomainLease:
+    """An exclusive ROS domain id for one run; released on close or process exit."""
+
+    def __init__(self, preferred: int | None = None):
+        os.makedirs(_LOCK_DIR, exist_ok=True)
+        ids = list(DOMAIN_RANGE)
+        start = (preferred if preferred is not None else os.getpid()) % len(ids)
+        for k in range(len(ids)):
+            domain = ids[(start + k) % len(ids)]
+            f = open(os.path.join(_LOCK_DIR, f"{domain}.lock"), "w")
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                f.close()
+                continue
+            self.domain_id, self._file = domain, f
+            return
+        raise RuntimeError("no free ROS domain id in 1..101")
+
+    def close(self):
+        if self._file:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def ros_parameter_values(params: ModelParams) -> dict:
+    """ModelParams as ROS parameter values of the declared types (tuples as strings)."""
+    out = {}
+    for f in dataclasses.fields(ModelParams):
+        v, default = getattr(params, f.name), f.default
+        if isinstance(default, tuple):
+            out[f.name] = _tuple_to_str(v)
+        elif isinstance(default, bool):
+            out[f.name] = bool(v)
+        elif isinstance(default, float):
+            out[f.name] = float(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+@dataclass
+class TeamRun:
+    episodes: list          # episode summary dicts (EPISODE_FIELDS), in arrival order
+    tables: dict            # robot -> (snapshot header, final table)
+    wall_time: float
+    ticks: int              # observations published (box moves + episode boundaries)
+
+
+def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
+                    step_timeout: float) -> tuple[dict, dict]:
+    model = ros_parameter_values(params)
+    world = {**model, "algorithm": algorithm, "trials": trials, "seed": seed,
+             "step_timeout": step_timeout}
+    learner = {**model, "algorithm": algorithm, "seed": seed}
+    return world, learner
+
+
+def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
+                        timeout: float = 600.0, executor: str = "events", domain_id=None,
+                        extra_nodes=(), step_timeout: float = 5.0, observers: int = 0) -> TeamRun:
+    """All nodes on one executor in this process; ``extra_nodes(context)`` adds more.
+
+    ``observers``: extra subscribers of the episode topic (e.g. a recorder) that the
+    world waits for, besides this function's monitor.
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from .learner import LearnerNode
+    from .monitor import TeamMonitor
+    from .runner import make_executor
+    from .world_sim import WorldSimNode
+
+    spec = get_spec(algorithm)
+    expected = trials * (params.episodes + (1 if params.greedy_eval else 0))
+    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout)
+    lease = DomainLease() if domain_id is None else None
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=lease.domain_id if lease else domain_id)
+    nodes = []
+    try:
+        def overrides(d):
+            return [Parameter(k, value=v) for k, v in d.items()]
+        monitor = TeamMonitor(spec.n_robots, expected, context=context)
+        nodes.append(monitor)
+        learners = [LearnerNode(f"learner_{i}", context=context, parameter_overrides=overrides(
+            {**learner_p, "robot_id": i})) for i in range(spec.n_robots)]
+        nodes += learners
+        nodes += [make(context) for make in extra_nodes]
+        world = WorldSimNode(context=context, parameter_overrides=overrides(
+            {**world_p, "observers": 1 + observers}))
+        nodes.append(world)
+        ex = make_executor(executor, context=context)
+        for n in nodes:
+            ex.add_node(n)
+        t0 = time.monotonic()
+        ex.spin_until_future_complete(world.finished, timeout_sec=timeout)
+        if not world.finished.done():
+            raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")
+        deadline = time.monotonic() + 10.0
+        while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        wall = time.monotonic() - t0
+        return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, world.world.tick)
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
+        if lease:
+            lease.close()
+
+
+def _collected(monitor, n_robots, expected) -> bool:
+    if len(monitor.episodes) < expected:
+        return False
+    last = monitor.episodes[-1]
+    return all(r in monitor.tables and
+               (monitor.tables[r][0]["trial"], monitor.tables[r][0]["episode"])
+               == (last["trial"], last["episode"]) for r in range(n_robots))
+
+
+def executable_path(name: str) -> str:
+    """``<prefix>/lib/boxpush_ros/<name>``, found through the ament index as ros2run does."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    try:
+        prefix = get_package_prefix("boxpush_ros")
+    except PackageNotFoundError:
+        raise RuntimeError("package 'boxpush_ros' is not in the ament index: run scripts/setup "
+                           "or source the workspace (AMENT_PREFIX_PATH)") from None
+    path = os.path.join(prefix, "lib", "boxpush_ros", name)
+    if not os.access(path, os.X_OK):
+        raise RuntimeError(f"executable '{name}' not found at {path}")
+    return path
+
+
+def ros_args(values: dict) -> list:
+    args = ["--ros-args"]
+    for k, v in values.items():
+        text = ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) \
+            else f"'{v}'" if isinstance(v, str) else str(v)
+        args += ["-p", f"{k}:={text}"]
+    return args
+
+
+def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
+                       timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
+                       step_timeout: float = 5.0, observers: int = 0) -> TeamRun:
+    """world_sim and each learner as its own process; a monitor node here.
+
+    ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
+    extra episode-topic subscribers among them that the world waits for.
+    """
+    import rclpy
+
+    from .monitor import TeamMonitor
+    from .runner import make_executor
+
+    spec = get_spec(algorithm)
+    expected = trials * (params.episodes + (1 if params.greedy_eval else 0))
+    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout)
+    with DomainLease() as lease:
+        env = dict(os.environ, ROS_DOMAIN_ID=str(lease.domain_id),
+                   ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+        commands = [[executable_path("learner"), *ros_args({**learner_p, "robot_id": i}),
+                     "-r", f"__node:=learner_{i}"] for i in range(spec.n_robots)]
+        commands += [list(c) for c in extra_commands]
+        commands.append([executable_path("world_sim"),
+                         *ros_args({**world_p, "observers": 1 + observers})])
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=lease.domain_id)
+        procs, logs = [], []
+        monitor = None
+        try:
+            monitor = TeamMonitor(spec.n_robots, expected, context=context)
+            ex = make_executor("events", context=context)
+            ex.add_node(monitor)
+            t0 = time.monotonic()
+            for k, cmd in enumerate(commands):
+                log = open(os.path.join(log_dir, f"{os.path.basename(cmd[0])}_{k}.log"), "w") \
+                    if log_dir else subprocess.DEVNULL
+                logs.append(log)
+                procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT))
+            world = procs[-1]
+            while time.monotonic() - t0 < timeout:
+                ex.spin_once(timeout_sec=0.1)
+                if world.poll() is not None:
+                    break
+                dead = [p for p in procs[:spec.n_robots] if p.poll() not in (None, 0)]
+                if dead:
+                    raise RuntimeError(f"a learner exited with code {dead[0].returncode} "
+                                       f"(logs: {log_dir or 'not kept'})")
+            if world.poll() is None:
+                raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")
+            if world.returncode != 0:
+                raise RuntimeError(f"world_sim exited with code {world.returncode} "
+                                   f"(logs: {log_dir or 'not kept'})")
+            deadline = time.monotonic() + 15.0
+            while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
+            wall = time.monotonic() - t0
+            return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1)
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGINT)
+            for p in procs:
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+            for log in logs:
+                if log is not subprocess.DEVNULL:
+                    log.close()
+            if monitor is not None:
+                monitor.destroy_node()
+            rclpy.try_shutdown(context=context)

@@ -1,0 +1,203 @@
+"""``learner``: one robot's Q-learning, exchanging Q-values with its peers over topics.
+
+    ros2 run boxpush_ros learner --ros-args -p robot_id:=1 -p algorithm:=cooperative \
+        --params-file config/paper.yaml
+
+Subscribes to the world's step record, box pose and its own scan; publishes its push
+command, a Q-delta after each update and a Q-table snapshot at each episode end
+(transient local, so a restarted learner catches up).  The logic is
+:class:`boxpush_ros.team.learner.LearnerCore`; this node only moves messages.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.task import Future
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
+
+from ..core.params import ALGORITHMS
+from ..core.state import N_STATES
+from ..core.world import N_ACTIONS
+from ..team import protocol as P
+from ..team.learner import Command, Delta, LearnerCore, Snapshot
+from . import qos
+from .ros_params import declare_model_parameters, descriptor, model_params_from_node
+from .runner import spin_node
+from .world_sim import labelled_array
+
+DESCRIPTION = "One robot's Q-learning node (single, separate, shared or cooperative)."
+
+
+def snapshot_message(header: dict, tables: np.ndarray) -> Float64MultiArray:
+    msg = Float64MultiArray()
+    n_head = len(P.SNAPSHOT_HEADER)
+    msg.layout.data_offset = n_head
+    msg.layout.dim = [
+        MultiArrayDimension(label="tables", size=tables.shape[0], stride=tables.size),
+        MultiArrayDimension(label="states", size=N_STATES, stride=N_STATES * N_ACTIONS),
+        MultiArrayDimension(label="actions", size=N_ACTIONS, stride=N_ACTIONS)]
+    msg.data = P.pack_snapshot(tables, header)
+    return msg
+
+
+def save_checkpoint(path: str, header: dict, table: np.ndarray) -> None:
+    """Atomically: a crash while saving leaves the previous checkpoint intact."""
+    tmp = f"{path}.partial.npz"
+    np.savez(tmp, table=table, **{k: np.float64(v) for k, v in header.items()})
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str):
+    try:
+        with np.load(path) as f:
+            header = {k: float(f[k]) for k in P.SNAPSHOT_HEADER}
+            table = np.array(f["table"], dtype=np.float64)
+    except (OSError, KeyError, ValueError) as e:
+        raise ValueError(f"parameter 'checkpoint': cannot load '{path}' ({e})") from None
+    if table.shape != (N_STATES, N_ACTIONS) or not np.isfinite(table).all():
+        raise ValueError(f"parameter 'checkpoint': '{path}' is not a finite {N_STATES} x "
+                         f"{N_ACTIONS} table")
+    return header, table
+
+
+class LearnerNode(Node):
+    def __init__(self, name: str = "learner", **node_kwargs):
+        super().__init__(name, **node_kwargs)
+        self.declare_parameter("robot_id", 0, descriptor("this robot's index (0-based)", 0, 2,
+                                                         integer=True))
+        self.declare_parameter("algorithm", "single", descriptor(
+            f"algorithm of the team: {', '.join(ALGORITHMS)}"))
+        self.declare_parameter("seed", 0, descriptor("base seed, as given to world_sim", 0,
+                                                     2**31 - 1, integer=True))
+        self.declare_parameter("checkpoint", "", descriptor(
+            "file for the Q-table (.npz): loaded at start if it exists, saved at each episode end"))
+        self.declare_parameter("exit_on_done", True, descriptor("exit when the world is done"))
+        declare_model_parameters(self)
+        algorithm = self.get_parameter("algorithm").value
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"parameter 'algorithm' = '{algorithm}' is not one of "
+                             f"{', '.join(ALGORITHMS)}")
+        self.robot_id = self.get_parameter("robot_id").value
+        self.core = LearnerCore(model_params_from_node(self), algorithm, self.robot_id,
+                                self.get_parameter("seed").value)
+        self.checkpoint = self.get_parameter("checkpoint").value
+        self.exit_on_done = self.get_parameter("exit_on_done").value
+        if self.checkpoint and os.path.exists(self.checkpoint):
+            self.core.restore(*load_checkpoint(self.checkpoint))
+            self.get_logger().info(f"restored Q-table from {self.checkpoint} (trial "
+                                   f"{self.core.trial}, episode {self.core.episode})")
+        self.finished = Future()
+        self.ready_sent = False
+        self.last_snapshot = None
+        n = self.core.spec.n_robots
+        self.peers = [j for j in range(n) if j != self.robot_id] \
+            if (self.core.shared or self.core.spec.cooperative) else []
+
+        me = self.robot_id
+        self.cmd_pub = self.create_publisher(TwistStamped, P.robot_topic(me, "cmd"), qos.STEP_QOS)
+        self.delta_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_delta"),
+                                               qos.STEP_QOS)
+        self.table_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_table"),
+                                               qos.LATCHED_QOS)
+        self.ready_pub = self.create_publisher(Header, P.robot_topic(me, "ready"), qos.LATCHED_QOS)
+        self.world_subs = [
+            self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step, qos.STEP_QOS),
+            self.create_subscription(PoseStamped, P.BOX_POSE_TOPIC, self.on_pose, qos.STEP_QOS),
+            self.create_subscription(LaserScan, P.robot_topic(me, "scan"), self.on_scan,
+                                     qos.STEP_QOS)]
+        self.peer_subs = [self.create_subscription(
+            Float64MultiArray, P.robot_topic(j, "q_delta"),
+            lambda msg, j=j: self.on_delta(j, msg), qos.STEP_QOS) for j in self.peers]
+        # A restarted learner takes its own last snapshot; a shared replica a peer's.
+        for j in ([me] + (self.peers if self.core.shared else [])):
+            self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
+                                     lambda msg, j=j: self.on_table(j, msg), qos.LATCHED_QOS)
+        self.ready_timer = self.create_timer(0.02, self.check_ready)
+
+    # --- readiness: every endpoint matched, so no lockstep message is lost ----------
+    def check_ready(self):
+        if self.ready_sent:
+            return
+        matched = (all(s.get_publisher_count() >= 1 for s in self.world_subs)
+                   and self.cmd_pub.get_subscription_count() >= 1
+                   and self.delta_pub.get_subscription_count() >= len(self.peers)
+                   and all(s.get_publisher_count() >= 1 for s in self.peer_subs))
+        if matched:
+            msg = Header(frame_id=P.robot_frame(self.robot_id))
+            msg.stamp = self.get_clock().now().to_msg()
+            self.ready_pub.publish(msg)
+            self.ready_sent = True
+            self.ready_timer.cancel()
+            self.get_logger().info(f"robot {self.robot_id} ({self.core.algorithm}) ready")
+
+    # --- inputs -----------------------------------------------------------------------
+    def on_step(self, msg):
+        self.core.on_step(msg.data)
+        self.pump()
+
+    def on_pose(self, msg):
+        s, p, o = msg.header.stamp, msg.pose.position, msg.pose.orientation
+        self.core.on_pose(P.stamp_ns(s.sec, s.nanosec), p.x, p.y, o.z, o.w)
+        self.pump()
+
+    def on_scan(self, msg):
+        s = msg.header.stamp
+        self.core.on_scan(P.stamp_ns(s.sec, s.nanosec), msg.header.frame_id, msg.ranges)
+        self.pump()
+
+    def on_delta(self, robot, msg):
+        self.core.on_delta(robot, msg.data)
+        self.pump()
+
+    def on_table(self, robot, msg):
+        got = self.core.on_snapshot(msg.data)
+        if got is None:
+            self.get_logger().warn(f"dropped a malformed Q-table from robot {robot}")
+            return
+        header, tables = got
+        if self.core.trial is None and self.core.last_tick is None:
+            self.core.restore(header, tables[0])
+            self.get_logger().info(f"caught up from robot {robot}'s snapshot (trial "
+                                   f"{self.core.trial}, episode {self.core.episode})")
+        elif robot != self.robot_id and self.last_snapshot is not None \
+                and (header["trial"], header["episode"]) == self.last_snapshot[:2] \
+                and not np.array_equal(tables[0], self.last_snapshot[2]):
+            self.core.dropped["replica_mismatch"] += 1
+            self.get_logger().error(f"shared replica differs from robot {robot}'s after episode "
+                                    f"{int(header['episode'])}")
+
+    # --- outputs ----------------------------------------------------------------------
+    def pump(self):
+        for out in self.core.poll():
+            if isinstance(out, Command):
+                msg = TwistStamped()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = P.split_stamp(out.stamp_ns)
+                msg.header.frame_id = P.robot_frame(self.robot_id)
+                msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = out.effect
+                self.cmd_pub.publish(msg)
+            elif isinstance(out, Delta):
+                self.delta_pub.publish(labelled_array(",".join(P.DELTA_FIELDS),
+                                                      P.pack(P.DELTA_FIELDS, out.fields)))
+            elif isinstance(out, Snapshot):
+                self.table_pub.publish(snapshot_message(out.header, out.tables))
+                self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),
+                                      out.tables[0])
+                if self.checkpoint:
+                    save_checkpoint(self.checkpoint, out.header, out.tables[0])
+        if self.core.done and not self.finished.done():
+            if self.core.dropped:
+                self.get_logger().warn(f"robot {self.robot_id} dropped {dict(self.core.dropped)}")
+            if self.exit_on_done:
+                self.table_pub.wait_for_all_acked(Duration(seconds=5))
+                self.finished.set_result(0)
+
+
+def main(argv=None) -> int:
+    return spin_node(LearnerNode, argv, "learner", DESCRIPTION,
+                     os.environ.get("BOXPUSH_EXECUTOR", "events"))

@@ -1,0 +1,45 @@
+"""TeamMonitor: collects a team run's episode summaries and final Q-tables.
+
+``experiment`` and the integration tests use it to turn a ROS 2 run into the same
+episode table as the headless ``train``.
+"""
+
+from __future__ import annotations
+
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from ..team import protocol as P
+from . import qos
+
+
+class TeamMonitor(Node):
+    def __init__(self, n_robots: int, expected_episodes: int, **node_kwargs):
+        super().__init__("team_monitor", **node_kwargs)
+        self.expected = expected_episodes
+        self.episodes = []
+        self.tables = {}
+        self.dropped = 0
+        self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
+                                 qos.EPISODE_QOS)
+        for i in range(n_robots):
+            self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
+                                     lambda msg, i=i: self.on_table(i, msg), qos.LATCHED_QOS)
+
+    def on_episode(self, msg):
+        try:
+            self.episodes.append(P.unpack(P.EPISODE_FIELDS, msg.data, "episode"))
+        except P.MessageError:
+            self.dropped += 1
+
+    def on_table(self, robot, msg):
+        try:
+            header, tables = P.unpack_snapshot(msg.data)
+        except P.MessageError:
+            self.dropped += 1
+            return
+        self.tables[robot] = (header, tables[0])
+
+    @property
+    def complete(self) -> bool:
+        return len(self.episodes) >= self.expected

@@ -1,0 +1,45 @@
+"""Model parameters as ROS 2 parameters: declared with descriptors and ranges, checked.
+
+Every ``ModelParams`` field becomes a parameter of the same name (contact points
+as 'x,y;x,y;x,y' strings), so ``config/paper.yaml`` and ``-p name:=value`` set them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+from ..core.params import ModelParams, _tuple_to_str
+
+
+def descriptor(doc: str, lo=None, hi=None, integer=False, read_only=True) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=doc, read_only=read_only)
+    if lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi):
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi),
+                                                         step=0.0)]
+    return d
+
+
+def declare_model_parameters(node) -> None:
+    defaults = ModelParams()
+    for f in dataclasses.fields(ModelParams):
+        m, value = f.metadata, getattr(defaults, f.name)
+        if isinstance(value, tuple):
+            value = _tuple_to_str(value)
+        doc = f"{m['doc']} ({m['origin']})"
+        node.declare_parameter(f.name, value, descriptor(doc, m["lo"], m["hi"],
+                                                         integer=isinstance(value, int)
+                                                         and not isinstance(value, bool)))
+
+
+def model_params_from_node(node) -> ModelParams:
+    """ModelParams from the node's parameters; ValueError naming a bad one."""
+    overrides = {}
+    for f in dataclasses.fields(ModelParams):
+        overrides[f.name] = node.get_parameter(f.name).value
+    return ModelParams().with_overrides(overrides)

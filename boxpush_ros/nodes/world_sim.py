@@ -1,0 +1,221 @@
+"""``world_sim``: the simulation authority of a team run (see msg_docs/).
+
+    ros2 run boxpush_ros world_sim --ros-args -p algorithm:=cooperative \
+        --params-file config/paper.yaml
+
+Waits for every learner's ``ready``, then runs lockstep: publish the step's
+observation (box pose, one scan per robot, step record, /clock), collect the
+acting robots' commands, apply them, repeat; an episode summary at each episode end.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import Counter
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
+from visualization_msgs.msg import MarkerArray
+
+from ..core.params import ALGORITHMS
+from ..team import protocol as P
+from ..team.world_sim import WorldSim
+from . import qos, scene
+from .ros_params import declare_model_parameters, descriptor, model_params_from_node
+from .runner import spin_node
+
+DESCRIPTION = "Simulation authority: box, obstacles, goal, lockstep episodes for the learners."
+TIMEOUT_RULES = ("wait", "skip")
+
+
+def labelled_array(label: str, values) -> Float64MultiArray:
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=len(values))]
+    msg.data = values
+    return msg
+
+
+class WorldSimNode(Node):
+    def __init__(self, **node_kwargs):
+        super().__init__("world_sim", **node_kwargs)
+        self.declare_parameter("algorithm", "single", descriptor(
+            f"algorithm of the team: {', '.join(ALGORITHMS)}"))
+        self.declare_parameter("trials", 1, descriptor("trials to run", 1, 100000, integer=True))
+        self.declare_parameter("first_trial", 0, descriptor("index of the first trial", 0, 10**6,
+                                                            integer=True))
+        self.declare_parameter("seed", 0, descriptor("base seed: trial k's layout and learning "
+                                                     "seeds derive from it", 0, 2**31 - 1, integer=True))
+        self.declare_parameter("tick_period", 0.1, descriptor(
+            "simulated seconds per tick (one observation)", 1e-6, 3600.0))
+        self.declare_parameter("step_timeout", 5.0, descriptor(
+            "seconds to wait for a step's commands before the timeout rule", 0.001, 1e6))
+        self.declare_parameter("on_timeout", "wait", descriptor(
+            "wait: keep waiting (and warn); skip: apply the step without the missing robots"))
+        self.declare_parameter("exit_when_done", True, descriptor("exit after the last trial"))
+        self.declare_parameter("observers", 0, descriptor(
+            "subscribers of the episode topic (monitors, recorders) to wait for before starting",
+            0, 1000, integer=True))
+        declare_model_parameters(self)
+        algorithm = self.get_parameter("algorithm").value
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"parameter 'algorithm' = '{algorithm}' is not one of "
+                             f"{', '.join(ALGORITHMS)}")
+        self.on_timeout = self.get_parameter("on_timeout").value
+        if self.on_timeout not in TIMEOUT_RULES:
+            raise ValueError(f"parameter 'on_timeout' = '{self.on_timeout}' is not one of "
+                             f"{', '.join(TIMEOUT_RULES)}")
+        self.step_timeout = self.get_parameter("step_timeout").value
+        self.exit_when_done = self.get_parameter("exit_when_done").value
+        self.observers = self.get_parameter("observers").value
+        params = model_params_from_node(self)
+        tick_ns = int(round(self.get_parameter("tick_period").value * 1e9))
+        self.world = WorldSim(params, algorithm, trials=self.get_parameter("trials").value,
+                              first_trial=self.get_parameter("first_trial").value,
+                              base_seed=self.get_parameter("seed").value, tick_ns=max(tick_ns, 1))
+        self.n_robots = self.world.spec.n_robots
+        self.dropped = Counter()
+        self.finished = Future()
+        self.started = False
+        self.ready_robots = set()
+        self.last_publish = time.monotonic()
+
+        self.clock_pub = self.create_publisher(Clock, P.CLOCK_TOPIC, qos.CLOCK_QOS)
+        self.pose_pub = self.create_publisher(PoseStamped, P.BOX_POSE_TOPIC, qos.STEP_QOS)
+        self.step_pub = self.create_publisher(Float64MultiArray, P.STEP_TOPIC, qos.STEP_QOS)
+        self.episode_pub = self.create_publisher(Float64MultiArray, P.EPISODE_TOPIC, qos.EPISODE_QOS)
+        self.scene_pub = self.create_publisher(MarkerArray, P.SCENE_TOPIC, qos.LATCHED_QOS)
+        self.scan_pubs = [self.create_publisher(LaserScan, P.robot_topic(i, "scan"), qos.STEP_QOS)
+                          for i in range(self.n_robots)]
+        for i in range(self.n_robots):
+            self.create_subscription(TwistStamped, P.robot_topic(i, "cmd"),
+                                     lambda msg, i=i: self.on_cmd(i, msg), qos.STEP_QOS)
+            self.create_subscription(Header, P.robot_topic(i, "ready"),
+                                     lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
+        self.timer = self.create_timer(min(0.05, self.step_timeout / 4), self.on_timer)
+        self.publish_scene()
+        self.get_logger().info(
+            f"{algorithm}: {self.n_robots} robot(s), trials {self.world.first_trial}.."
+            f"{self.world.first_trial + self.world.trials - 1}, waiting for learners")
+
+    # --- callbacks ----------------------------------------------------------------
+    def on_ready(self, robot: int, msg: Header):
+        if P.parse_robot_frame(msg.frame_id) != robot:
+            self.dropped["foreign"] += 1
+            return
+        self.ready_robots.add(robot)
+        self.try_start()
+
+    def try_start(self):
+        """Start once every learner is ready and every world publisher sees its readers."""
+        if self.started or len(self.ready_robots) < self.n_robots:
+            return
+        if (self.step_pub.get_subscription_count() < self.n_robots
+                or self.pose_pub.get_subscription_count() < self.n_robots
+                or any(p.get_subscription_count() < 1 for p in self.scan_pubs)
+                or self.episode_pub.get_subscription_count() < self.observers):
+            return
+        self.started = True
+        self.get_logger().info("all learners ready: starting")
+        self.publish_observation()
+
+    def on_cmd(self, robot: int, msg: TwistStamped):
+        if P.parse_robot_frame(msg.header.frame_id) != robot:
+            self.dropped["foreign"] += 1
+            return
+        if not self.started or self.world.done:
+            self.dropped["stale"] += 1
+            return
+        t = msg.twist
+        action = self.world.action_of_effect(t.linear.x, t.linear.y, t.angular.z)
+        status = self.world.submit(robot, P.stamp_ns(msg.header.stamp.sec, msg.header.stamp.nanosec),
+                                   action)
+        if status != "ok":
+            self.dropped[status] += 1
+            self.get_logger().warn(f"dropped robot {robot}'s command: {status} "
+                                   f"(dropped so far: {dict(self.dropped)})",
+                                   throttle_duration_sec=5.0)
+            return
+        if self.world.ready():
+            self.step_world()
+
+    def on_timer(self):
+        if not self.started:
+            self.try_start()
+            return
+        if self.world.done or self.world.over:
+            return
+        waited = time.monotonic() - self.last_publish
+        if waited < self.step_timeout:
+            return
+        missing = self.world.missing()
+        self.dropped["timeouts"] += 1
+        if self.on_timeout == "skip":
+            self.get_logger().warn(f"tick {self.world.tick}: no command from robot(s) {missing} "
+                                   f"after {waited:.1f} s: applying the step without them")
+            self.step_world(skip_missing=True)
+        else:
+            self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) {missing} "
+                                   f"({waited:.1f} s)", throttle_duration_sec=self.step_timeout)
+            self.last_publish = time.monotonic()
+
+    # --- stepping -----------------------------------------------------------------
+    def step_world(self, skip_missing=False):
+        summary = self.world.advance(skip_missing)
+        self.publish_observation()
+        if summary is not None:
+            self.episode_pub.publish(labelled_array(",".join(P.EPISODE_FIELDS),
+                                                    P.pack(P.EPISODE_FIELDS, summary)))
+            self.get_logger().info(
+                f"trial {summary['trial']} episode {summary['episode']}: {summary['iterations']} "
+                f"iterations, goal {'reached' if summary['reached_goal'] else 'not reached'}",
+                throttle_duration_sec=1.0)
+            self.world.advance()   # next episode, next trial, or done
+            if self.world.episode == 0 and not self.world.done:
+                self.publish_scene()
+            self.publish_observation()
+        if self.world.done:
+            self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes"
+                                   + (f"; dropped {dict(self.dropped)}" if self.dropped else ""))
+            if self.exit_when_done:
+                # Reliable delivery completes after publish() returns: let the last
+                # summaries and the 'done' record reach every reader before exiting.
+                for pub in (self.episode_pub, self.step_pub):
+                    pub.wait_for_all_acked(Duration(seconds=5))
+                self.finished.set_result(0)
+
+    def publish_observation(self):
+        o = self.world.observation()
+        sec, nsec = P.split_stamp(o.stamp_ns)
+        stamp = Time(sec=sec, nanosec=nsec)
+        self.clock_pub.publish(Clock(clock=stamp))
+        pose = PoseStamped()
+        pose.header.stamp, pose.header.frame_id = stamp, P.WORLD_FRAME
+        pose.pose.position.x, pose.pose.position.y = o.pose[0], o.pose[1]
+        pose.pose.orientation.z, pose.pose.orientation.w = o.pose[2], o.pose[3]
+        self.pose_pub.publish(pose)
+        for i, pub in enumerate(self.scan_pubs):
+            scan = LaserScan()
+            scan.header.stamp, scan.header.frame_id = stamp, P.robot_frame(i)
+            scan.angle_min, scan.angle_increment = 0.0, 2.0 * math.pi / 8
+            scan.angle_max = scan.angle_min + 7 * scan.angle_increment
+            scan.range_min, scan.range_max = 0.0, float(self.world.params.sensing_radius)
+            scan.ranges = o.ranges[i].tolist()
+            pub.publish(scan)
+        self.step_pub.publish(labelled_array(",".join(P.STEP_FIELDS), P.pack(P.STEP_FIELDS, o.step)))
+        self.last_publish = time.monotonic()
+
+    def publish_scene(self):
+        self.scene_pub.publish(scene.scene_markers(self.world, self.get_clock().now().to_msg()))
+
+
+def main(argv=None) -> int:
+    return spin_node(WorldSimNode, argv, "world_sim", DESCRIPTION,
+                     os.environ.get("BOXPUSH_EXECUTOR", "events"))
