@@ -14,4 +14,5 @@ EXECUTABLES = {
     "train": "boxpush_ros.cli.train:main",
     "world_sim": "boxpush_ros.nodes.world_sim:main",
     "learner": "boxpush_ros.nodes.learner:main",
+    "experiment": "boxpush_ros.cli.experiment:main",
 }

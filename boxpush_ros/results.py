@@ -117,3 +117,20 @@ def write_run_json(path, params, **extra) -> None:
         json.dump(doc, f, indent=2, default=str)
         f.write("\n")
     os.replace(tmp, path)
+
+
+def table_from_summaries(runs: dict, train_episodes: int) -> dict:
+    """Episode table from per-algorithm lists of episode-summary dicts (a ROS 2 run)."""
+    rows = [(alg, s) for alg, summaries in runs.items() for s in summaries]
+    rows.sort(key=lambda r: (list(runs).index(r[0]), r[1]["trial"], r[1]["episode"]))
+    col = lambda name, kind=np.int64: np.array([kind(s[name]) for _, s in rows], dtype=kind)
+    episode = col("episode")
+    return {
+        "algorithm": np.array([a for a, _ in rows], dtype=object),
+        "trial": col("trial"), "layout_seed": col("layout_seed"),
+        "learning_seed": col("learning_seed"), "episode": episode,
+        "phase": np.where(episode >= train_episodes, "eval", "train").astype(object),
+        "iterations": col("iterations"), "rounds": col("rounds"),
+        "reached_goal": col("reached_goal"), "return": col("return", np.float64),
+        "collisions": col("collisions"),
+    }

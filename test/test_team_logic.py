@@ -70,7 +70,7 @@ def test_duplicates_and_strays_are_dropped_and_counted():
 def test_malformed_inputs_are_counted():
     core = LearnerCore(ModelParams(), "cooperative", 1)
     core.on_step([1.0, 2.0])                       # wrong length
-    core.on_pose(0, float("nan"), 0.0, 0.0, 1.0)   # NaN pose
+    core.on_step([0.0] * 13 + [float("nan")] * 4)  # NaN pose
     core.on_scan(0, "robot_1", [1.0] * 7)          # 7 beams
     core.on_scan(0, "robot_2", [np.inf] * 8)       # another robot's scan
     bad_value = [0, 0, 0, 0, 0, 0, 3, 1, 3, 0.5, 0, float("nan")]
@@ -86,3 +86,17 @@ def test_malformed_inputs_are_counted():
 def test_unknown_robot_id_is_an_error():
     with pytest.raises(ValueError, match="robot_id"):
         LearnerCore(ModelParams(), "separate", 3)
+
+
+def test_world_rejects_duplicate_stale_unknown_and_non_acting_commands():
+    from boxpush_ros.team.world_sim import WorldSim
+    w = WorldSim(ModelParams().with_overrides(SHORT), "cooperative")
+    stamp = w.observation().stamp_ns
+    assert w.submit(5, stamp, 0) == "unknown_robot"
+    assert w.submit(1, stamp, 0) == "not_acting"          # robot 0's turn
+    assert w.submit(0, stamp, None) == "bad_action"
+    assert w.submit(0, stamp, 2) == "ok"
+    assert w.submit(0, stamp, 2) == "duplicate"
+    w.advance()
+    assert w.submit(1, stamp, 0) == "stale"
+    assert w.submit(1, w.observation().stamp_ns, 0) == "ok"

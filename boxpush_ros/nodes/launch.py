@@ -78,8 +78,10 @@ def ros_parameter_values(params: ModelParams) -> dict:
 class TeamRun:
     episodes: list          # episode summary dicts (EPISODE_FIELDS), in arrival order
     tables: dict            # robot -> (snapshot header, final table)
-    wall_time: float
-    ticks: int              # observations published (box moves + episode boundaries)
+    wall_time: float        # including start-up and discovery
+    ticks: int              # observations published (box moves + episode boundaries), -1 if unknown
+    steady_rate: float      # box moves/s between the first and the last episode end
+    dropped: dict = dataclasses.field(default_factory=dict)  # node -> dropped-message counts (in-process)
 
 
 def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
@@ -87,7 +89,7 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
     model = ros_parameter_values(params)
     world = {**model, "algorithm": algorithm, "trials": trials, "seed": seed,
              "step_timeout": step_timeout}
-    learner = {**model, "algorithm": algorithm, "seed": seed}
+    learner = {**model, "algorithm": algorithm, "seed": seed, "observers": 1}  # the monitor
     return world, learner
 
 
@@ -137,7 +139,10 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.05)
         wall = time.monotonic() - t0
-        return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, world.world.tick)
+        dropped = {"world_sim": dict(world.dropped),
+                   **{f"learner_{l.robot_id}": dict(l.core.dropped) for l in learners}}
+        return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, world.world.tick,
+                       monitor.steady_rate(), dropped)
     finally:
         for n in nodes:
             n.destroy_node()
@@ -234,7 +239,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
             wall = time.monotonic() - t0
-            return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1)
+            return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1,
+                           monitor.steady_rate())
         finally:
             for p in procs:
                 if p.poll() is None:

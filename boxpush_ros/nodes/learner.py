@@ -3,7 +3,7 @@
     ros2 run boxpush_ros learner --ros-args -p robot_id:=1 -p algorithm:=cooperative \
         --params-file config/paper.yaml
 
-Subscribes to the world's step record, box pose and its own scan; publishes its push
+Subscribes to the world's step record (which carries the box pose) and its own scan; publishes its push
 command, a Q-delta after each update and a Q-table snapshot at each episode end
 (transient local, so a restarted learner catches up).  The logic is
 :class:`boxpush_ros.team.learner.LearnerCore`; this node only moves messages.
@@ -11,10 +11,11 @@ command, a Q-delta after each update and a Q-table snapshot at each episode end
 
 from __future__ import annotations
 
+import array
 import os
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped, TwistStamped
+from geometry_msgs.msg import TwistStamped
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
@@ -78,6 +79,9 @@ class LearnerNode(Node):
         self.declare_parameter("checkpoint", "", descriptor(
             "file for the Q-table (.npz): loaded at start if it exists, saved at each episode end"))
         self.declare_parameter("exit_on_done", True, descriptor("exit when the world is done"))
+        self.declare_parameter("observers", 0, descriptor(
+            "subscribers of this robot's q_table (monitors, recorders) to wait for before ready",
+            0, 1000, integer=True))
         declare_model_parameters(self)
         algorithm = self.get_parameter("algorithm").value
         if algorithm not in ALGORITHMS:
@@ -108,7 +112,6 @@ class LearnerNode(Node):
         self.ready_pub = self.create_publisher(Header, P.robot_topic(me, "ready"), qos.LATCHED_QOS)
         self.world_subs = [
             self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step, qos.STEP_QOS),
-            self.create_subscription(PoseStamped, P.BOX_POSE_TOPIC, self.on_pose, qos.STEP_QOS),
             self.create_subscription(LaserScan, P.robot_topic(me, "scan"), self.on_scan,
                                      qos.STEP_QOS)]
         self.peer_subs = [self.create_subscription(
@@ -118,16 +121,24 @@ class LearnerNode(Node):
         for j in ([me] + (self.peers if self.core.shared else [])):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
                                      lambda msg, j=j: self.on_table(j, msg), qos.LATCHED_QOS)
+        # Reused for every send: building rclpy messages costs more than sending them.
+        self.cmd_msg = TwistStamped()
+        self.cmd_msg.header.frame_id = P.robot_frame(me)
+        self.delta_msg = labelled_array(",".join(P.DELTA_FIELDS), [0.0] * len(P.DELTA_FIELDS))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
     def check_ready(self):
         if self.ready_sent:
             return
+        # q_table readers: this learner itself, shared peers, and the observers.
+        table_readers = 1 + (len(self.peers) if self.core.shared else 0) \
+            + self.get_parameter("observers").value
         matched = (all(s.get_publisher_count() >= 1 for s in self.world_subs)
                    and self.cmd_pub.get_subscription_count() >= 1
                    and self.delta_pub.get_subscription_count() >= len(self.peers)
-                   and all(s.get_publisher_count() >= 1 for s in self.peer_subs))
+                   and all(s.get_publisher_count() >= 1 for s in self.peer_subs)
+                   and self.table_pub.get_subscription_count() >= table_readers)
         if matched:
             msg = Header(frame_id=P.robot_frame(self.robot_id))
             msg.stamp = self.get_clock().now().to_msg()
@@ -139,11 +150,6 @@ class LearnerNode(Node):
     # --- inputs -----------------------------------------------------------------------
     def on_step(self, msg):
         self.core.on_step(msg.data)
-        self.pump()
-
-    def on_pose(self, msg):
-        s, p, o = msg.header.stamp, msg.pose.position, msg.pose.orientation
-        self.core.on_pose(P.stamp_ns(s.sec, s.nanosec), p.x, p.y, o.z, o.w)
         self.pump()
 
     def on_scan(self, msg):
@@ -174,16 +180,16 @@ class LearnerNode(Node):
 
     # --- outputs ----------------------------------------------------------------------
     def pump(self):
-        for out in self.core.poll():
+        # Commands first: the world waits for them, nobody waits for a delta as long.
+        for out in sorted(self.core.poll(), key=lambda m: not isinstance(m, Command)):
             if isinstance(out, Command):
-                msg = TwistStamped()
+                msg = self.cmd_msg
                 msg.header.stamp.sec, msg.header.stamp.nanosec = P.split_stamp(out.stamp_ns)
-                msg.header.frame_id = P.robot_frame(self.robot_id)
                 msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = out.effect
                 self.cmd_pub.publish(msg)
             elif isinstance(out, Delta):
-                self.delta_pub.publish(labelled_array(",".join(P.DELTA_FIELDS),
-                                                      P.pack(P.DELTA_FIELDS, out.fields)))
+                self.delta_msg.data = array.array("d", P.pack(P.DELTA_FIELDS, out.fields))
+                self.delta_pub.publish(self.delta_msg)
             elif isinstance(out, Snapshot):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),

@@ -6,6 +6,8 @@ episode table as the headless ``train``.
 
 from __future__ import annotations
 
+import time
+
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
@@ -18,6 +20,7 @@ class TeamMonitor(Node):
         super().__init__("team_monitor", **node_kwargs)
         self.expected = expected_episodes
         self.episodes = []
+        self.arrivals = []      # time.monotonic() of each summary: steady-state step rates
         self.tables = {}
         self.dropped = 0
         self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
@@ -29,6 +32,7 @@ class TeamMonitor(Node):
     def on_episode(self, msg):
         try:
             self.episodes.append(P.unpack(P.EPISODE_FIELDS, msg.data, "episode"))
+            self.arrivals.append(time.monotonic())
         except P.MessageError:
             self.dropped += 1
 
@@ -39,6 +43,13 @@ class TeamMonitor(Node):
             self.dropped += 1
             return
         self.tables[robot] = (header, tables[0])
+
+    def steady_rate(self) -> float:
+        """Box moves per second between the first and the last episode end."""
+        if len(self.arrivals) < 2:
+            return float("nan")
+        moves = sum(e["iterations"] for e in self.episodes[1:])
+        return moves / max(self.arrivals[-1] - self.arrivals[0], 1e-9)
 
     @property
     def complete(self) -> bool:

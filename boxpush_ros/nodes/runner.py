@@ -10,7 +10,17 @@ import argparse
 import sys
 
 import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, \
+    ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+# Raised while a node reads its parameters: a bad value stops it with one line.
+PARAMETER_ERRORS = (ValueError, ParameterException, InvalidParameterTypeException,
+                    InvalidParameterValueException)
+
+
+def one_line(error: Exception) -> str:
+    return " ".join(str(error).split())
 
 
 def make_executor(kind: str = "events", context=None):
@@ -46,8 +56,8 @@ def spin_node(node_factory, argv, prog: str, description: str, executor_kind="ev
     try:
         try:
             node = node_factory()
-        except ValueError as e:
-            print(f"{prog}: error: {e}", file=sys.stderr)
+        except PARAMETER_ERRORS as e:
+            print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
             return 2
         executor = make_executor(executor_kind)
         executor.add_node(node)

@@ -10,6 +10,7 @@ acting robots' commands, apply them, repeat; an episode summary at each episode 
 
 from __future__ import annotations
 
+import array
 import math
 import os
 import time
@@ -99,6 +100,7 @@ class WorldSimNode(Node):
                                      lambda msg, i=i: self.on_cmd(i, msg), qos.STEP_QOS)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
                                      lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
+        self._make_messages()
         self.timer = self.create_timer(min(0.05, self.step_timeout / 4), self.on_timer)
         self.publish_scene()
         self.get_logger().info(
@@ -118,7 +120,6 @@ class WorldSimNode(Node):
         if self.started or len(self.ready_robots) < self.n_robots:
             return
         if (self.step_pub.get_subscription_count() < self.n_robots
-                or self.pose_pub.get_subscription_count() < self.n_robots
                 or any(p.get_subscription_count() < 1 for p in self.scan_pubs)
                 or self.episode_pub.get_subscription_count() < self.observers):
             return
@@ -191,25 +192,39 @@ class WorldSimNode(Node):
                     pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
 
+    def _make_messages(self):
+        """Messages reused every tick: building rclpy messages costs more than sending them."""
+        self.clock_msg = Clock()
+        self.pose_msg = PoseStamped()
+        self.pose_msg.header.frame_id = P.WORLD_FRAME
+        self.scan_msgs = []
+        for i in range(self.n_robots):
+            scan = LaserScan()
+            scan.header.frame_id = P.robot_frame(i)
+            scan.angle_min, scan.angle_increment = 0.0, 2.0 * math.pi / 8
+            scan.angle_max = scan.angle_min + 7 * scan.angle_increment
+            scan.range_min, scan.range_max = 0.0, float(self.world.params.sensing_radius)
+            self.scan_msgs.append(scan)
+        self.step_msg = labelled_array(",".join(P.STEP_FIELDS), [0.0] * len(P.STEP_FIELDS))
+
     def publish_observation(self):
         o = self.world.observation()
         sec, nsec = P.split_stamp(o.stamp_ns)
         stamp = Time(sec=sec, nanosec=nsec)
-        self.clock_pub.publish(Clock(clock=stamp))
-        pose = PoseStamped()
-        pose.header.stamp, pose.header.frame_id = stamp, P.WORLD_FRAME
+        self.clock_msg.clock = stamp
+        self.clock_pub.publish(self.clock_msg)
+        pose = self.pose_msg
+        pose.header.stamp = stamp
         pose.pose.position.x, pose.pose.position.y = o.pose[0], o.pose[1]
         pose.pose.orientation.z, pose.pose.orientation.w = o.pose[2], o.pose[3]
         self.pose_pub.publish(pose)
         for i, pub in enumerate(self.scan_pubs):
-            scan = LaserScan()
-            scan.header.stamp, scan.header.frame_id = stamp, P.robot_frame(i)
-            scan.angle_min, scan.angle_increment = 0.0, 2.0 * math.pi / 8
-            scan.angle_max = scan.angle_min + 7 * scan.angle_increment
-            scan.range_min, scan.range_max = 0.0, float(self.world.params.sensing_radius)
-            scan.ranges = o.ranges[i].tolist()
+            scan = self.scan_msgs[i]
+            scan.header.stamp = stamp
+            scan.ranges = array.array("f", o.ranges[i].tolist())  # the setter's fast path
             pub.publish(scan)
-        self.step_pub.publish(labelled_array(",".join(P.STEP_FIELDS), P.pack(P.STEP_FIELDS, o.step)))
+        self.step_msg.data = array.array("d", P.pack(P.STEP_FIELDS, o.step))
+        self.step_pub.publish(self.step_msg)
         self.last_publish = time.monotonic()
 
     def publish_scene(self):

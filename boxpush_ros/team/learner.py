@@ -1,6 +1,7 @@
 """LearnerCore: one robot's side of the distributed run, without rclpy.
 
-It is fed the world's messages (step record, box pose, its own scan) and its peers'
+It is fed the world's messages (the step record, with the box pose, and its own scan)
+and its peers'
 Q-deltas, in any order and with duplicates or strays, and emits what the robot
 sends: push commands, Q-deltas and Q-table snapshots.  Observations are processed
 strictly in tick order, and an update waits until the peer values it depends on
@@ -71,7 +72,7 @@ class LearnerCore:
         self.key = 0
         self.last_stamp = -1
         self.last_tick = None   # ticks are consecutive: a gap means a message is late
-        self._obs = {}          # stamp -> {"step": dict, "pose": tuple, "scan": ndarray}
+        self._obs = {}          # stamp -> {"step": dict, "scan": ndarray}
         self._deltas = {}       # (trial, episode, step) -> {robot: fields}
         self._pending = None    # (stamp, step, s, a) of my last action
         self._stage = None      # progress through the observation being processed
@@ -91,12 +92,6 @@ class LearnerCore:
             self.dropped["malformed"] += 1
             return
         self._store(stamp, "step", f)
-
-    def on_pose(self, stamp: int, x: float, y: float, qz: float, qw: float):
-        if not all(np.isfinite([x, y, qz, qw])):
-            self.dropped["malformed"] += 1
-            return
-        self._store(stamp, "pose", (x, y, qz, qw))
 
     def on_scan(self, stamp: int, frame_id: str, ranges):
         if P.parse_robot_frame(frame_id) != self.robot_id:
@@ -180,7 +175,7 @@ class LearnerCore:
         while not self.done and self._obs:
             stamp = min(self._obs)
             obs = self._obs[stamp]
-            if len(obs) < 3 or (self.last_tick is not None
+            if len(obs) < 2 or (self.last_tick is not None
                                 and obs["step"]["tick"] != self.last_tick + 1):
                 break  # incomplete, or an earlier tick is still on its way
             if not self._process(stamp, obs, out):
@@ -203,7 +198,7 @@ class LearnerCore:
             if episode != self.episode:
                 self._new_episode(episode)
             self._step = step
-            x, y, qz, qw = obs["pose"]
+            x, y, qz, qw = f["x"], f["y"], f["qz"], f["qw"]
             theta = state.theta_bits(x, y, qz, qw, self.c.goal_x, self.c.goal_y)
             self._s_now = state.encode_state(theta, state.sector_code_from_ranges(obs["scan"]))
             self._stage = "transition"

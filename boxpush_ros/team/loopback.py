@@ -31,7 +31,6 @@ def run_loopback(params, algorithm, trials=1, base_seed=0, interleave: random.Ra
         o = world.observation()
         for i in range(len(learners)):
             queue.append((i, "step", (o.stamp_ns, [o.step[f] for f in P.STEP_FIELDS])))
-            queue.append((i, "pose", (o.stamp_ns, o.pose)))
             queue.append((i, "scan", (o.stamp_ns, o.ranges[i])))
 
     def take():
@@ -50,8 +49,6 @@ def run_loopback(params, algorithm, trials=1, base_seed=0, interleave: random.Ra
             learner = learners[dest]
             if kind == "step":
                 learner.on_step(value)
-            elif kind == "pose":
-                learner.on_pose(key, *value)
             elif kind == "scan":
                 learner.on_scan(key, P.robot_frame(dest), value)
             elif kind == "delta":

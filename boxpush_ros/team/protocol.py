@@ -44,14 +44,18 @@ def parse_robot_frame(frame: str):
         return None
 
 
+# The step record repeats the box pose (as on box_pose) so that a learner needs two
+# messages per step, not three: across processes each delivery costs ~0.1 ms.
 STEP_FIELDS = ("stamp_sec", "stamp_nanosec", "tick", "trial", "episode", "step", "phase",
-               "acting_robot", "reward", "collided", "reached_goal", "episode_over", "done")
+               "acting_robot", "reward", "collided", "reached_goal", "episode_over", "done",
+               "x", "y", "qz", "qw")
 DELTA_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "episode", "step", "robot", "state",
                 "action", "next_state", "reward", "terminal", "value")
 EPISODE_FIELDS = ("trial", "episode", "phase", "iterations", "rounds", "reached_goal",
                   "return", "collisions", "layout_seed", "learning_seed")
 SNAPSHOT_HEADER = ("trial", "episode", "robot", "decisions", "n_tables")
 ALL_ROBOTS = -1     # acting_robot when every robot acts (joint move)
+NO_ROBOT = -2       # acting_robot when nobody acts (episode over, done)
 PHASE_TRAIN, PHASE_EVAL = 0, 1
 
 
@@ -76,9 +80,10 @@ def unpack(fields, data, what: str) -> dict:
     if len(data) != len(fields):
         raise MessageError(f"{what}: expected {len(fields)} values, got {len(data)}")
     out = dict(zip(fields, (float(v) for v in data)))
-    bad = [f for f, v in out.items() if math.isnan(v) and f != "value"]
+    # 'value' may be NaN (a shared replica's delta); nothing may be infinite.
+    bad = [f for f, v in out.items() if not math.isfinite(v) and not (f == "value" and math.isnan(v))]
     if bad:
-        raise MessageError(f"{what}: NaN in {', '.join(bad)}")
+        raise MessageError(f"{what}: NaN or inf in {', '.join(bad)}")
     return out
 
 
@@ -118,10 +123,10 @@ def unpack_snapshot(data, expected_tables: int | None = None):
     return header, tables
 
 
-def validate_scan(ranges) -> np.ndarray:
-    r = np.asarray(ranges, dtype=np.float64)
-    if r.shape != (N_SECTORS,):
-        raise MessageError(f"scan: expected {N_SECTORS} ranges, got {r.size}")
-    if np.isnan(r).any() or (r < 0).any():
+def validate_scan(ranges) -> list:
+    r = [float(v) for v in ranges]
+    if len(r) != N_SECTORS:
+        raise MessageError(f"scan: expected {N_SECTORS} ranges, got {len(r)}")
+    if any(not v >= 0.0 for v in r):   # NaN fails the comparison too
         raise MessageError("scan: NaN or negative range")
     return r

@@ -83,11 +83,15 @@ class WorldSim:
     def observation(self) -> Observation:
         sec, nsec = P.split_stamp(self.tick * self.tick_ns)
         acting = self.acting_robots()
+        qz, qw = state.quaternion_from_yaw(self.phi)
+        if not acting:
+            who = P.NO_ROBOT
+        else:
+            who = acting[0] if self.spec.turn_taking else P.ALL_ROBOTS
         step = {"stamp_sec": sec, "stamp_nanosec": nsec, "tick": self.tick, "trial": self.trial,
                 "episode": self.episode, "step": self.step_index, "phase": self.phase,
-                "acting_robot": (acting[0] if self.spec.turn_taking and acting else P.ALL_ROBOTS),
-                "episode_over": int(self.over), "done": int(self.done), **self.last}
-        qz, qw = state.quaternion_from_yaw(self.phi)
+                "acting_robot": who, "episode_over": int(self.over), "done": int(self.done),
+                "x": self.x, "y": self.y, "qz": qz, "qw": qw, **self.last}
         ranges = np.empty((self.spec.n_robots, state.N_SECTORS))
         for i, (cx, cy) in enumerate(self.contacts):
             px, py = state.contact_point(self.x, self.y, self.phi, cx, cy)

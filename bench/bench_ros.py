@@ -1,0 +1,69 @@
+"""Benchmark (not a test): the ROS 2 team's step rate against a bare lockstep echo.
+
+    .venv/bin/python bench/bench_ros.py [--episodes 20] [--max-iterations 500]
+
+Both use the same layout: one publishing process and three answering processes,
+EventsExecutor, Fast DDS, localhost discovery, a domain of their own.  The team is a
+3-robot cooperative run (world_sim + 3 learners); its rate is box moves per second
+between the first and the last episode end (start-up excluded).  The echo's rate is
+steps per second of one ping answered by three pongs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from boxpush_ros.core.params import ModelParams  # noqa: E402
+from boxpush_ros.nodes.launch import DomainLease, run_team_processes  # noqa: E402
+
+
+def echo_rate(steps: int, in_process: bool) -> float:
+    script = os.path.join(ROOT, "bench", "echo.py")
+    with DomainLease() as lease:
+        env = dict(os.environ, ROS_DOMAIN_ID=str(lease.domain_id),
+                   ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        responders = [] if in_process else [
+            subprocess.Popen([sys.executable, script, "responder", "--index", str(i)], env=env)
+            for i in range(3)]
+        try:
+            out = subprocess.run([sys.executable, script, "inprocess" if in_process else "leader",
+                                  "--steps", str(steps)], env=env, capture_output=True, text=True,
+                                 timeout=600).stdout
+        finally:
+            for p in responders:
+                p.terminate()
+                p.wait()
+    m = re.search(r"([\d.]+) steps/s", out)
+    return float(m.group(1)) if m else float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--max-iterations", type=int, default=500)
+    ap.add_argument("--echo-steps", type=int, default=5000)
+    a = ap.parse_args()
+    print(f"machine: {os.cpu_count()} cores; python {sys.version.split()[0]}")
+    params = ModelParams().with_overrides({"episodes": str(a.episodes),
+                                           "max_iterations": str(a.max_iterations)})
+    t0 = time.monotonic()
+    run = run_team_processes(params, "cooperative", timeout=1800)
+    moves = sum(int(e["iterations"]) for e in run.episodes)
+    team = run.steady_rate
+    echo = echo_rate(a.echo_steps, in_process=False)
+    print(f"team (cooperative, 3 learners, separate processes): {team:.0f} moves/s "
+          f"({moves} moves, {time.monotonic() - t0:.1f} s with start-up)")
+    print(f"echo (1 leader + 3 responders, separate processes): {echo:.0f} steps/s")
+    print(f"ratio team/echo: {team / echo:.2f} (target >= 0.6)")
+
+
+if __name__ == "__main__":
+    main()

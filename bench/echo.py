@@ -1,0 +1,105 @@
+"""A bare lockstep echo: one node publishes a tick, N nodes answer it, repeat.
+
+The reference the team system is compared with (same executor, same process layout):
+    python bench/echo.py leader --responders 3 --steps 5000
+    python bench/echo.py responder --index 0        (one process per responder)
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+
+sys.path.insert(0, __file__.rsplit("/bench/", 1)[0])
+from boxpush_ros.nodes.runner import make_executor  # noqa: E402
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class Leader(Node):
+    def __init__(self, responders, steps, **kw):
+        super().__init__("echo_leader", **kw)
+        self.n, self.steps, self.tick, self.got = responders, steps, 0, set()
+        self.pub = self.create_publisher(Float64MultiArray, "/echo/ping", QOS)
+        self.subs = [self.create_subscription(Float64MultiArray, f"/echo/pong_{i}",
+                                              lambda m, i=i: self.on_pong(i, m), QOS)
+                     for i in range(responders)]
+        self.t0 = None
+        self.done = rclpy.task.Future()
+        self.timer = self.create_timer(0.05, self.try_start)
+
+    def try_start(self):
+        if self.pub.get_subscription_count() >= self.n and all(s.get_publisher_count() for s in self.subs):
+            self.timer.cancel()
+            time.sleep(0.5)  # let the responders' side finish matching too
+            self.t0 = time.perf_counter()
+            self.send()
+
+    def send(self):
+        self.got = set()
+        self.pub.publish(Float64MultiArray(data=[float(self.tick)] * 13))
+
+    def on_pong(self, i, msg):
+        if msg.data[0] != self.tick:
+            return
+        self.got.add(i)
+        if len(self.got) == self.n:
+            self.tick += 1
+            if self.tick >= self.steps:
+                self.rate = self.steps / (time.perf_counter() - self.t0)
+                self.done.set_result(True)
+            else:
+                self.send()
+
+
+class Responder(Node):
+    def __init__(self, index, **kw):
+        super().__init__(f"echo_responder_{index}", **kw)
+        self.pub = self.create_publisher(Float64MultiArray, f"/echo/pong_{index}", QOS)
+        self.create_subscription(Float64MultiArray, "/echo/ping", self.on_ping, QOS)
+
+    def on_ping(self, msg):
+        self.pub.publish(Float64MultiArray(data=list(msg.data[:6])))
+
+
+def spin_until(ex, future, timeout):
+    end = time.monotonic() + timeout
+    while not future.done() and time.monotonic() < end:
+        ex.spin_until_future_complete(future, timeout_sec=0.5)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("role", choices=("leader", "responder", "inprocess"))
+    ap.add_argument("--responders", type=int, default=3)
+    ap.add_argument("--index", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--executor", default="events")
+    a = ap.parse_args()
+    rclpy.init()
+    ex = make_executor(a.executor)
+    if a.role == "responder":
+        ex.add_node(Responder(a.index))
+        try:
+            while rclpy.ok():
+                ex.spin_once(timeout_sec=0.5)
+        except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+            pass
+        return
+    leader = Leader(a.responders, a.steps)
+    ex.add_node(leader)
+    if a.role == "inprocess":
+        for i in range(a.responders):
+            ex.add_node(Responder(i))
+    spin_until(ex, leader.done, 300)
+    print(f"echo {a.role} {a.executor}: {getattr(leader, 'rate', float('nan')):.0f} steps/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""``experiment``: the comparison through the ROS 2 graph (world_sim + one learner each).
+
+    ros2 run boxpush_ros experiment --algorithm all --episodes 80 --out runs/ros
+    ros2 run boxpush_ros experiment --algorithm shared --in-process
+
+Every algorithm runs as its own team: world_sim and the learners as separate OS
+processes started as ``ros2 run`` starts them (or, with ``--in-process``, all nodes on
+one executor here), in a ROS domain of its own.  Writes the same episodes.csv and
+run.json as ``train``; for the same options the numbers are identical.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+from ..analysis.summary import format_summary, summarize
+from ..results import table_from_summaries, write_episodes_csv, write_run_json
+from .common import CliError, Parser, add_model_arguments, params_from_args, parse_algorithms, \
+    run_cli
+from .train import prepare_out_dir
+
+PROG = "experiment"
+
+
+def build_parser() -> Parser:
+    p = Parser(prog=PROG, description="Run the algorithms through the ROS 2 graph "
+               "(world_sim + learners) and write episodes.csv and run.json.")
+    add_model_arguments(p)
+    p.add_argument("--in-process", action="store_true",
+                   help="all nodes in this process on one executor (default: one process each)")
+    p.add_argument("--executor", choices=("events", "single"), default="events",
+                   help="executor for --in-process (default: events)")
+    p.add_argument("--timeout", type=float, default=3600.0,
+                   help="seconds allowed per algorithm (default: 3600)")
+    p.add_argument("--step-timeout", type=float, default=5.0,
+                   help="world_sim's step_timeout in seconds (default: 5)")
+    p.add_argument("--force", action="store_true", help="overwrite results already in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress, no summary")
+    return p
+
+
+def experiment(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    algorithms = parse_algorithms(args.algorithm)
+    params = params_from_args(args)
+    if args.timeout <= 0 or args.step_timeout <= 0:
+        raise CliError("--timeout and --step-timeout must be > 0")
+    out = prepare_out_dir(args.out, args.force)
+    from ..nodes.launch import run_team_in_process, run_team_processes
+    runs, walls = {}, {}
+    t0 = time.monotonic()
+    for alg in algorithms:
+        if not args.quiet:
+            print(f"{PROG}: {alg}: {args.seeds} trial(s) through ROS 2 "
+                  f"({'one process' if args.in_process else 'separate processes'})",
+                  file=sys.stderr, flush=True)
+        try:
+            if args.in_process:
+                run = run_team_in_process(params, alg, args.seeds, args.seed, args.timeout,
+                                          executor=args.executor, step_timeout=args.step_timeout)
+            else:
+                log_dir = os.path.join(out, "logs", alg) if out else None
+                if log_dir:
+                    os.makedirs(log_dir, exist_ok=True)
+                run = run_team_processes(params, alg, args.seeds, args.seed, args.timeout,
+                                         log_dir=log_dir, step_timeout=args.step_timeout)
+        except (RuntimeError, TimeoutError, ValueError) as e:
+            raise CliError(f"{alg}: {e}") from None
+        runs[alg], walls[alg] = run.episodes, run.wall_time
+        if not args.quiet:
+            moves = sum(int(e["iterations"]) for e in run.episodes)
+            print(f"{PROG}: {alg}: {len(run.episodes)} episodes, {moves} box moves in "
+                  f"{run.wall_time:.1f} s with start-up; {run.steady_rate:.0f} moves/s once running",
+                  file=sys.stderr, flush=True)
+    table = table_from_summaries(runs, params.episodes)
+    if out:
+        write_episodes_csv(os.path.join(out, "episodes.csv"), table)
+        write_run_json(os.path.join(out, "run.json"), params, command=[PROG, *(argv or sys.argv[1:])],
+                       mode="ros2-in-process" if args.in_process else "ros2-processes",
+                       algorithms=algorithms, trials=args.seeds, base_seed=args.seed,
+                       wall_time_s=time.monotonic() - t0, wall_time_per_algorithm_s=walls)
+    if not args.quiet:
+        print(format_summary(summarize(table, params.max_iterations)))
+        if out:
+            print(f"results in {out}/episodes.csv and {out}/run.json")
+    return 0
+
+
+def main(argv=None) -> int:
+    return run_cli(experiment, argv, PROG)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
