@@ -15,4 +15,5 @@ EXECUTABLES = {
     "world_sim": "boxpush_ros.nodes.world_sim:main",
     "learner": "boxpush_ros.nodes.learner:main",
     "experiment": "boxpush_ros.cli.experiment:main",
+    "analyze": "boxpush_ros.cli.analyze:main",
 }
