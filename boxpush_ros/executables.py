@@ -16,4 +16,7 @@ EXECUTABLES = {
     "learner": "boxpush_ros.nodes.learner:main",
     "experiment": "boxpush_ros.cli.experiment:main",
     "analyze": "boxpush_ros.cli.analyze:main",
+    "report": "boxpush_ros.cli.report:main",
+    "recorder": "boxpush_ros.nodes.recorder:main",
+    "replay": "boxpush_ros.cli.replay:main",
 }

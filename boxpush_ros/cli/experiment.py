@@ -11,6 +11,7 @@ run.json as ``train``; for the same options the numbers are identical.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -36,6 +37,8 @@ def build_parser() -> Parser:
                    help="seconds allowed per algorithm (default: 3600)")
     p.add_argument("--step-timeout", type=float, default=5.0,
                    help="world_sim's step_timeout in seconds (default: 5)")
+    p.add_argument("--record", action="store_true",
+                   help="record each algorithm's run to its own bag, OUT/bags/<algorithm>")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress, no summary")
     return p
@@ -47,7 +50,14 @@ def experiment(argv=None) -> int:
     params = params_from_args(args)
     if args.timeout <= 0 or args.step_timeout <= 0:
         raise CliError("--timeout and --step-timeout must be > 0")
+    if args.record and not args.out:
+        raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
     out = prepare_out_dir(args.out, args.force)
+    if args.record:
+        taken = [a for a in algorithms if os.path.exists(os.path.join(out, "bags", a))]
+        if taken:
+            raise CliError(f"bag '{os.path.join(out, 'bags', taken[0])}' exists; choose another --out")
+        os.makedirs(os.path.join(out, "bags"), exist_ok=True)
     from ..nodes.launch import run_team_in_process, run_team_processes
     runs, walls = {}, {}
     t0 = time.monotonic()
@@ -56,16 +66,24 @@ def experiment(argv=None) -> int:
             print(f"{PROG}: {alg}: {args.seeds} trial(s) through ROS 2 "
                   f"({'one process' if args.in_process else 'separate processes'})",
                   file=sys.stderr, flush=True)
+        recorder = recorder_parameters(params, alg, args, os.path.join(out, "bags", alg)) \
+            if args.record else None
         try:
             if args.in_process:
-                run = run_team_in_process(params, alg, args.seeds, args.seed, args.timeout,
-                                          executor=args.executor, step_timeout=args.step_timeout)
+                # the recorder's raw subscriptions need the SingleThreadedExecutor
+                run = run_team_in_process(
+                    params, alg, args.seeds, args.seed, args.timeout,
+                    executor="single" if recorder else args.executor,
+                    step_timeout=args.step_timeout, observers=1 if recorder else 0,
+                    extra_nodes=[in_process_recorder(recorder)] if recorder else ())
             else:
                 log_dir = os.path.join(out, "logs", alg) if out else None
                 if log_dir:
                     os.makedirs(log_dir, exist_ok=True)
-                run = run_team_processes(params, alg, args.seeds, args.seed, args.timeout,
-                                         log_dir=log_dir, step_timeout=args.step_timeout)
+                run = run_team_processes(
+                    params, alg, args.seeds, args.seed, args.timeout, log_dir=log_dir,
+                    step_timeout=args.step_timeout, observers=1 if recorder else 0,
+                    extra_commands=[recorder_command(recorder)] if recorder else ())
         except (RuntimeError, TimeoutError, ValueError) as e:
             raise CliError(f"{alg}: {e}") from None
         runs[alg], walls[alg] = run.episodes, run.wall_time
@@ -86,6 +104,30 @@ def experiment(argv=None) -> int:
         if out:
             print(f"results in {out}/episodes.csv and {out}/run.json")
     return 0
+
+
+def recorder_parameters(params, algorithm, args, path) -> dict:
+    from ..core.algorithms import get_spec
+    from ..results import _json_safe
+    meta = {"algorithm": algorithm, "trials": args.seeds, "base_seed": args.seed,
+            "params": {k: _json_safe(v) for k, v in params.to_dict().items()}}
+    return {"output": path, "robots": get_spec(algorithm).n_robots,
+            "metadata": json.dumps(meta)}
+
+
+def in_process_recorder(values):
+    def make(context):
+        from rclpy.parameter import Parameter
+
+        from ..nodes.recorder import RecorderNode
+        return RecorderNode(context=context,
+                            parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    return make
+
+
+def recorder_command(values) -> list:
+    from ..nodes.launch import executable_path, ros_args
+    return [executable_path("recorder"), *ros_args(values)]
 
 
 def main(argv=None) -> int:

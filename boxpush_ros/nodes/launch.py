@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import math
 import os
 import signal
 import subprocess
@@ -136,7 +137,10 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         if not world.finished.done():
             raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")
         deadline = time.monotonic() + 10.0
-        while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
+        extras = [n for n in nodes[1 + len(learners):-1] if hasattr(n, "finished")]
+        while time.monotonic() < deadline and not (
+                _collected(monitor, spec.n_robots, expected)
+                and all(n.finished.done() for n in extras)):   # e.g. a recorder's last messages
             ex.spin_once(timeout_sec=0.05)
         wall = time.monotonic() - t0
         dropped = {"world_sim": dict(world.dropped),
@@ -177,19 +181,27 @@ def executable_path(name: str) -> str:
 def ros_args(values: dict) -> list:
     args = ["--ros-args"]
     for k, v in values.items():
-        text = ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) \
-            else f"'{v}'" if isinstance(v, str) else str(v)
+        if isinstance(v, bool):
+            text = "true" if v else "false"
+        elif isinstance(v, float):
+            text = repr(v) if math.isfinite(v) else ("-.inf" if v < 0 else ".inf")  # YAML
+        elif isinstance(v, str):
+            text = f"'{v}'"
+        else:
+            text = str(v)
         args += ["-p", f"{k}:={text}"]
     return args
 
 
 def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                        timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
-                       step_timeout: float = 5.0, observers: int = 0) -> TeamRun:
+                       step_timeout: float = 5.0, observers: int = 0,
+                       extras_required: bool = True) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
-    extra episode-topic subscribers among them that the world waits for.
+    extra episode-topic subscribers among them that the world waits for.  With
+    ``extras_required`` the run fails as soon as one of them exits with an error.
     """
     import rclpy
 
@@ -226,9 +238,12 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                 ex.spin_once(timeout_sec=0.1)
                 if world.poll() is not None:
                     break
-                dead = [p for p in procs[:spec.n_robots] if p.poll() not in (None, 0)]
+                watched = [(c, p) for k, (c, p) in enumerate(zip(commands, procs))
+                           if extras_required or k < spec.n_robots]
+                dead = [(c, p) for c, p in watched if p.poll() not in (None, 0)]
                 if dead:
-                    raise RuntimeError(f"a learner exited with code {dead[0].returncode} "
+                    name = os.path.basename(dead[0][0][0])
+                    raise RuntimeError(f"{name} exited with code {dead[0][1].returncode} "
                                        f"(logs: {log_dir or 'not kept'})")
             if world.poll() is None:
                 raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")

@@ -130,3 +130,21 @@ def validate_scan(ranges) -> list:
     if any(not v >= 0.0 for v in r):   # NaN fails the comparison too
         raise MessageError("scan: NaN or negative range")
     return r
+
+
+# name -> (type, QoS profile name in nodes/qos.py) of every boxpush topic of a team.
+def team_topics(n_robots: int) -> dict:
+    topics = {
+        CLOCK_TOPIC: ("rosgraph_msgs/msg/Clock", "CLOCK_QOS"),
+        SCENE_TOPIC: ("visualization_msgs/msg/MarkerArray", "LATCHED_QOS"),
+        BOX_POSE_TOPIC: ("geometry_msgs/msg/PoseStamped", "STEP_QOS"),
+        STEP_TOPIC: ("std_msgs/msg/Float64MultiArray", "STEP_QOS"),
+        EPISODE_TOPIC: ("std_msgs/msg/Float64MultiArray", "EPISODE_QOS"),
+    }
+    for i in range(n_robots):
+        topics[robot_topic(i, "scan")] = ("sensor_msgs/msg/LaserScan", "STEP_QOS")
+        topics[robot_topic(i, "cmd")] = ("geometry_msgs/msg/TwistStamped", "STEP_QOS")
+        topics[robot_topic(i, "q_delta")] = ("std_msgs/msg/Float64MultiArray", "STEP_QOS")
+        topics[robot_topic(i, "q_table")] = ("std_msgs/msg/Float64MultiArray", "LATCHED_QOS")
+        topics[robot_topic(i, "ready")] = ("std_msgs/msg/Header", "LATCHED_QOS")
+    return topics

@@ -1,0 +1,120 @@
+"""``replay``: publish a bag's messages back on their topics, for live tools.
+
+    ros2 run boxpush_ros replay runs/ros/bags/cooperative --rate 2
+    ros2 run boxpush_ros replay BAG --fast --topics /boxpush/box_pose /boxpush/scene
+
+Original timing by default (log-time gaps, scaled by ``--rate``), or as fast as
+possible with ``--fast``.  Serialized bytes are published as they were recorded,
+with each boxpush topic's contract QoS (transient-local topics stay latched for
+late subscribers such as Foxglove).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+
+from .common import CliError, Parser, run_cli
+
+PROG = "replay"
+
+
+def build_parser() -> Parser:
+    p = Parser(prog=PROG, description="Publish a recorded bag back on its topics.")
+    p.add_argument("bag", help="bag directory (metadata.yaml + .mcap) or .mcap file")
+    timing = p.add_mutually_exclusive_group()
+    timing.add_argument("--rate", type=float, default=1.0, help="speed factor (default: 1)")
+    timing.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
+                   help="before publishing, wait (up to --wait-timeout) until every replayed "
+                        "topic has N subscribers")
+    p.add_argument("--wait-timeout", type=float, default=10.0, help="seconds (default: 10)")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def topic_qos(name: str):
+    """The contract QoS of a boxpush topic (else reliable), with KEEP_ALL history.
+
+    Keep-all makes a fast replay wait for slow reliable readers instead of
+    overwriting samples they have not taken yet.
+    """
+    import copy
+
+    from rclpy.qos import HistoryPolicy, QoSProfile
+
+    from ..nodes import qos
+    from ..team.protocol import team_topics
+    topics = team_topics(3)
+    profile = copy.copy(getattr(qos, topics[name][1])) if name in topics else QoSProfile(depth=100)
+    if profile.durability != qos.LATCHED_QOS.durability:
+        profile.history = HistoryPolicy.KEEP_ALL
+    return profile
+
+
+def message_class(type_name: str):
+    pkg, _, name = type_name.split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except (ImportError, AttributeError):
+        raise CliError(f"message type '{type_name}' is not installed") from None
+
+
+def replay(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.rate <= 0:
+        raise CliError(f"--rate must be > 0, got {args.rate}")
+    from ..bag import BagError, BagReader
+    try:
+        reader = BagReader(args.bag)
+        types = reader.topic_types
+    except BagError as e:
+        raise CliError(str(e)) from None
+    wanted = args.topics or list(types)
+    missing = [t for t in wanted if t not in types]
+    if missing:
+        raise CliError(f"{args.bag}: no topic {', '.join(missing)} (has: {', '.join(types)})")
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init()
+    node = rclpy.create_node("replay")
+    count = 0
+    try:
+        pubs = {t: node.create_publisher(message_class(types[t]), t, topic_qos(t)) for t in wanted}
+        if args.wait_subscribers:
+            end = time.monotonic() + args.wait_timeout
+            while time.monotonic() < end and any(
+                    p.get_subscription_count() < args.wait_subscribers for p in pubs.values()):
+                time.sleep(0.02)
+        t_wall = time.monotonic()
+        t_bag = None
+        for msg in reader.messages(topics=wanted):
+            if not args.fast:
+                t_bag = msg.log_time_ns if t_bag is None else t_bag
+                delay = (msg.log_time_ns - t_bag) / 1e9 / args.rate - (time.monotonic() - t_wall)
+                if delay > 0:
+                    time.sleep(delay)
+            pubs[msg.topic].publish(bytes(msg.data))   # serialized: published as recorded
+            count += 1
+        for p in pubs.values():
+            p.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
+        if not args.quiet:
+            print(f"{PROG}: published {count} messages on {len(pubs)} topics", file=sys.stderr)
+        return 0
+    except BagError as e:
+        raise CliError(str(e)) from None
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def main(argv=None) -> int:
+    return run_cli(replay, argv, PROG)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

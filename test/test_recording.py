@@ -1,0 +1,181 @@
+"""Recorder, replay and bag readers on real team runs."""
+
+import os
+import signal
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from std_msgs.msg import Float64MultiArray
+
+from boxpush_ros.bag import BagReader
+from boxpush_ros.cli.experiment import in_process_recorder
+from boxpush_ros.core.params import ModelParams
+from boxpush_ros.core.trials import run_comparison
+from boxpush_ros.nodes import qos
+from boxpush_ros.nodes.launch import executable_path, ros_args, run_team_in_process, \
+    run_team_processes
+from boxpush_ros.team import protocol as P
+
+SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=200))
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    bag = str(tmp_path_factory.mktemp("rec") / "coop")
+    # raw subscriptions need the SingleThreadedExecutor (EventsExecutor rejects them)
+    run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180, observers=1,
+                              executor="single",
+                              extra_nodes=[in_process_recorder({"output": bag, "robots": 3,
+                                                                "metadata": '{"algorithm": "cooperative"}'})])
+    return bag, run
+
+
+def test_recording_does_not_change_results(recorded):
+    _, run = recorded
+    ref = run_comparison(SHORT, ["cooperative"], 1, 0)
+    its = [e["iterations"] for e in sorted(run.episodes, key=lambda e: e["episode"])]
+    assert its == ref.episodes["iterations"][0].tolist()
+
+
+def test_bag_holds_every_topic_and_step(recorded):
+    bag, run = recorded
+    reader = BagReader(bag)
+    counts = {t.name: t.count for t in reader.topics}
+    assert counts[P.STEP_TOPIC] == run.ticks + 1          # every observation, 'done' included
+    assert counts[P.BOX_POSE_TOPIC] == run.ticks + 1
+    assert counts[P.EPISODE_TOPIC] == len(run.episodes) == 4
+    for i in range(3):
+        assert counts[P.robot_topic(i, "scan")] == run.ticks + 1
+        assert counts[P.robot_topic(i, "q_table")] >= 1
+        assert counts[P.robot_topic(i, "cmd")] > 0
+    assert reader.topic_types[P.STEP_TOPIC] == "std_msgs/msg/Float64MultiArray"
+    assert os.path.exists(os.path.join(bag, "metadata.yaml"))
+
+
+def test_bag_analysis_equals_the_run(recorded):
+    from boxpush_ros.analysis.bagdata import load_bag
+    bag, run = recorded
+    data = load_bag(bag)
+    assert data.algorithm == "cooperative"
+    got = sorted(run.episodes, key=lambda e: e["episode"])
+    assert data.table["iterations"].tolist() == [int(e["iterations"]) for e in got]
+    assert data.table["return"].tolist() == [e["return"] for e in got]
+    header, table = run.tables[0]
+    assert np.array_equal(data.q_tables[0], table)
+
+
+def test_rosbags_reads_the_bag(recorded):
+    """An independent reader (its own MCAP and CDR code) opens the bag."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    bag, run = recorded
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(bag) as r:
+        topics = {c.topic: c.msgtype for c in r.connections}
+        assert topics[P.BOX_POSE_TOPIC] == "geometry_msgs/msg/PoseStamped"
+        assert topics[P.robot_topic(0, "scan")] == "sensor_msgs/msg/LaserScan"
+        assert sum(1 for c in r.connections if c.topic == P.STEP_TOPIC) == 1
+        first = None
+        n = 0
+        for conn, _, raw in r.messages(connections=[c for c in r.connections if c.topic == P.STEP_TOPIC]):
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            first = first or msg
+            n += 1
+        assert n == run.ticks + 1
+        assert len(first.data) == len(P.STEP_FIELDS)
+        assert first.data[P.STEP_FIELDS.index("tick")] == 0.0
+        assert first.data[P.STEP_FIELDS.index("x")] == SHORT.start_x
+
+
+def test_replay_publishes_what_the_bag_holds(recorded, ros_env, monkeypatch):
+    bag, _ = recorded
+    expected = [m.data for m in BagReader(bag).messages(topics=[P.STEP_TOPIC])]
+    domain = int(ros_env["ROS_DOMAIN_ID"])
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    got = []
+    node = Node("replay_sink", context=ctx)
+    keep_all = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Float64MultiArray, P.STEP_TOPIC, lambda m: got.append(list(m.data)),
+                             keep_all)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    proc = subprocess.Popen([executable_path("replay"), bag, "--fast", "--topics", P.STEP_TOPIC,
+                             "--wait-subscribers", "1"], env=ros_env, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 60
+        while len(got) < len(expected) and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        proc.wait(timeout=30)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert proc.returncode == 0
+    # compare decoded values: CDR padding bytes are not initialised by the serializer
+    assert got == [list(deserialize_message(e, Float64MultiArray).data) for e in expected]
+
+
+@pytest.mark.parametrize("args, needle", [(["/nonexistent/bag"], "nonexistent"),
+                                          (["--rate", "0", "x"], "rate")])
+def test_replay_bad_input(args, needle, ros_env):
+    r = subprocess.run([executable_path("replay"), *args], env=ros_env, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_recorder_closes_the_bag_on_sigterm(tmp_path, ros_env):
+    bag = str(tmp_path / "b")
+    p = subprocess.Popen([executable_path("recorder"), *ros_args({"output": bag, "robots": 1})],
+                         env=ros_env, stderr=subprocess.PIPE, text=True)
+    time.sleep(3)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    assert p.returncode == 0, err
+    assert os.path.exists(os.path.join(bag, "metadata.yaml"))
+    assert P.STEP_TOPIC in BagReader(bag).topic_types
+
+
+def test_recorder_refuses_an_existing_bag(tmp_path, ros_env):
+    (tmp_path / "b").mkdir()
+    r = subprocess.run([executable_path("recorder"), *ros_args({"output": str(tmp_path / "b")})],
+                       env=ros_env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sigkilled_recorder_leaves_a_readable_bag(tmp_path):
+    """Kill -9 the recorder mid-run: every chunk written before the kill reads back."""
+    bag = str(tmp_path / "killed")
+    params = ModelParams().with_overrides(dict(episodes=6, max_iterations=400))
+    cmd = [executable_path("recorder"), *ros_args({"output": bag, "robots": 1, "chunk_size": 16384})]
+
+    def kill_when_recording():
+        end = time.monotonic() + 120
+        while time.monotonic() < end:
+            mcap = os.path.join(bag, "killed_0.mcap")
+            if os.path.exists(mcap) and os.path.getsize(mcap) > 200_000:
+                break
+            time.sleep(0.05)
+        out = subprocess.run(["pkill", "-9", "-f", f"output:='{bag}'"])
+        killed.append(out.returncode == 0)
+
+    killed = []
+    t = threading.Thread(target=kill_when_recording)
+    t.start()
+    run = run_team_processes(params, "single", trials=1, timeout=180, log_dir=str(tmp_path),
+                             extra_commands=[cmd], observers=1, extras_required=False)
+    t.join()
+    assert killed == [True]
+    assert len(run.episodes) == 7          # the team is unaffected
+    reader = BagReader(bag)
+    assert reader.truncated or reader.recovered
+    steps = [m for m in reader.messages(topics=[P.STEP_TOPIC])]
+    assert len(steps) > 500
+    ticks = [np.frombuffer(bytes(m.data)[-8 * len(P.STEP_FIELDS):], dtype="<f8")[2] for m in steps]
+    assert ticks == sorted(ticks) and ticks[0] == 0.0
