@@ -56,8 +56,10 @@ def test_no_ros_imports_in_source():
 
 
 def test_relative_imports_stay_pure():
-    # a relative import from core/analysis must not reach into a ROS-facing package
-    allowed = {"core", "analysis"}
+    # a relative import from core/analysis must not reach into a ROS-facing package:
+    # nodes/ and cli/ are; results, bag and team are pure at import (the next test
+    # imports everything and checks that no rclpy was loaded)
+    allowed = {"core", "analysis", "results", "bag", "team"}
     offenders = []
     for f in pure_files():
         tree = ast.parse(f.read_text(), filename=str(f))

@@ -157,7 +157,12 @@ def test_signals_stop_nodes_cleanly(sig, ros_env):
     procs = [subprocess.Popen([executable_path(exe), "--ros-args", "-p", "algorithm:=separate"],
                               env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for exe in ("world_sim", "learner")]
-    time.sleep(4.0)
+    for p in procs:   # signal only once the node is up (its handlers are installed then)
+        line = ""
+        end = time.monotonic() + 60
+        while "waiting for" not in line and time.monotonic() < end and p.poll() is None:
+            line = p.stderr.readline()
+        assert "waiting for" in line
     for p in procs:
         assert p.poll() is None
         p.send_signal(sig)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import array
 import json
 
-from ..bag import BagWriter
+from .writer import BagWriter
 from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from ..team.world_sim import WorldSim

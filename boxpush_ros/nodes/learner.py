@@ -126,6 +126,7 @@ class LearnerNode(Node):
         self.cmd_msg.header.frame_id = P.robot_frame(me)
         self.delta_msg = labelled_array(",".join(P.DELTA_FIELDS), [0.0] * len(P.DELTA_FIELDS))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
+        self.get_logger().info(f"robot {me} ({algorithm}) waiting for the world and its peers")
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
     def check_ready(self):
