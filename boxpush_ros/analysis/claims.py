@@ -49,6 +49,12 @@ def windows(n_episodes: int) -> dict:
             "settle_max": max(1, int(round(SETTLE_FRACTION * n)))}
 
 
+def _stuck(row, cap, w) -> bool:
+    """A trial whose last window mostly hits the cap has not converged to a path, even if
+    its curve is flat (at the cap): its settling episode counts as the last episode."""
+    return cap is not None and bool(np.mean(np.asarray(row[-w["last"]:]) >= cap) >= 0.5)
+
+
 def _row_mean(m: np.ndarray, lo: int, hi: int) -> np.ndarray:
     return m[:, lo:hi].mean(axis=1) if m.size else np.zeros(0)
 
@@ -82,7 +88,8 @@ def trial_metrics(table: dict, explore: dict | None = None, extra: dict | None =
             "first": _row_mean(it, 0, w["first"]),
             "last": _row_mean(it, w["n"] - w["last"], w["n"]),
             "all": _row_mean(it, 0, w["n"]),
-            "settle": np.array([settling_episode(r) for r in it]),
+            "settle": np.array([settling_episode(r) if not _stuck(r, cap, w) else float(w["n"])
+                                for r in it]),
             "peak_early": it[:, :peak_n].max(axis=1) if it.size else np.zeros(0),
             "late_drop": _row_mean(it, *w["mid"]) - _row_mean(it, *w["end"]),
             "collisions": coll.mean(axis=1) if coll.size else np.zeros(0),
@@ -191,6 +198,8 @@ def rules_text(w: dict) -> list:
         "'A < B' = the 95% t-interval of the mean per-trial difference A - B (trials paired: same "
         "layout and learning seed) lies entirely below 0; 'A > B' likewise above 0. "
         "'CI(x) < c' = the upper end of the 95% t-interval of the mean of x is below c.",
+        "A trial with at least half of its last-window episodes at the iteration cap has not "
+        "converged to a path: its settling episode is set to the last episode.",
         f"'About 20 episodes' is read as settled by episode {s} ({SETTLE_FRACTION:.1%} of the "
         f"{n} training episodes): CI(settle) < {s + 0.5:g}.",
         "Claim 1: (a) CI(single settle) within 'about 20 episodes'; (b) single last < single first.",
