@@ -22,13 +22,12 @@ from rclpy.task import Future
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from ..core.params import ALGORITHMS
 from ..core.state import N_STATES
 from ..core.world import N_ACTIONS
 from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from . import qos
-from .ros_params import declare_model_parameters, descriptor, model_params_from_node
+from .ros_params import declare_team_parameters, descriptor, model_params_from_node
 from .runner import spin_node
 from .world_sim import labelled_array
 
@@ -72,21 +71,13 @@ class LearnerNode(Node):
         super().__init__(name, **node_kwargs)
         self.declare_parameter("robot_id", 0, descriptor("this robot's index (0-based)", 0, 2,
                                                          integer=True))
-        self.declare_parameter("algorithm", "single", descriptor(
-            f"algorithm of the team: {', '.join(ALGORITHMS)}"))
-        self.declare_parameter("seed", 0, descriptor("base seed, as given to world_sim", 0,
-                                                     2**31 - 1, integer=True))
         self.declare_parameter("checkpoint", "", descriptor(
             "file for the Q-table (.npz): loaded at start if it exists, saved at each episode end"))
         self.declare_parameter("exit_on_done", True, descriptor("exit when the world is done"))
         self.declare_parameter("observers", 0, descriptor(
             "subscribers of this robot's q_table (monitors, recorders) to wait for before ready",
             0, 1000, integer=True))
-        declare_model_parameters(self)
-        algorithm = self.get_parameter("algorithm").value
-        if algorithm not in ALGORITHMS:
-            raise ValueError(f"parameter 'algorithm' = '{algorithm}' is not one of "
-                             f"{', '.join(ALGORITHMS)}")
+        algorithm = declare_team_parameters(self, "base seed, as given to world_sim")
         self.robot_id = self.get_parameter("robot_id").value
         self.core = LearnerCore(model_params_from_node(self), algorithm, self.robot_id,
                                 self.get_parameter("seed").value)

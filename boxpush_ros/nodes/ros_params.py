@@ -43,3 +43,21 @@ def model_params_from_node(node) -> ModelParams:
     for f in dataclasses.fields(ModelParams):
         overrides[f.name] = node.get_parameter(f.name).value
     return ModelParams().with_overrides(overrides)
+
+
+def choice_parameter(node, name: str, choices) -> str:
+    """A declared string parameter that must be one of ``choices``."""
+    value = node.get_parameter(name).value
+    if value not in choices:
+        raise ValueError(f"parameter '{name}' = '{value}' is not one of {', '.join(choices)}")
+    return value
+
+
+def declare_team_parameters(node, seed_doc: str) -> str:
+    """``algorithm``, ``seed`` and every model parameter; returns the checked algorithm."""
+    from ..core.params import ALGORITHMS
+    node.declare_parameter("algorithm", "single", descriptor(
+        f"algorithm of the team: {', '.join(ALGORITHMS)}"))
+    node.declare_parameter("seed", 0, descriptor(seed_doc, 0, 2**31 - 1, integer=True))
+    declare_model_parameters(node)
+    return choice_parameter(node, "algorithm", ALGORITHMS)

@@ -26,11 +26,11 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
-from ..core.params import ALGORITHMS
 from ..team import protocol as P
 from ..team.world_sim import WorldSim
 from . import qos, scene
-from .ros_params import declare_model_parameters, descriptor, model_params_from_node
+from .ros_params import choice_parameter, declare_team_parameters, descriptor, \
+    model_params_from_node
 from .runner import spin_node
 
 DESCRIPTION = "Simulation authority: box, obstacles, goal, lockstep episodes for the learners."
@@ -47,13 +47,9 @@ def labelled_array(label: str, values) -> Float64MultiArray:
 class WorldSimNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("world_sim", **node_kwargs)
-        self.declare_parameter("algorithm", "single", descriptor(
-            f"algorithm of the team: {', '.join(ALGORITHMS)}"))
         self.declare_parameter("trials", 1, descriptor("trials to run", 1, 100000, integer=True))
         self.declare_parameter("first_trial", 0, descriptor("index of the first trial", 0, 10**6,
                                                             integer=True))
-        self.declare_parameter("seed", 0, descriptor("base seed: trial k's layout and learning "
-                                                     "seeds derive from it", 0, 2**31 - 1, integer=True))
         self.declare_parameter("tick_period", 0.1, descriptor(
             "simulated seconds per tick (one observation)", 1e-6, 3600.0))
         self.declare_parameter("step_timeout", 5.0, descriptor(
@@ -64,15 +60,9 @@ class WorldSimNode(Node):
         self.declare_parameter("observers", 0, descriptor(
             "subscribers of the episode topic (monitors, recorders) to wait for before starting",
             0, 1000, integer=True))
-        declare_model_parameters(self)
-        algorithm = self.get_parameter("algorithm").value
-        if algorithm not in ALGORITHMS:
-            raise ValueError(f"parameter 'algorithm' = '{algorithm}' is not one of "
-                             f"{', '.join(ALGORITHMS)}")
-        self.on_timeout = self.get_parameter("on_timeout").value
-        if self.on_timeout not in TIMEOUT_RULES:
-            raise ValueError(f"parameter 'on_timeout' = '{self.on_timeout}' is not one of "
-                             f"{', '.join(TIMEOUT_RULES)}")
+        algorithm = declare_team_parameters(
+            self, "base seed: trial k's layout and learning seeds derive from it")
+        self.on_timeout = choice_parameter(self, "on_timeout", TIMEOUT_RULES)
         self.step_timeout = self.get_parameter("step_timeout").value
         self.exit_when_done = self.get_parameter("exit_when_done").value
         self.observers = self.get_parameter("observers").value
