@@ -59,6 +59,8 @@ def test_single_threaded_executor_gives_the_same(tmp_path):
 def test_separate_processes_equal_headless(algorithm, tmp_path):
     run = run_team_processes(SHORT, algorithm, trials=1, timeout=180, log_dir=str(tmp_path))
     assert_matches_engine(run, SHORT, algorithm, 1)
+    # every episode's 384 KiB snapshot crossed the process boundary (default Fast DDS)
+    assert run.snapshots == {i: len(run.episodes) for i in range(3)}
 
 
 class Rogue(Node):

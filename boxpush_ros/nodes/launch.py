@@ -83,6 +83,7 @@ class TeamRun:
     ticks: int              # observations published (box moves + episode boundaries), -1 if unknown
     steady_rate: float      # box moves/s between the first and the last episode end
     dropped: dict = dataclasses.field(default_factory=dict)  # node -> dropped-message counts (in-process)
+    snapshots: dict = dataclasses.field(default_factory=dict)  # robot -> Q-table snapshots received
 
 
 def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
@@ -146,7 +147,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         dropped = {"world_sim": dict(world.dropped),
                    **{f"learner_{l.robot_id}": dict(l.core.dropped) for l in learners}}
         return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, world.world.tick,
-                       monitor.steady_rate(), dropped)
+                       monitor.steady_rate(), dropped, dict(monitor.table_counts))
     finally:
         for n in nodes:
             n.destroy_node()
@@ -255,7 +256,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                 ex.spin_once(timeout_sec=0.05)
             wall = time.monotonic() - t0
             return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1,
-                           monitor.steady_rate())
+                           monitor.steady_rate(), {}, dict(monitor.table_counts))
         finally:
             for p in procs:
                 if p.poll() is None:

@@ -9,10 +9,15 @@ from __future__ import annotations
 import time
 
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from ..team import protocol as P
 from . import qos
+
+SNAPSHOT_READER_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST,
+                                 reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class TeamMonitor(Node):
@@ -22,12 +27,14 @@ class TeamMonitor(Node):
         self.episodes = []
         self.arrivals = []      # time.monotonic() of each summary: steady-state step rates
         self.tables = {}
+        self.table_counts = {i: 0 for i in range(n_robots)}   # snapshots received per robot
         self.dropped = 0
         self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
                                  qos.EPISODE_QOS)
         for i in range(n_robots):
+            # depth 100 (the writers keep 1): every episode's snapshot is counted
             self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
-                                     lambda msg, i=i: self.on_table(i, msg), qos.LATCHED_QOS)
+                                     lambda msg, i=i: self.on_table(i, msg), SNAPSHOT_READER_QOS)
 
     def on_episode(self, msg):
         try:
@@ -43,6 +50,7 @@ class TeamMonitor(Node):
             self.dropped += 1
             return
         self.tables[robot] = (header, tables[0])
+        self.table_counts[robot] += 1
 
     def steady_rate(self) -> float:
         """Box moves per second between the first and the last episode end."""
