@@ -43,7 +43,7 @@ def select_action(q_row, u_explore, u_pick, epsilon):
             if pick == 0:
                 return k
             pick -= 1
-    return n - 1  # not reached: q_row has no NaN (checked where tables enter)
+    return n - 1  # only with NaN in the row (the paper's literal-sum Eq. 4 diverges to NaN)
 
 
 @njit
