@@ -2,8 +2,9 @@
 
     .venv/bin/python bench/bench_record.py [--algorithm cooperative] [--episodes 10]
 
-Runs the same team (separate processes) without and with a recorder process and
-prints box moves/s between the first and last episode end for both.
+Runs the same team (separate processes) without recording, recorded by world_sim itself
+(``record:=``) and recorded by a separate recorder process, and prints box moves/s
+between the first and last episode end for each.
 """
 
 from __future__ import annotations
@@ -35,12 +36,18 @@ def main():
         recorded = run_team_processes(params, a.algorithm, timeout=1800, extra_commands=[rec],
                                       observers=1)
         size = sum(os.path.getsize(os.path.join(d, "bag", f)) for f in os.listdir(os.path.join(d, "bag")))
-    same = [e["iterations"] for e in plain.episodes] == [e["iterations"] for e in recorded.episodes]
+        by_world = run_team_processes(params, a.algorithm, timeout=1800,
+                                      world_extra={"record": os.path.join(d, "wbag")})
+        wsize = sum(os.path.getsize(os.path.join(d, "wbag", f)) for f in os.listdir(os.path.join(d, "wbag")))
+    its = [e["iterations"] for e in plain.episodes]
+    same = its == [e["iterations"] for e in recorded.episodes] == [e["iterations"] for e in by_world.episodes]
     print(f"{a.algorithm}, {a.episodes} episodes x <= {a.max_iterations} iterations, separate processes")
-    print(f"without recorder: {plain.steady_rate:.0f} moves/s")
-    print(f"with recorder:    {recorded.steady_rate:.0f} moves/s ({size / 1e6:.1f} MB bag)")
-    print(f"cost: {1 - recorded.steady_rate / plain.steady_rate:.0%} of the step rate (target <= 10%); "
-          f"episodes identical: {same}")
+    print(f"no recording:                {plain.steady_rate:.0f} moves/s")
+    print(f"world_sim records (record:=): {by_world.steady_rate:.0f} moves/s ({wsize / 1e6:.1f} MB bag), "
+          f"cost {1 - by_world.steady_rate / plain.steady_rate:.0%}")
+    print(f"recorder process:            {recorded.steady_rate:.0f} moves/s ({size / 1e6:.1f} MB bag), "
+          f"cost {1 - recorded.steady_rate / plain.steady_rate:.0%}")
+    print(f"target: cost <= 10% of the step rate; episodes identical in all three: {same}")
 
 
 if __name__ == "__main__":

@@ -179,3 +179,40 @@ def test_sigkilled_recorder_leaves_a_readable_bag(tmp_path):
     assert len(steps) > 500
     ticks = [np.frombuffer(bytes(m.data)[-8 * len(P.STEP_FIELDS):], dtype="<f8")[2] for m in steps]
     assert ticks == sorted(ticks) and ticks[0] == 0.0
+
+
+def test_world_sim_records_the_run_itself(tmp_path):
+    """record:= on world_sim (what experiment --record uses): a complete bag, same results."""
+    from boxpush_ros.analysis.bagdata import load_bag
+    bag = str(tmp_path / "wbag")
+    run = run_team_processes(SHORT, "shared", trials=1, timeout=180, log_dir=str(tmp_path),
+                             world_extra={"record": bag,
+                                          "record_metadata": '{"algorithm": "shared"}'})
+    ref = run_comparison(SHORT, ["shared"], 1, 0)
+    got = sorted(run.episodes, key=lambda e: e["episode"])
+    assert [e["iterations"] for e in got] == ref.episodes["iterations"][0].tolist()
+    reader = BagReader(bag)
+    counts = {t.name: t.count for t in reader.topics}
+    moves = sum(int(e["iterations"]) for e in got)
+    # an episode of N moves has N + 1 observations; then the 'done' record
+    assert counts[P.STEP_TOPIC] == moves + len(got) + 1
+    assert counts[P.EPISODE_TOPIC] == len(got)
+    for i in range(3):
+        assert counts[P.robot_topic(i, "q_table")] == len(got)
+        assert counts[P.robot_topic(i, "cmd")] == moves
+        # one transition per training move (the greedy evaluation does not learn)
+        assert counts[P.robot_topic(i, "q_delta")] == sum(
+            int(e["iterations"]) for e in got if e["phase"] == 0)
+    data = load_bag(bag)
+    assert data.algorithm == "shared"
+    assert data.table["iterations"].tolist() == [int(e["iterations"]) for e in got]
+    assert np.array_equal(data.q_tables[1], run.tables[1][1])
+
+
+def test_experiment_record_refuses_an_existing_bag(tmp_path):
+    import sys
+    (tmp_path / "bags" / "single").mkdir(parents=True)
+    r = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", "--algorithm", "single",
+                        "--record", "--out", str(tmp_path), "--episodes", "1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr

@@ -66,24 +66,22 @@ def experiment(argv=None) -> int:
             print(f"{PROG}: {alg}: {args.seeds} trial(s) through ROS 2 "
                   f"({'one process' if args.in_process else 'separate processes'})",
                   file=sys.stderr, flush=True)
-        recorder = recorder_parameters(params, alg, args, os.path.join(out, "bags", alg)) \
-            if args.record else None
+        # world_sim records the run itself: its own topics as it publishes them and the
+        # learners' through its subscriptions (half the cost of a recorder process).
+        record = {"record": os.path.join(out, "bags", alg),
+                  "record_metadata": bag_metadata(params, alg, args)} if args.record else None
         try:
             if args.in_process:
-                # the recorder's raw subscriptions need the SingleThreadedExecutor
                 run = run_team_in_process(
-                    params, alg, args.seeds, args.seed, args.timeout,
-                    executor="single" if recorder else args.executor,
-                    step_timeout=args.step_timeout, observers=1 if recorder else 0,
-                    extra_nodes=[in_process_recorder(recorder)] if recorder else ())
+                    params, alg, args.seeds, args.seed, args.timeout, executor=args.executor,
+                    step_timeout=args.step_timeout, world_extra=record)
             else:
                 log_dir = os.path.join(out, "logs", alg) if out else None
                 if log_dir:
                     os.makedirs(log_dir, exist_ok=True)
                 run = run_team_processes(
                     params, alg, args.seeds, args.seed, args.timeout, log_dir=log_dir,
-                    step_timeout=args.step_timeout, observers=1 if recorder else 0,
-                    extra_commands=[recorder_command(recorder)] if recorder else ())
+                    step_timeout=args.step_timeout, world_extra=record)
         except (RuntimeError, TimeoutError, ValueError) as e:
             raise CliError(f"{alg}: {e}") from None
         runs[alg], walls[alg] = run.episodes, run.wall_time
@@ -106,16 +104,15 @@ def experiment(argv=None) -> int:
     return 0
 
 
-def recorder_parameters(params, algorithm, args, path) -> dict:
-    from ..core.algorithms import get_spec
+def bag_metadata(params, algorithm, args) -> str:
+    """The bag's custom_data: what was run (analyze reads the parameters from it)."""
     from ..results import _json_safe
-    meta = {"algorithm": algorithm, "trials": args.seeds, "base_seed": args.seed,
-            "params": {k: _json_safe(v) for k, v in params.to_dict().items()}}
-    return {"output": path, "robots": get_spec(algorithm).n_robots,
-            "metadata": json.dumps(meta)}
+    return json.dumps({"algorithm": algorithm, "trials": args.seeds, "base_seed": args.seed,
+                       "params": {k: _json_safe(v) for k, v in params.to_dict().items()}})
 
 
 def in_process_recorder(values):
+    """A RecorderNode factory for run_team_in_process (needs the SingleThreadedExecutor)."""
     def make(context):
         from rclpy.parameter import Parameter
 
@@ -123,11 +120,6 @@ def in_process_recorder(values):
         return RecorderNode(context=context,
                             parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
     return make
-
-
-def recorder_command(values) -> list:
-    from ..nodes.launch import executable_path, ros_args
-    return [executable_path("recorder"), *ros_args(values)]
 
 
 def main(argv=None) -> int:

@@ -97,7 +97,8 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
 
 def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                         timeout: float = 600.0, executor: str = "events", domain_id=None,
-                        extra_nodes=(), step_timeout: float = 5.0, observers: int = 0) -> TeamRun:
+                        extra_nodes=(), step_timeout: float = 5.0, observers: int = 0,
+                        world_extra: dict | None = None) -> TeamRun:
     """All nodes on one executor in this process; ``extra_nodes(context)`` adds more.
 
     ``observers``: extra subscribers of the episode topic (e.g. a recorder) that the
@@ -128,7 +129,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         nodes += learners
         nodes += [make(context) for make in extra_nodes]
         world = WorldSimNode(context=context, parameter_overrides=overrides(
-            {**world_p, "observers": 1 + observers}))
+            {**world_p, "observers": 1 + observers, **(world_extra or {})}))
         nodes.append(world)
         ex = make_executor(executor, context=context)
         for n in nodes:
@@ -197,7 +198,7 @@ def ros_args(values: dict) -> list:
 def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                        timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
                        step_timeout: float = 5.0, observers: int = 0,
-                       extras_required: bool = True) -> TeamRun:
+                       extras_required: bool = True, world_extra: dict | None = None) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -219,7 +220,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                      "-r", f"__node:=learner_{i}"] for i in range(spec.n_robots)]
         commands += [list(c) for c in extra_commands]
         commands.append([executable_path("world_sim"),
-                         *ros_args({**world_p, "observers": 1 + observers})])
+                         *ros_args({**world_p, "observers": 1 + observers, **(world_extra or {})})])
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=lease.domain_id)
         procs, logs = [], []

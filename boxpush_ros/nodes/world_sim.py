@@ -11,6 +11,7 @@ acting robots' commands, apply them, repeat; an episode summary at each episode 
 from __future__ import annotations
 
 import array
+import json
 import math
 import os
 import time
@@ -20,12 +21,14 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
+from ..bag import BagError, BagWriter
 from ..team import protocol as P
 from ..team.world_sim import WorldSim
 from . import qos, scene
@@ -64,6 +67,11 @@ class WorldSimNode(Node):
             self, "base seed: trial k's layout and learning seeds derive from it")
         self.on_timeout = choice_parameter(self, "on_timeout", TIMEOUT_RULES)
         self.step_timeout = self.get_parameter("step_timeout").value
+        self.declare_parameter("record", "", descriptor(
+            "bag directory: the world records the run itself (its own topics as published, "
+            "the learners' through subscriptions); '' = off"))
+        self.declare_parameter("record_metadata", "{}", descriptor(
+            "JSON object stored in the bag's custom_data"))
         self.exit_when_done = self.get_parameter("exit_when_done").value
         self.observers = self.get_parameter("observers").value
         params = model_params_from_node(self)
@@ -90,6 +98,10 @@ class WorldSimNode(Node):
                                      lambda msg, i=i: self.on_cmd(i, msg), qos.STEP_QOS)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
                                      lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
+        self.bag = None
+        if self.get_parameter("record").value:
+            self._open_bag(self.get_parameter("record").value,
+                           self.get_parameter("record_metadata").value)
         self._make_messages()
         self.timer = self.create_timer(min(0.05, self.step_timeout / 4), self.on_timer)
         self.publish_scene()
@@ -99,6 +111,7 @@ class WorldSimNode(Node):
 
     # --- callbacks ----------------------------------------------------------------
     def on_ready(self, robot: int, msg: Header):
+        self._record(P.robot_topic(robot, "ready"), msg)
         if P.parse_robot_frame(msg.frame_id) != robot:
             self.dropped["foreign"] += 1
             return
@@ -118,6 +131,7 @@ class WorldSimNode(Node):
         self.publish_observation()
 
     def on_cmd(self, robot: int, msg: TwistStamped):
+        self._record(P.robot_topic(robot, "cmd"), msg)
         if P.parse_robot_frame(msg.header.frame_id) != robot:
             self.dropped["foreign"] += 1
             return
@@ -162,8 +176,8 @@ class WorldSimNode(Node):
         summary = self.world.advance(skip_missing)
         self.publish_observation()
         if summary is not None:
-            self.episode_pub.publish(labelled_array(",".join(P.EPISODE_FIELDS),
-                                                    P.pack(P.EPISODE_FIELDS, summary)))
+            self._send(self.episode_pub, P.EPISODE_TOPIC, labelled_array(
+                ",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary)))
             self.get_logger().info(
                 f"trial {summary['trial']} episode {summary['episode']}: {summary['iterations']} "
                 f"iterations, goal {'reached' if summary['reached_goal'] else 'not reached'}",
@@ -175,7 +189,10 @@ class WorldSimNode(Node):
         if self.world.done:
             self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes"
                                    + (f"; dropped {dict(self.dropped)}" if self.dropped else ""))
-            if self.exit_when_done:
+            if self.exit_when_done and self.bag is not None:
+                self.create_timer(0.05, self._finish_recording)
+                self._finish_deadline = time.monotonic() + 5.0
+            elif self.exit_when_done:
                 # Reliable delivery completes after publish() returns: let the last
                 # summaries and the 'done' record reach every reader before exiting.
                 for pub in (self.episode_pub, self.step_pub):
@@ -197,28 +214,88 @@ class WorldSimNode(Node):
             self.scan_msgs.append(scan)
         self.step_msg = labelled_array(",".join(P.STEP_FIELDS), [0.0] * len(P.STEP_FIELDS))
 
+    def _finish_recording(self):
+        """Exit once the learners' last snapshots are in the bag (or after 5 s)."""
+        last = sum(1 for e in self.world.episodes_done)
+        if (all(self.tables_recorded.get(i, 0) >= last for i in range(self.n_robots))
+                or time.monotonic() > self._finish_deadline) and not self.finished.done():
+            for pub in (self.episode_pub, self.step_pub):
+                pub.wait_for_all_acked(Duration(seconds=5))
+            self.finished.set_result(0)
+
     def publish_observation(self):
         o = self.world.observation()
         sec, nsec = P.split_stamp(o.stamp_ns)
         stamp = Time(sec=sec, nanosec=nsec)
         self.clock_msg.clock = stamp
-        self.clock_pub.publish(self.clock_msg)
+        self._send(self.clock_pub, P.CLOCK_TOPIC, self.clock_msg)
         pose = self.pose_msg
         pose.header.stamp = stamp
         pose.pose.position.x, pose.pose.position.y = o.pose[0], o.pose[1]
         pose.pose.orientation.z, pose.pose.orientation.w = o.pose[2], o.pose[3]
-        self.pose_pub.publish(pose)
+        self._send(self.pose_pub, P.BOX_POSE_TOPIC, pose)
         for i, pub in enumerate(self.scan_pubs):
             scan = self.scan_msgs[i]
             scan.header.stamp = stamp
             scan.ranges = array.array("f", o.ranges[i].tolist())  # the setter's fast path
-            pub.publish(scan)
+            self._send(pub, P.robot_topic(i, "scan"), scan)
         self.step_msg.data = array.array("d", P.pack(P.STEP_FIELDS, o.step))
-        self.step_pub.publish(self.step_msg)
+        self._send(self.step_pub, P.STEP_TOPIC, self.step_msg)
         self.last_publish = time.monotonic()
 
     def publish_scene(self):
-        self.scene_pub.publish(scene.scene_markers(self.world, self.get_clock().now().to_msg()))
+        self._send(self.scene_pub, P.SCENE_TOPIC,
+                   scene.scene_markers(self.world, self.get_clock().now().to_msg()))
+
+    # --- recording: serialise once, publish the bytes, write the same bytes ------------
+    def _open_bag(self, path, metadata):
+        try:
+            custom = json.loads(metadata)
+            if not isinstance(custom, dict):
+                raise ValueError
+        except ValueError:
+            raise ValueError("parameter 'record_metadata' must be a JSON object") from None
+        try:
+            self.bag = BagWriter(path, custom_data={k: v if isinstance(v, str) else json.dumps(v)
+                                                    for k, v in custom.items()})
+        except (BagError, OSError) as e:
+            raise ValueError(f"parameter 'record': {e}") from None
+        for topic, (type_name, qos_name) in P.team_topics(self.n_robots).items():
+            self.bag.add_topic(topic, type_name, getattr(qos, qos_name))
+        self.tables_recorded = {}
+        for i in range(self.n_robots):
+            for leaf, kind, profile in (("q_delta", Float64MultiArray, qos.STEP_QOS),
+                                        ("q_table", Float64MultiArray, qos.LATCHED_QOS)):
+                topic = P.robot_topic(i, leaf)
+                self.create_subscription(kind, topic, self._recorder(topic, i), profile)
+
+    def _recorder(self, topic, robot):
+        # one-argument callbacks: rclpy's EventsExecutor rejects (msg, info) callbacks
+        def write(msg):
+            self._record(topic, msg)
+            if topic.endswith("/q_table"):
+                self.tables_recorded[robot] = self.tables_recorded.get(robot, 0) + 1
+        return write
+
+    def _record(self, topic, msg):
+        """A received message into the bag, stamped with its receive time."""
+        if self.bag is not None:
+            now = time.time_ns()
+            self.bag.write(topic, serialize_message(msg), now, now)
+
+    def _send(self, pub, topic, msg):
+        if self.bag is None:
+            pub.publish(msg)
+            return
+        data = serialize_message(msg)
+        pub.publish(data)
+        now = time.time_ns()
+        self.bag.write(topic, data, now, now)
+
+    def destroy_node(self):
+        if self.bag is not None:
+            self.bag.close()
+        super().destroy_node()
 
 
 def main(argv=None) -> int:
