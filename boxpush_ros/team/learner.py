@@ -61,7 +61,6 @@ class LearnerCore:
         self.c = constants(params)
         self.effects = action_effects(params)
         contacts = np.asarray(params.contacts(algorithm), dtype=np.float64).reshape(-1, 2)
-        self.contact = contacts[robot_id]
         self.neighbors = [j for j in range(self.spec.n_robots)
                           if neighbor_matrix(contacts, params.neighbor_range)[robot_id, j]]
         self.dropped = Counter()
