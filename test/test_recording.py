@@ -15,12 +15,12 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray
 
 from boxpush_ros.bag import BagReader
-from boxpush_ros.cli.experiment import in_process_recorder
 from boxpush_ros.core.params import ModelParams
 from boxpush_ros.core.trials import run_comparison
 from boxpush_ros.nodes import qos
 from boxpush_ros.nodes.launch import executable_path, ros_args, run_team_in_process, \
     run_team_processes
+from boxpush_ros.nodes.recorder import recorder_factory
 from boxpush_ros.team import protocol as P
 
 SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=200))
@@ -32,7 +32,7 @@ def recorded(tmp_path_factory):
     # raw subscriptions need the SingleThreadedExecutor (EventsExecutor rejects them)
     run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180, observers=1,
                               executor="single",
-                              extra_nodes=[in_process_recorder({"output": bag, "robots": 3,
+                              extra_nodes=[recorder_factory({"output": bag, "robots": 3,
                                                                 "metadata": '{"algorithm": "cooperative"}'})])
     return bag, run
 

@@ -111,17 +111,6 @@ def bag_metadata(params, algorithm, args) -> str:
                        "params": {k: _json_safe(v) for k, v in params.to_dict().items()}})
 
 
-def in_process_recorder(values):
-    """A RecorderNode factory for run_team_in_process (needs the SingleThreadedExecutor)."""
-    def make(context):
-        from rclpy.parameter import Parameter
-
-        from ..nodes.recorder import RecorderNode
-        return RecorderNode(context=context,
-                            parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
-    return make
-
-
 def main(argv=None) -> int:
     return run_cli(experiment, argv, PROG)
 

@@ -119,6 +119,16 @@ class RecorderNode(Node):
         super().destroy_node()
 
 
+def recorder_factory(values: dict):
+    """A RecorderNode maker for ``run_team_in_process(extra_nodes=...)`` (needs the
+    SingleThreadedExecutor: raw subscriptions)."""
+    def make(context):
+        from rclpy.parameter import Parameter
+        return RecorderNode(context=context,
+                            parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    return make
+
+
 def _step_done(data: bytes) -> bool:
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
