@@ -1,12 +1,14 @@
 """Benchmark (not a test): the ROS 2 team's step rate against a bare lockstep echo.
 
-    .venv/bin/python bench/bench_ros.py [--episodes 20] [--max-iterations 500]
+    .venv/bin/python bench/bench_ros.py [--episodes 20] [--max-iterations 500] [--repeat 3]
 
 Both use the same layout: one publishing process and three answering processes,
 EventsExecutor, Fast DDS, localhost discovery, a domain of their own.  The team is a
 3-robot cooperative run (world_sim + 3 learners); its rate is box moves per second
 between the first and the last episode end (start-up excluded).  The echo's rate is
-steps per second of one ping answered by three pongs.
+steps per second of one ping answered by three pongs.  Rates on a shared 2-core machine
+drift by +-20 % between minutes, so each repetition runs the team and then the echo right
+after it, and the ratio reported is the median of the repetitions' ratios.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -50,19 +53,26 @@ def main():
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--max-iterations", type=int, default=500)
     ap.add_argument("--echo-steps", type=int, default=5000)
+    ap.add_argument("--repeat", type=int, default=3, help="team+echo pairs (median ratio)")
     a = ap.parse_args()
+    if a.repeat < 1:
+        ap.error("--repeat must be >= 1")
     print(f"machine: {os.cpu_count()} cores; python {sys.version.split()[0]}")
     params = ModelParams().with_overrides({"episodes": str(a.episodes),
                                            "max_iterations": str(a.max_iterations)})
-    t0 = time.monotonic()
-    run = run_team_processes(params, "cooperative", timeout=1800)
-    moves = sum(int(e["iterations"]) for e in run.episodes)
-    team = run.steady_rate
-    echo = echo_rate(a.echo_steps, in_process=False)
-    print(f"team (cooperative, 3 learners, separate processes): {team:.0f} moves/s "
-          f"({moves} moves, {time.monotonic() - t0:.1f} s with start-up)")
-    print(f"echo (1 leader + 3 responders, separate processes): {echo:.0f} steps/s")
-    print(f"ratio team/echo: {team / echo:.2f} (target >= 0.6)")
+    ratios = []
+    for k in range(a.repeat):
+        t0 = time.monotonic()
+        run = run_team_processes(params, "cooperative", timeout=1800)
+        moves = sum(int(e["iterations"]) for e in run.episodes)
+        team = run.steady_rate
+        echo = echo_rate(a.echo_steps, in_process=False)
+        ratios.append(team / echo)
+        print(f"[{k + 1}/{a.repeat}] team (cooperative, 3 learners, separate processes): "
+              f"{team:.0f} moves/s ({moves} moves, {time.monotonic() - t0:.1f} s with start-up); "
+              f"echo (1 leader + 3 responders): {echo:.0f} steps/s; ratio {team / echo:.2f}")
+    print(f"ratio team/echo: median {statistics.median(ratios):.2f} "
+          f"(min {min(ratios):.2f}, max {max(ratios):.2f}; target >= 0.6)")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,51 @@ def recorded(tmp_path_factory):
     return bag, run
 
 
+def _assert_tool_topics_match_steps(bag, n_robots, every_clock):
+    """/clock, box_pose and every scan repeat the step record of their stamp.
+
+    /clock is best effort with depth 1 (CLOCK_QOS, as ROS tools expect), so a subscriber
+    may miss a tick; recorded by the world itself, none is missing."""
+    from geometry_msgs.msg import PoseStamped
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import LaserScan
+    reader = BagReader(bag)
+    steps = {}
+    for m in reader.messages(topics=[P.STEP_TOPIC]):
+        d = deserialize_message(m.data, Float64MultiArray).data
+        steps[(int(d[0]), int(d[1]))] = d
+    clocks = [deserialize_message(m.data, Clock).clock for m in reader.messages(topics=[P.CLOCK_TOPIC])]
+    stamps = [(c.sec, c.nanosec) for c in clocks]
+    assert stamps == sorted(steps) if every_clock else set(stamps) <= set(steps)
+    assert stamps == sorted(stamps) and len(stamps) > len(steps) // 2
+    f = P.STEP_FIELDS
+    for m in reader.messages(topics=[P.BOX_POSE_TOPIC]):
+        pose = deserialize_message(m.data, PoseStamped)
+        d = steps[(pose.header.stamp.sec, pose.header.stamp.nanosec)]
+        assert pose.header.frame_id == P.WORLD_FRAME
+        p, q = pose.pose.position, pose.pose.orientation
+        assert (p.x, p.y, p.z, q.x, q.y, q.z, q.w) == (
+            d[f.index("x")], d[f.index("y")], 0.0, 0.0, 0.0, d[f.index("qz")], d[f.index("qw")])
+    finite = 0
+    for i in range(n_robots):
+        scans = [deserialize_message(m.data, LaserScan)
+                 for m in reader.messages(topics=[P.robot_topic(i, "scan")])]
+        assert len(scans) == len(steps)
+        for scan in scans:
+            d = steps[(scan.header.stamp.sec, scan.header.stamp.nanosec)]
+            mine = np.asarray(d[len(f) + 8 * i:len(f) + 8 * i + 8], dtype=np.float32)
+            assert scan.header.frame_id == P.robot_frame(i)
+            assert np.array_equal(np.asarray(scan.ranges, dtype=np.float32), mine)
+            assert scan.range_max == SHORT.sensing_radius and len(scan.intensities) == 0
+            finite += int(np.isfinite(mine).sum())
+    assert finite > 0          # the run passed obstacles: the comparison saw real ranges
+
+
+def test_tool_topics_repeat_the_step_record(recorded):
+    """Published to a subscriber (the recorder), the tool topics match the step records."""
+    _assert_tool_topics_match_steps(recorded[0], 3, every_clock=False)
+
+
 def test_recording_does_not_change_results(recorded):
     _, run = recorded
     ref = run_comparison(SHORT, ["cooperative"], 1, 0)
@@ -89,7 +134,7 @@ def test_rosbags_reads_the_bag(recorded):
             first = first or msg
             n += 1
         assert n == run.ticks + 1
-        assert len(first.data) == len(P.STEP_FIELDS)
+        assert len(first.data) == P.step_length(3)          # fields + 3 robots' ranges
         assert first.data[P.STEP_FIELDS.index("tick")] == 0.0
         assert first.data[P.STEP_FIELDS.index("x")] == SHORT.start_x
 
@@ -177,7 +222,7 @@ def test_sigkilled_recorder_leaves_a_readable_bag(tmp_path):
     assert reader.truncated or reader.recovered
     steps = [m for m in reader.messages(topics=[P.STEP_TOPIC])]
     assert len(steps) > 500
-    ticks = [np.frombuffer(bytes(m.data)[-8 * len(P.STEP_FIELDS):], dtype="<f8")[2] for m in steps]
+    ticks = [np.frombuffer(bytes(m.data)[-8 * P.step_length(1):], dtype="<f8")[2] for m in steps]
     assert ticks == sorted(ticks) and ticks[0] == 0.0
 
 
@@ -207,6 +252,7 @@ def test_world_sim_records_the_run_itself(tmp_path):
     assert data.algorithm == "shared"
     assert data.table["iterations"].tolist() == [int(e["iterations"]) for e in got]
     assert np.array_equal(data.q_tables[1], run.tables[1][1])
+    _assert_tool_topics_match_steps(bag, 3, every_clock=True)  # recorded, not published
 
 
 def test_experiment_record_refuses_an_existing_bag(tmp_path):

@@ -69,13 +69,19 @@ def test_duplicates_and_strays_are_dropped_and_counted():
 
 def test_malformed_inputs_are_counted():
     core = LearnerCore(ModelParams(), "cooperative", 1)
-    core.on_step([1.0, 2.0])                       # wrong length
-    core.on_step([0.0] * 13 + [float("nan")] * 4)  # NaN pose
-    core.on_scan(0, "robot_1", [1.0] * 7)          # 7 beams
-    core.on_scan(0, "robot_2", [np.inf] * 8)       # another robot's scan
+    fields = [0.0] * 16 + [1.0]
+    ranges = [np.inf] * 24
+    core.on_step([1.0, 2.0])                                    # wrong length
+    core.on_step(fields + ranges[:16])                          # 2 robots' ranges, not 3
+    core.on_step([0.0] * 13 + [float("nan")] * 4 + ranges)      # NaN pose
+    core.on_step(fields + [np.inf] * 8 + [1.0, -1.0] + [np.inf] * 14)  # own range negative
+    core.on_step(fields + [np.inf] * 8 + [float("nan")] + [np.inf] * 15)  # own range NaN
+    core.on_step(fields + [-1.0] + [np.inf] * 23)               # robot 0's range: not checked
     bad_value = [0, 0, 0, 0, 0, 0, 3, 1, 3, 0.5, 0, float("nan")]
     core.on_delta(0, bad_value)                    # NaN value from a cooperative peer
-    assert core.dropped == {"malformed": 4, "foreign": 1}
+    core.on_delta(1, [0, 0, 0, 0, 0, 1, 3, 1, 3, 0.5, 0, 0.0])  # claims to be me
+    assert core.dropped == {"malformed": 6, "foreign": 1}
+    assert list(core._obs.values())[0][1] == [np.inf] * 8
     assert core.on_snapshot([0, 0, 0, 0, 1] + [0.0] * 10) is None
     table = np.zeros(8192 * 6)
     table[5] = np.nan

@@ -8,8 +8,9 @@ q_delta.md, q_table.md, episode.md, step_protocol.md). It proves that the docs
 suffice to drive the world:
 
 * the ready handshake (ready.md): latched ``Header`` with ``frame_id`` robot_<i>,
-  sent once the step/scan subscriptions and the cmd publisher are matched;
-* observation assembly by stamp (learner_guide.md §2), strict tick order;
+  sent once the step subscription and the cmd publisher are matched;
+* one step record per observation (step.md: the fields, then every robot's 8 sector
+  ranges), processed in strict tick order (learner_guide.md §2);
 * the state (learner_guide.md §3) and a simple epsilon-greedy Q-learner of its own
   (its own random stream: not the reference learner's);
 * commands as exact ``TwistStamped`` action effects (cmd.md), stamped with the
@@ -38,7 +39,6 @@ from rclpy.qos import (  # noqa: E402
     QoSProfile,
     ReliabilityPolicy,
 )
-from sensor_msgs.msg import LaserScan  # noqa: E402
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension  # noqa: E402
 
 from boxpush_ros.nodes.launch import executable_path  # noqa: E402
@@ -135,9 +135,8 @@ class ThirdPartyLearner(Node):
         self.decisions = 0
         self.pending = None  # (stamp_sec, stamp_nanosec, trial, episode, step, s, a)
 
-        # observation assembly (learner_guide.md §2)
-        self.steps = {}  # stamp_ns -> data tuple
-        self.scans = {}  # stamp_ns -> ranges
+        # observations by stamp (learner_guide.md §2)
+        self.steps = {}  # stamp_ns -> (17 fields, own 8 ranges)
         self.last_stamp = -1
         self.last_tick = None
 
@@ -157,8 +156,6 @@ class ThirdPartyLearner(Node):
         base = f"/boxpush/robot_{robot_id}"
         self.step_sub = self.create_subscription(
             Float64MultiArray, "/boxpush/step", self._on_step, STEP_QOS)
-        self.scan_sub = self.create_subscription(
-            LaserScan, f"{base}/scan", self._on_scan, STEP_QOS)
         self.cmd_pub = self.create_publisher(TwistStamped, f"{base}/cmd", STEP_QOS)
         self.delta_pub = self.create_publisher(
             Float64MultiArray, f"{base}/q_delta", STEP_QOS)
@@ -172,7 +169,6 @@ class ThirdPartyLearner(Node):
         if self.ready_sent:
             return
         if (self.step_sub.get_publisher_count() >= 1
-                and self.scan_sub.get_publisher_count() >= 1
                 and self.cmd_pub.get_subscription_count() >= 1):
             # single/separate: no q_delta conditions; this learner does not subscribe
             # to its own q_table and has no observers, so no q_table condition.
@@ -183,11 +179,15 @@ class ThirdPartyLearner(Node):
             self.ready_sent = True
             self.ready_timer.cancel()
 
-    # -- receivers (step.md, scan.md receiver rules) -----------------------------
+    # -- receiver (step.md receiver rules) ---------------------------------------
     def _on_step(self, msg):
         d = tuple(msg.data)
-        if (len(d) != 17 or not all(math.isfinite(v) for v in d)
-                or not _is_int(d[0]) or not _is_int(d[1])):
+        if len(d) != 17 + 8 * self.n:
+            self.drops["malformed"] += 1
+            return
+        fields, ranges = d[:17], d[17 + 8 * self.i:17 + 8 * (self.i + 1)]
+        if (not all(math.isfinite(v) for v in fields) or not _is_int(d[0]) or not _is_int(d[1])
+                or not all(v >= 0.0 for v in ranges)):
             self.drops["malformed"] += 1
             return
         stamp = int(d[0]) * 1_000_000_000 + int(d[1])
@@ -197,43 +197,23 @@ class ThirdPartyLearner(Node):
         if stamp in self.steps:
             self.drops["duplicate"] += 1
             return
-        self.steps[stamp] = d
-        self._drain()
-
-    def _on_scan(self, msg):
-        if msg.header.frame_id != self.frame:
-            self.drops["foreign"] += 1
-            return
-        r = list(msg.ranges)
-        if len(r) != 8 or not all(v >= 0.0 for v in r):
-            self.drops["malformed"] += 1
-            return
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if stamp <= self.last_stamp:
-            self.drops["stale"] += 1
-            return
-        if stamp in self.scans:
-            self.drops["duplicate"] += 1
-            return
-        self.scans[stamp] = r
+        self.steps[stamp] = (fields, ranges)
         self._drain()
 
     def _drain(self):
         """Process complete observations in tick order; commands first, then the rest."""
         out_cmds, out_rest = [], []
         while not self.done:
-            complete = sorted(set(self.steps) & set(self.scans))
-            if not complete:
+            if not self.steps:
                 break
-            stamp = complete[0]
-            d = self.steps[stamp]
+            stamp = min(self.steps)
+            d, ranges = self.steps[stamp]
             tick = int(d[S["tick"]])
             if self.last_tick is not None and tick != self.last_tick + 1:
                 # a gap: wait for the late message (learner_guide.md §2)
                 self.tick_gaps += 1
                 break
             del self.steps[stamp]
-            ranges = self.scans.pop(stamp)
             self.last_stamp, self.last_tick = stamp, tick
             self._process(d, ranges, out_cmds, out_rest)
         for m in out_cmds:
@@ -249,7 +229,6 @@ class ThirdPartyLearner(Node):
         if f[S["done"]] == 1.0:
             self.done = True
             self.steps.clear()
-            self.scans.clear()
             return
         trial, episode = int(f[S["trial"]]), int(f[S["episode"]])
         if trial != self.trial:

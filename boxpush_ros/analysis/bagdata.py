@@ -28,6 +28,7 @@ import numpy as np
 from ..bag import BagError, BagReader, deserialize
 from ..core.params import ALGORITHMS, ModelParams
 from ..team import protocol as P
+from ..team.cdr import float64_array_layout
 
 __all__ = ["BagRun", "load_bag", "decode_float64_arrays", "decode_float64_matrix", "is_bag_path"]
 
@@ -78,45 +79,6 @@ class BagRun:
 
 # -- fast Float64MultiArray decoding ------------------------------------------------
 
-def _align(pos: int, n: int) -> int:
-    # CDR alignment is relative to the end of the 4-byte encapsulation header
-    return 4 + (-(-(pos - 4) // n)) * n
-
-
-def _f64_array_layout(buf: bytes) -> Optional[Tuple[int, int, int]]:
-    """(end of the layout and length fields, byte offset of data[0], len(data)) of a
-    little-endian CDR Float64MultiArray whose serialized size is exactly that; None when
-    it is not one (then use rclpy).  The alignment padding between the two offsets is not
-    initialised by the serializer: it is never compared."""
-    try:
-        if len(buf) < 16 or buf[0:2] != b"\x00\x01":
-            return None
-        pos = 4
-        (n_dims,) = struct.unpack_from("<I", buf, pos)
-        pos += 4
-        if n_dims > 64:
-            return None
-        for _ in range(n_dims):
-            pos = _align(pos, 4)
-            (n,) = struct.unpack_from("<I", buf, pos)
-            pos += 4 + n
-            pos = _align(pos, 4)
-            pos += 8                  # size, stride
-        pos = _align(pos, 4)
-        pos += 4                      # data_offset
-        pos = _align(pos, 4)
-        (count,) = struct.unpack_from("<I", buf, pos)
-        pos += 4
-        prefix = pos
-        if count:
-            pos = _align(pos, 8)
-        if pos + 8 * count != len(buf):
-            return None
-        return prefix, pos, count
-    except struct.error:
-        return None
-
-
 def _decode_groups(blobs: List[bytes]):
     """(fast, slow): fast = [(indices, (len(indices), count) float64 matrix)] for messages of
     equal size whose bytes before ``data`` (the layout) equal the group's first message's;
@@ -126,7 +88,7 @@ def _decode_groups(blobs: List[bytes]):
         by_len.setdefault(len(b), []).append(i)
     fast, slow_idx = [], []
     for length, idx in by_len.items():
-        lay = _f64_array_layout(blobs[idx[0]])
+        lay = float64_array_layout(blobs[idx[0]])
         if lay is None or len(idx) < 8:
             slow_idx.extend(idx)
             continue
@@ -161,10 +123,10 @@ def decode_float64_arrays(blobs: List[bytes]) -> List[Optional[np.ndarray]]:
     return out
 
 
-def decode_float64_matrix(blobs: List[bytes], width: int) -> Tuple[np.ndarray, np.ndarray]:
+def decode_float64_matrix(blobs: List[bytes], width: int, groups=None) -> Tuple[np.ndarray, np.ndarray]:
     """(keep mask over blobs, (keep.sum(), width) matrix in blob order) of the messages whose
-    ``data`` has exactly ``width`` values."""
-    fast, slow = _decode_groups(blobs)
+    ``data`` has exactly ``width`` values.  ``groups``: ``_decode_groups(blobs)``, if known."""
+    fast, slow = groups if groups is not None else _decode_groups(blobs)
     n = len(blobs)
     keep = np.zeros(n, dtype=bool)
     full = np.empty((n, width))
@@ -401,18 +363,28 @@ def _load(path: str) -> BagRun:
 
 
 def _decode_steps(blobs, warnings, path):
+    """Step records as a matrix of their STEP_FIELDS columns.
+
+    Current records carry 1-3 robots' ranges after the fields (``P.step_length``);
+    older ones end after the pose (17 values) or before it (13, ``legacy``).  The
+    width most records have wins; the others are counted as malformed.
+    """
     if not blobs:
         return None
     n_full = len(P.STEP_FIELDS)
-    keep, m = decode_float64_matrix(blobs, n_full)
-    legacy = False
-    if not keep.any():
-        keep, m = decode_float64_matrix(blobs, _LEGACY_STEP_LEN)
-        legacy = bool(keep.any())
-        if legacy:
-            m = np.concatenate([m, np.full((m.shape[0], 4), np.nan)], axis=1)
-        else:
-            m = np.zeros((0, n_full))
+    best, groups = None, _decode_groups(blobs)
+    for width in (*(P.step_length(k) for k in (3, 1, 2)), n_full, _LEGACY_STEP_LEN):
+        keep, m = decode_float64_matrix(blobs, width, groups)
+        if best is None or keep.sum() > best[1].sum():
+            best = (width, keep, m)
+    width, keep, m = best
+    legacy = width == _LEGACY_STEP_LEN and bool(keep.any())
+    if legacy:
+        m = np.concatenate([m, np.full((m.shape[0], 4), np.nan)], axis=1)
+    elif keep.any():
+        m = np.ascontiguousarray(m[:, :n_full])
+    else:
+        m = np.zeros((0, n_full))
     bad = int((~keep).sum())
     if bad:
         warnings.append(f"{path}: {bad} step record(s) with a wrong length or undecodable, ignored")

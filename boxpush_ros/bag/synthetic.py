@@ -38,6 +38,7 @@ def record_team_bag(path, params, algorithm, trials=1, base_seed=0, *, max_ticks
 
     from ..nodes.learner import snapshot_message
     from ..nodes.scene import scene_markers
+    from ..nodes.world_sim import step_message
 
     def labelled(label, values):
         msg = Float64MultiArray()
@@ -84,7 +85,8 @@ def record_team_bag(path, params, algorithm, trials=1, base_seed=0, *, max_ticks
             s.angle_max = 7 * s.angle_increment
             s.range_max = float(params.sensing_radius)
             scans.append(s)
-        step_msg = labelled(",".join(step_fields), [0.0] * len(step_fields))
+        step_msg = labelled(",".join(step_fields), [0.0] * len(step_fields)) if legacy_step \
+            else step_message(n)
         cmd = TwistStamped()
         queue = []
 
@@ -103,11 +105,11 @@ def record_team_bag(path, params, algorithm, trials=1, base_seed=0, *, max_ticks
                     scans[i].header.stamp.sec, scans[i].header.stamp.nanosec = sec, nsec
                     scans[i].ranges = array.array("f", o.ranges[i].tolist())
                     put(P.robot_topic(i, "scan"), scans[i])
-            step_msg.data = array.array("d", P.pack(step_fields, o.step))
+            step_msg.data = array.array("d", P.pack(step_fields, o.step) if legacy_step
+                                        else P.pack_step(o.step, o.ranges))
             put(P.STEP_TOPIC, step_msg)
             for i in range(n):
-                queue.append((i, "step", (o.stamp_ns, [o.step[f] for f in P.STEP_FIELDS])))
-                queue.append((i, "scan", (o.stamp_ns, o.ranges[i])))
+                queue.append((i, "step", (o.stamp_ns, P.pack_step(o.step, o.ranges))))
 
         def publish_scene():
             from builtin_interfaces.msg import Time
@@ -123,8 +125,6 @@ def record_team_bag(path, params, algorithm, trials=1, base_seed=0, *, max_ticks
             learner = learners[dest]
             if kind == "step":
                 learner.on_step(value)
-            elif kind == "scan":
-                learner.on_scan(key, P.robot_frame(dest), value)
             else:
                 learner.on_delta(key, value)
             for msg in learner.poll():

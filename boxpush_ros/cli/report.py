@@ -350,7 +350,7 @@ def write_report(path, *, cfg, params, claims, ros, study, ablation_rows, ros_fi
                  walls, reproduce_cmd, rules, diag_lines, notes, equivalence) -> None:
     from ..analysis.report import SETTLING_DEFINITION, write_text
     from ..core.params import ModelParams
-    from ..results import _json_safe, versions
+    from ..results import versions
 
     L = []
     n = study.n_trials

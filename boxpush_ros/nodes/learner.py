@@ -3,15 +3,14 @@
     ros2 run boxpush_ros learner --ros-args -p robot_id:=1 -p algorithm:=cooperative \
         --params-file config/paper.yaml
 
-Subscribes to the world's step record (which carries the box pose) and its own scan; publishes its push
-command, a Q-delta after each update and a Q-table snapshot at each episode end
+Subscribes to the world's step record (which carries the box pose and the robots'
+sector ranges: one message per observation); publishes its push command, a Q-delta after each update and a Q-table snapshot at each episode end
 (transient local, so a restarted learner catches up).  The logic is
 :class:`boxpush_ros.team.learner.LearnerCore`; this node only moves messages.
 """
 
 from __future__ import annotations
 
-import array
 import os
 
 import numpy as np
@@ -19,17 +18,16 @@ from geometry_msgs.msg import TwistStamped
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
-from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from ..core.state import N_STATES
 from ..core.world import N_ACTIONS
+from ..team import cdr
 from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from . import qos
 from .ros_params import declare_team_parameters, descriptor, model_params_from_node
 from .runner import spin_node
-from .world_sim import labelled_array
 
 DESCRIPTION = "One robot's Q-learning node (single, separate, shared or cooperative)."
 
@@ -101,13 +99,13 @@ class LearnerNode(Node):
         self.table_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_table"),
                                                qos.LATCHED_QOS)
         self.ready_pub = self.create_publisher(Header, P.robot_topic(me, "ready"), qos.LATCHED_QOS)
-        self.world_subs = [
-            self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step, qos.STEP_QOS),
-            self.create_subscription(LaserScan, P.robot_topic(me, "scan"), self.on_scan,
-                                     qos.STEP_QOS)]
+        # Step records and peers' deltas arrive raw (CDR bytes) and are read with
+        # team.cdr: an rclpy message object per delivery would cost more than the logic.
+        self.world_subs = [self.create_subscription(
+            Float64MultiArray, P.STEP_TOPIC, self.on_step, qos.STEP_QOS, raw=True)]
         self.peer_subs = [self.create_subscription(
             Float64MultiArray, P.robot_topic(j, "q_delta"),
-            lambda msg, j=j: self.on_delta(j, msg), qos.STEP_QOS) for j in self.peers]
+            lambda data, j=j: self.on_delta(j, data), qos.STEP_QOS, raw=True) for j in self.peers]
         # A restarted learner takes its own last snapshot; a shared replica a peer's.
         for j in ([me] + (self.peers if self.core.shared else [])):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
@@ -115,7 +113,9 @@ class LearnerNode(Node):
         # Reused for every send: building rclpy messages costs more than sending them.
         self.cmd_msg = TwistStamped()
         self.cmd_msg.header.frame_id = P.robot_frame(me)
-        self.delta_msg = labelled_array(",".join(P.DELTA_FIELDS), [0.0] * len(P.DELTA_FIELDS))
+        n_delta = len(P.DELTA_FIELDS)
+        self.delta_encoder = cdr.Float64ArrayEncoder([(",".join(P.DELTA_FIELDS), n_delta, n_delta)],
+                                                     n_delta)
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.get_logger().info(f"robot {me} ({algorithm}) waiting for the world and its peers")
 
@@ -140,17 +140,20 @@ class LearnerNode(Node):
             self.get_logger().info(f"robot {self.robot_id} ({self.core.algorithm}) ready")
 
     # --- inputs -----------------------------------------------------------------------
-    def on_step(self, msg):
-        self.core.on_step(msg.data)
+    def on_step(self, data: bytes):
+        values = cdr.float64_array_values(data)
+        if values is None:
+            self.core.dropped["malformed"] += 1
+        else:
+            self.core.on_step(values)
         self.pump()
 
-    def on_scan(self, msg):
-        s = msg.header.stamp
-        self.core.on_scan(P.stamp_ns(s.sec, s.nanosec), msg.header.frame_id, msg.ranges)
-        self.pump()
-
-    def on_delta(self, robot, msg):
-        self.core.on_delta(robot, msg.data)
+    def on_delta(self, robot, data: bytes):
+        values = cdr.float64_array_values(data)
+        if values is None:
+            self.core.dropped["malformed"] += 1
+        else:
+            self.core.on_delta(robot, values)
         self.pump()
 
     def on_table(self, robot, msg):
@@ -180,8 +183,7 @@ class LearnerNode(Node):
                 msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = out.effect
                 self.cmd_pub.publish(msg)
             elif isinstance(out, Delta):
-                self.delta_msg.data = array.array("d", P.pack(P.DELTA_FIELDS, out.fields))
-                self.delta_pub.publish(self.delta_msg)
+                self.delta_pub.publish(self.delta_encoder.encode(P.pack(P.DELTA_FIELDS, out.fields)))
             elif isinstance(out, Snapshot):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),

@@ -4,8 +4,9 @@
         --params-file config/paper.yaml
 
 Waits for every learner's ``ready``, then runs lockstep: publish the step's
-observation (box pose, one scan per robot, step record, /clock), collect the
-acting robots' commands, apply them, repeat; an episode summary at each episode end.
+observation (the step record, which is all a learner needs, then /clock, box pose and
+one scan per robot for tools), collect the acting robots' commands, apply them,
+repeat; an episode summary at each episode end.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import os
 import time
 from collections import Counter
 
-from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -29,6 +29,8 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
 from ..bag import BagError, BagWriter
+from ..core.state import N_SECTORS
+from ..team import cdr
 from ..team import protocol as P
 from ..team.world_sim import WorldSim
 from . import qos, scene
@@ -44,6 +46,21 @@ def labelled_array(label: str, values) -> Float64MultiArray:
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=len(values))]
     msg.data = values
+    return msg
+
+
+def step_layout(n_robots: int) -> list:
+    """layout.dim of a step record, (label, size, stride): the fields, then the ranges."""
+    n_fields = len(P.STEP_FIELDS)
+    return [(",".join(P.STEP_FIELDS), n_fields, n_fields), (P.RANGES_LABEL, n_robots, N_SECTORS)]
+
+
+def step_message(n_robots: int) -> Float64MultiArray:
+    """An all-zero step record as an rclpy message."""
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
+                      for label, size, stride in step_layout(n_robots)]
+    msg.data = array.array("d", [0.0] * P.step_length(n_robots))
     return msg
 
 
@@ -94,8 +111,10 @@ class WorldSimNode(Node):
         self.scan_pubs = [self.create_publisher(LaserScan, P.robot_topic(i, "scan"), qos.STEP_QOS)
                           for i in range(self.n_robots)]
         for i in range(self.n_robots):
+            # raw: the command's four fields are read from its CDR bytes (team.cdr)
             self.create_subscription(TwistStamped, P.robot_topic(i, "cmd"),
-                                     lambda msg, i=i: self.on_cmd(i, msg), qos.STEP_QOS)
+                                     lambda data, i=i: self.on_cmd(i, data), qos.STEP_QOS,
+                                     raw=True)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
                                      lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
         self.bag = None
@@ -123,25 +142,27 @@ class WorldSimNode(Node):
         if self.started or len(self.ready_robots) < self.n_robots:
             return
         if (self.step_pub.get_subscription_count() < self.n_robots
-                or any(p.get_subscription_count() < 1 for p in self.scan_pubs)
                 or self.episode_pub.get_subscription_count() < self.observers):
             return
         self.started = True
         self.get_logger().info("all learners ready: starting")
         self.publish_observation()
 
-    def on_cmd(self, robot: int, msg: TwistStamped):
-        self._record(P.robot_topic(robot, "cmd"), msg)
-        if P.parse_robot_frame(msg.header.frame_id) != robot:
+    def on_cmd(self, robot: int, data: bytes):
+        self._record(P.robot_topic(robot, "cmd"), data)
+        fields = cdr.twist_stamped_fields(data)
+        if fields is None:
+            self.dropped["malformed"] += 1
+            return
+        sec, nanosec, frame, tx, ty, rot = fields
+        if P.parse_robot_frame(frame) != robot:
             self.dropped["foreign"] += 1
             return
         if not self.started or self.world.done:
             self.dropped["stale"] += 1
             return
-        t = msg.twist
-        action = self.world.action_of_effect(t.linear.x, t.linear.y, t.angular.z)
-        status = self.world.submit(robot, P.stamp_ns(msg.header.stamp.sec, msg.header.stamp.nanosec),
-                                   action)
+        action = self.world.action_of_effect(tx, ty, rot)
+        status = self.world.submit(robot, P.stamp_ns(sec, nanosec), action)
         if status != "ok":
             self.dropped[status] += 1
             self.get_logger().warn(f"dropped robot {robot}'s command: {status} "
@@ -200,19 +221,16 @@ class WorldSimNode(Node):
                 self.finished.set_result(0)
 
     def _make_messages(self):
-        """Messages reused every tick: building rclpy messages costs more than sending them."""
-        self.clock_msg = Clock()
-        self.pose_msg = PoseStamped()
-        self.pose_msg.header.frame_id = P.WORLD_FRAME
-        self.scan_msgs = []
-        for i in range(self.n_robots):
-            scan = LaserScan()
-            scan.header.frame_id = P.robot_frame(i)
-            scan.angle_min, scan.angle_increment = 0.0, 2.0 * math.pi / 8
-            scan.angle_max = scan.angle_min + 7 * scan.angle_increment
-            scan.range_min, scan.range_max = 0.0, float(self.world.params.sensing_radius)
-            self.scan_msgs.append(scan)
-        self.step_msg = labelled_array(",".join(P.STEP_FIELDS), [0.0] * len(P.STEP_FIELDS))
+        """Encoders of the per-tick messages: building rclpy messages costs more than
+        sending them, so the world publishes serialized bytes (boxpush_ros.team.cdr)."""
+        self.pose_encoder = cdr.PoseStampedEncoder(P.WORLD_FRAME)
+        increment = 2.0 * math.pi / N_SECTORS
+        self.scan_encoders = [
+            cdr.LaserScanEncoder(P.robot_frame(i), N_SECTORS, 0.0, (N_SECTORS - 1) * increment,
+                                 increment, 0.0, float(self.world.params.sensing_radius))
+            for i in range(self.n_robots)]
+        self.step_encoder = cdr.Float64ArrayEncoder(step_layout(self.n_robots),
+                                                    P.step_length(self.n_robots))
 
     def _finish_recording(self):
         """Exit once the learners' last snapshots are in the bag (or after 5 s)."""
@@ -225,23 +243,18 @@ class WorldSimNode(Node):
 
     def publish_observation(self):
         o = self.world.observation()
-        sec, nsec = P.split_stamp(o.stamp_ns)
-        stamp = Time(sec=sec, nanosec=nsec)
-        self.clock_msg.clock = stamp
-        self._send(self.clock_pub, P.CLOCK_TOPIC, self.clock_msg)
-        pose = self.pose_msg
-        pose.header.stamp = stamp
-        pose.pose.position.x, pose.pose.position.y = o.pose[0], o.pose[1]
-        pose.pose.orientation.z, pose.pose.orientation.w = o.pose[2], o.pose[3]
-        self._send(self.pose_pub, P.BOX_POSE_TOPIC, pose)
-        for i, pub in enumerate(self.scan_pubs):
-            scan = self.scan_msgs[i]
-            scan.header.stamp = stamp
-            scan.ranges = array.array("f", o.ranges[i].tolist())  # the setter's fast path
-            self._send(pub, P.robot_topic(i, "scan"), scan)
-        self.step_msg.data = array.array("d", P.pack(P.STEP_FIELDS, o.step))
-        self._send(self.step_pub, P.STEP_TOPIC, self.step_msg)
+        # The step record first: it is what the learners wait for.
+        data = self.step_encoder.encode(P.pack_step(o.step, o.ranges))
+        self.step_pub.publish(data)
+        self._record(P.STEP_TOPIC, data)
         self.last_publish = time.monotonic()
+        sec, nsec = P.split_stamp(o.stamp_ns)
+        self._send_to_tools(self.clock_pub, P.CLOCK_TOPIC, cdr.clock_bytes, sec, nsec)
+        self._send_to_tools(self.pose_pub, P.BOX_POSE_TOPIC, self.pose_encoder.encode,
+                            sec, nsec, *o.pose)
+        for i, pub in enumerate(self.scan_pubs):
+            self._send_to_tools(pub, P.robot_topic(i, "scan"), self.scan_encoders[i].encode,
+                                sec, nsec, o.ranges[i].tolist())
 
     def publish_scene(self):
         self._send(self.scene_pub, P.SCENE_TOPIC,
@@ -267,21 +280,21 @@ class WorldSimNode(Node):
             for leaf, kind, profile in (("q_delta", Float64MultiArray, qos.STEP_QOS),
                                         ("q_table", Float64MultiArray, qos.LATCHED_QOS)):
                 topic = P.robot_topic(i, leaf)
-                self.create_subscription(kind, topic, self._recorder(topic, i), profile)
+                self.create_subscription(kind, topic, self._recorder(topic, i), profile, raw=True)
 
     def _recorder(self, topic, robot):
-        # one-argument callbacks: rclpy's EventsExecutor rejects (msg, info) callbacks
-        def write(msg):
-            self._record(topic, msg)
+        def write(data: bytes):
+            self._record(topic, data)
             if topic.endswith("/q_table"):
                 self.tables_recorded[robot] = self.tables_recorded.get(robot, 0) + 1
         return write
 
-    def _record(self, topic, msg):
-        """A received message into the bag, stamped with its receive time."""
+    def _record(self, topic, data):
+        """Serialized bytes (received or sent) into the bag, stamped with the time now."""
         if self.bag is not None:
             now = time.time_ns()
-            self.bag.write(topic, serialize_message(msg), now, now)
+            self.bag.write(topic, data if isinstance(data, bytes) else serialize_message(data),
+                           now, now)
 
     def _send(self, pub, topic, msg):
         if self.bag is None:
@@ -289,8 +302,18 @@ class WorldSimNode(Node):
             return
         data = serialize_message(msg)
         pub.publish(data)
-        now = time.time_ns()
-        self.bag.write(topic, data, now, now)
+        self._record(topic, data)
+
+    def _send_to_tools(self, pub, topic, encode, *fields):
+        """A topic no learner needs: built, published and recorded only when somebody
+        listens or the world records (a publish costs ~30 us even without a reader)."""
+        listened = pub.get_subscription_count() > 0
+        if self.bag is None and not listened:
+            return
+        data = encode(*fields)
+        self._record(topic, data)
+        if listened:
+            pub.publish(data)
 
     def destroy_node(self):
         if self.bag is not None:

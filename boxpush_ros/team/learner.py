@@ -1,8 +1,7 @@
 """LearnerCore: one robot's side of the distributed run, without rclpy.
 
-It is fed the world's messages (the step record, with the box pose, and its own scan)
-and its peers'
-Q-deltas, in any order and with duplicates or strays, and emits what the robot
+It is fed the world's step records (each with the box pose and the robots' sector
+ranges: one message per observation) and its peers' Q-deltas, in any order and with duplicates or strays, and emits what the robot
 sends: push commands, Q-deltas and Q-table snapshots.  Observations are processed
 strictly in tick order, and an update waits until the peer values it depends on
 have arrived, which keeps the run deterministic and equal to the headless engine:
@@ -71,7 +70,7 @@ class LearnerCore:
         self.key = 0
         self.last_stamp = -1
         self.last_tick = None   # ticks are consecutive: a gap means a message is late
-        self._obs = {}          # stamp -> {"step": dict, "scan": ndarray}
+        self._obs = {}          # stamp -> (step fields, own ranges)
         self._deltas = {}       # (trial, episode, step) -> {robot: fields}
         self._pending = None    # (stamp, step, s, a) of my last action
         self._stage = None      # progress through the observation being processed
@@ -84,24 +83,19 @@ class LearnerCore:
 
     # --- inputs -------------------------------------------------------------------
     def on_step(self, data):
+        """A step record: the observation of one tick."""
         try:
-            f = P.unpack(P.STEP_FIELDS, data, "step")
+            f, ranges = P.unpack_step(data, self.spec.n_robots, self.robot_id)
             stamp = P.stamp_ns(P.as_int(f, "stamp_sec"), P.as_int(f, "stamp_nanosec"))
         except P.MessageError:
             self.dropped["malformed"] += 1
             return
-        self._store(stamp, "step", f)
-
-    def on_scan(self, stamp: int, frame_id: str, ranges):
-        if P.parse_robot_frame(frame_id) != self.robot_id:
-            self.dropped["foreign"] += 1
-            return
-        try:
-            r = P.validate_scan(ranges)
-        except P.MessageError:
-            self.dropped["malformed"] += 1
-            return
-        self._store(stamp, "scan", r)
+        if stamp <= self.last_stamp:
+            self.dropped["stale"] += 1
+        elif stamp in self._obs:
+            self.dropped["duplicate"] += 1
+        else:
+            self._obs[stamp] = (f, ranges)
 
     def on_delta(self, topic_robot: int, data):
         """A peer's Q-delta, received on robot ``topic_robot``'s topic."""
@@ -157,16 +151,6 @@ class LearnerCore:
         self.decisions = int(header["decisions"])
         self.key = self._stream_key(self.trial)
 
-    def _store(self, stamp, kind, value):
-        if stamp <= self.last_stamp:
-            self.dropped["stale"] += 1
-            return
-        slot = self._obs.setdefault(stamp, {})
-        if kind in slot:
-            self.dropped["duplicate"] += 1
-            return
-        slot[kind] = value
-
     # --- processing -----------------------------------------------------------------
     def poll(self) -> list:
         """Process every observation that can be processed now; return outgoing messages."""
@@ -174,19 +158,18 @@ class LearnerCore:
         while not self.done and self._obs:
             stamp = min(self._obs)
             obs = self._obs[stamp]
-            if len(obs) < 2 or (self.last_tick is not None
-                                and obs["step"]["tick"] != self.last_tick + 1):
-                break  # incomplete, or an earlier tick is still on its way
+            if self.last_tick is not None and obs[0]["tick"] != self.last_tick + 1:
+                break  # an earlier tick is still on its way
             if not self._process(stamp, obs, out):
                 break  # waiting for peers' deltas
             del self._obs[stamp]
             self.last_stamp = stamp
-            self.last_tick = obs["step"]["tick"]
+            self.last_tick = obs[0]["tick"]
             self._stage = None
         return out
 
     def _process(self, stamp, obs, out) -> bool:
-        f = obs["step"]
+        f, ranges = obs
         if f["done"]:
             self.done = True
             return True
@@ -199,7 +182,7 @@ class LearnerCore:
             self._step = step
             x, y, qz, qw = f["x"], f["y"], f["qz"], f["qw"]
             theta = state.theta_bits(x, y, qz, qw, self.c.goal_x, self.c.goal_y)
-            self._s_now = state.encode_state(theta, state.sector_code_from_ranges(obs["scan"]))
+            self._s_now = state.encode_state(theta, state.sector_code_from_ranges(ranges))
             self._stage = "transition"
         learning = f["phase"] == P.PHASE_TRAIN or self.params.eval_learn
         if self._stage == "transition":

@@ -30,8 +30,7 @@ def run_loopback(params, algorithm, trials=1, base_seed=0, interleave: random.Ra
     def publish_observation():
         o = world.observation()
         for i in range(len(learners)):
-            queue.append((i, "step", (o.stamp_ns, [o.step[f] for f in P.STEP_FIELDS])))
-            queue.append((i, "scan", (o.stamp_ns, o.ranges[i])))
+            queue.append((i, "step", (o.stamp_ns, P.pack_step(o.step, o.ranges))))
 
     def take():
         if interleave is None:
@@ -49,8 +48,6 @@ def run_loopback(params, algorithm, trials=1, base_seed=0, interleave: random.Ra
             learner = learners[dest]
             if kind == "step":
                 learner.on_step(value)
-            elif kind == "scan":
-                learner.on_scan(key, P.robot_frame(dest), value)
             elif kind == "delta":
                 learner.on_delta(key, value)
         learner = learners[item[0]]

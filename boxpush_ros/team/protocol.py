@@ -44,11 +44,13 @@ def parse_robot_frame(frame: str):
         return None
 
 
-# The step record repeats the box pose (as on box_pose) so that a learner needs two
-# messages per step, not three: across processes each delivery costs ~0.1 ms.
+# The step record repeats the box pose (as on box_pose) and, after its fields, every
+# robot's sector ranges (as on its scan), so that a learner needs one message per
+# step, not three: across processes each delivery costs ~0.1 ms.
 STEP_FIELDS = ("stamp_sec", "stamp_nanosec", "tick", "trial", "episode", "step", "phase",
                "acting_robot", "reward", "collided", "reached_goal", "episode_over", "done",
                "x", "y", "qz", "qw")
+RANGES_LABEL = "sector_ranges"  # layout.dim[1] of a step record: n_robots x N_SECTORS
 DELTA_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "episode", "step", "robot", "state",
                 "action", "next_state", "reward", "terminal", "value")
 EPISODE_FIELDS = ("trial", "episode", "phase", "iterations", "rounds", "reached_goal",
@@ -85,6 +87,27 @@ def unpack(fields, data, what: str) -> dict:
     if bad:
         raise MessageError(f"{what}: NaN or inf in {', '.join(bad)}")
     return out
+
+
+def step_length(n_robots: int) -> int:
+    """Values in a step record: the fields, then N_SECTORS ranges per robot."""
+    return len(STEP_FIELDS) + n_robots * N_SECTORS
+
+
+def pack_step(values: dict, ranges) -> list:
+    """A step record's data: STEP_FIELDS, then the (n_robots, 8) ranges robot-major."""
+    return pack(STEP_FIELDS, values) + [float(v) for v in np.ravel(ranges)]
+
+
+def unpack_step(data, n_robots: int, robot: int):
+    """(field dict, robot's 8 ranges) of a step record; MessageError when malformed."""
+    if len(data) != step_length(n_robots):
+        raise MessageError(f"step: expected {step_length(n_robots)} values ({len(STEP_FIELDS)} "
+                           f"fields + {n_robots} x {N_SECTORS} ranges), got {len(data)}")
+    n = len(STEP_FIELDS)
+    fields = unpack(STEP_FIELDS, data[:n], "step")
+    first = n + robot * N_SECTORS
+    return fields, validate_scan(data[first:first + N_SECTORS])
 
 
 def as_int(values: dict, name: str) -> int:
@@ -124,11 +147,12 @@ def unpack_snapshot(data, expected_tables: int | None = None):
 
 
 def validate_scan(ranges) -> list:
+    """8 sector ranges, each >= 0 (+inf = empty sector); MessageError otherwise."""
     r = [float(v) for v in ranges]
     if len(r) != N_SECTORS:
-        raise MessageError(f"scan: expected {N_SECTORS} ranges, got {len(r)}")
+        raise MessageError(f"ranges: expected {N_SECTORS}, got {len(r)}")
     if any(not v >= 0.0 for v in r):   # NaN fails the comparison too
-        raise MessageError("scan: NaN or negative range")
+        raise MessageError("ranges: NaN or negative range")
     return r
 
 

@@ -1,0 +1,155 @@
+"""The CDR bytes of the team's messages, without rclpy.
+
+A learner or the world handles several messages per tick; converting each one to an
+rclpy message object (and back) costs more than the logic it feeds.  So the nodes
+subscribe raw and read the few fields they need straight from the serialized bytes,
+and publish records as bytes built from a fixed prefix.  Little-endian CDR
+(encapsulation ``00 01``) as Fast DDS writes it; alignment is relative to the end of
+the 4-byte encapsulation header.  Anything that does not parse returns None, and the
+caller counts the message as malformed.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Optional, Tuple
+
+_HEADER = b"\x00\x01\x00\x00"   # CDR little endian, no options
+
+
+def _align(pos: int, n: int) -> int:
+    return 4 + (-(-(pos - 4) // n)) * n
+
+
+def float64_array_layout(buf: bytes) -> Optional[Tuple[int, int, int]]:
+    """(end of the layout and length fields, byte offset of data[0], len(data)) of a
+    ``std_msgs/Float64MultiArray`` whose serialized size is exactly that; None when it
+    is not one.  The alignment padding between the two offsets is not initialised by
+    the serializer: it is never compared."""
+    try:
+        if len(buf) < 16 or buf[0:2] != b"\x00\x01":
+            return None
+        pos = 4
+        (n_dims,) = struct.unpack_from("<I", buf, pos)
+        pos += 4
+        if n_dims > 64:
+            return None
+        for _ in range(n_dims):
+            pos = _align(pos, 4)
+            (n,) = struct.unpack_from("<I", buf, pos)
+            pos += 4 + n
+            pos = _align(pos, 4)
+            pos += 8                  # size, stride
+        pos = _align(pos, 4)
+        pos += 4                      # data_offset
+        pos = _align(pos, 4)
+        (count,) = struct.unpack_from("<I", buf, pos)
+        pos += 4
+        prefix = pos
+        pos = _align(pos, 8)
+        if pos + 8 * count != len(buf) and not (count == 0 and prefix == len(buf)):
+            return None
+        return prefix, pos, count
+    except struct.error:
+        return None
+
+
+def float64_array_values(buf: bytes) -> Optional[tuple]:
+    """``data`` of a serialized Float64MultiArray as a tuple of floats, or None."""
+    layout = float64_array_layout(buf)
+    if layout is None:
+        return None
+    _, start, count = layout
+    return struct.unpack_from(f"<{count}d", buf, start)
+
+
+def float64_array_prefix(dims, count: int) -> bytes:
+    """The bytes before ``data[0]`` of a Float64MultiArray with layout ``dims``
+    ((label, size, stride), ...), ``data_offset`` 0 and ``count`` values."""
+    out = bytearray(_HEADER)
+    out += struct.pack("<I", len(dims))
+    for label, size, stride in dims:
+        text = label.encode() + b"\x00"
+        out += struct.pack("<I", len(text)) + text
+        out += b"\x00" * (_align(len(out), 4) - len(out))
+        out += struct.pack("<II", size, stride)
+    out += struct.pack("<II", 0, count)            # data_offset, len(data)
+    out += b"\x00" * (_align(len(out), 8) - len(out))  # as Fast CDR aligns, even for 0
+    return bytes(out)
+
+
+class Float64ArrayEncoder:
+    """Serialized Float64MultiArray records of one fixed layout and length."""
+
+    def __init__(self, dims, count: int):
+        self.count = count
+        self.prefix = float64_array_prefix(dims, count)
+        self._pack = struct.Struct(f"<{count}d").pack
+
+    def encode(self, values) -> bytes:
+        return self.prefix + self._pack(*values)
+
+
+def twist_stamped_fields(buf: bytes) -> Optional[tuple]:
+    """(stamp sec, stamp nanosec, frame_id, linear.x, linear.y, angular.z) of a
+    serialized ``geometry_msgs/TwistStamped``, or None."""
+    try:
+        if buf[0:2] != b"\x00\x01":
+            return None
+        sec, nanosec, n = struct.unpack_from("<iII", buf, 4)
+        pos = 16 + n
+        if n < 1 or buf[pos - 1] != 0:
+            return None
+        frame = buf[16:pos - 1].decode()
+        pos = _align(pos, 8)
+        if pos + 48 != len(buf):
+            return None
+        lx, ly, _lz, _ax, _ay, az = struct.unpack_from("<6d", buf, pos)
+        return sec, nanosec, frame, lx, ly, az
+    except (struct.error, UnicodeDecodeError):
+        return None
+
+
+def _header_prefix(frame_id: str) -> Tuple[bytes, int]:
+    """(bytes of std_msgs/Header's frame_id after the stamp, end offset): the stamp
+    (8 bytes) goes between the encapsulation header and these."""
+    text = frame_id.encode() + b"\x00"
+    return struct.pack("<I", len(text)) + text, 4 + 8 + 4 + len(text)
+
+
+def clock_bytes(sec: int, nanosec: int) -> bytes:
+    """A serialized ``rosgraph_msgs/Clock``."""
+    return _HEADER + struct.pack("<iI", sec, nanosec)
+
+
+class PoseStampedEncoder:
+    """Serialized ``geometry_msgs/PoseStamped`` of one frame: a planar pose (x, y, and
+    the heading as the quaternion (0, 0, qz, qw)); z and the other components are 0."""
+
+    def __init__(self, frame_id: str):
+        frame, end = _header_prefix(frame_id)
+        self._frame = frame + b"\x00" * (_align(end, 8) - end)
+        self._pack = struct.Struct("<iI").pack
+        self._pose = struct.Struct("<7d").pack
+
+    def encode(self, sec: int, nanosec: int, x: float, y: float, qz: float, qw: float) -> bytes:
+        return (_HEADER + self._pack(sec, nanosec) + self._frame
+                + self._pose(x, y, 0.0, 0.0, 0.0, qz, qw))
+
+
+class LaserScanEncoder:
+    """Serialized ``sensor_msgs/LaserScan`` of one frame and fixed beam geometry, with
+    ``n`` ranges (float32), no intensities, time_increment and scan_time 0."""
+
+    def __init__(self, frame_id: str, n: int, angle_min: float, angle_max: float,
+                 angle_increment: float, range_min: float, range_max: float):
+        frame, end = _header_prefix(frame_id)
+        pad = _align(end, 4) - end
+        self._middle = (frame + b"\x00" * pad
+                        + struct.pack("<7fI", angle_min, angle_max, angle_increment, 0.0, 0.0,
+                                      range_min, range_max, n))
+        self._stamp = struct.Struct("<iI").pack
+        self._ranges = struct.Struct(f"<{n}fI").pack   # the ranges, then len(intensities) = 0
+
+    def encode(self, sec: int, nanosec: int, ranges) -> bytes:
+        return _HEADER + self._stamp(sec, nanosec) + self._middle + self._ranges(*ranges, 0)

@@ -1,0 +1,112 @@
+"""The hand-rolled CDR of the team's records equals rclpy's serializer, both ways."""
+import array
+import math
+
+import pytest
+
+from boxpush_ros.team import cdr
+from boxpush_ros.team import protocol as P
+
+rclpy = pytest.importorskip("rclpy")
+from geometry_msgs.msg import TwistStamped  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
+
+
+def _array(dims, values):
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=l, size=s, stride=t) for l, s, t in dims]
+    msg.data = array.array("d", values)
+    return msg
+
+
+@pytest.mark.parametrize("dims,count", [
+    ([(",".join(P.STEP_FIELDS), 17, 17), (P.RANGES_LABEL, 3, 8)], P.step_length(3)),
+    ([(",".join(P.DELTA_FIELDS), 12, 12)], 12),
+    ([("a", 1, 1)], 1),              # label length 2: padding after the string
+    ([("abc", 5, 5)], 5),            # label length 4: none
+    ([], 3),                         # no dims at all
+    ([("x", 0, 0)], 0),              # no data
+])
+def test_encoder_is_byte_identical_to_rclpy(dims, count):
+    values = [k * 0.5 - 3.0 for k in range(count)]
+    if count > 2:
+        values[1] = math.inf
+    mine = cdr.Float64ArrayEncoder(dims, count).encode(values)
+    theirs = serialize_message(_array(dims, values))
+    # Byte-equal but for alignment padding (after strings, before data[0]), which rclpy
+    # leaves uninitialised: so equal lengths, equal data bytes and equal decoded messages.
+    end_of_count, start, n = cdr.float64_array_layout(theirs)
+    assert (n, len(mine)) == (count, len(theirs))
+    assert mine[start:] == theirs[start:]
+    assert cdr.float64_array_layout(mine) == (end_of_count, start, n)
+    back = deserialize_message(mine, Float64MultiArray)
+    assert [(d.label, d.size, d.stride) for d in back.layout.dim] == [tuple(d) for d in dims]
+    assert back.layout.data_offset == 0
+    assert cdr.float64_array_values(theirs) == tuple(values)
+    assert list(deserialize_message(mine, Float64MultiArray).data) == values
+
+
+def test_malformed_arrays_are_none():
+    good = serialize_message(_array([("ab", 2, 2)], [1.0, 2.0]))
+    assert cdr.float64_array_values(good[:-1]) is None        # truncated
+    assert cdr.float64_array_values(good + b"\0" * 8) is None  # trailing bytes
+    assert cdr.float64_array_values(b"\x01\x00" + good[2:]) is None  # big endian / not CDR LE
+    assert cdr.float64_array_values(b"") is None
+    assert cdr.float64_array_values(serialize_message(TwistStamped())) is None
+
+
+@pytest.mark.parametrize("frame", ["robot_0", "robot_12", "", "abc"])
+def test_twist_stamped_fields(frame):
+    msg = TwistStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 7, 123456789
+    msg.header.frame_id = frame
+    msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = -10.0, 2.5, 0.1745
+    msg.twist.linear.z, msg.twist.angular.x = 99.0, 98.0          # unused fields
+    buf = serialize_message(msg)
+    assert cdr.twist_stamped_fields(buf) == (7, 123456789, frame, -10.0, 2.5, 0.1745)
+    assert cdr.twist_stamped_fields(buf[:-8]) is None
+    assert cdr.twist_stamped_fields(serialize_message(_array([], [1.0] * 3))) is None
+
+
+@pytest.mark.parametrize("frame", ["world", "robot_0", "abc", ""])
+def test_pose_stamped_encoder(frame):
+    from geometry_msgs.msg import PoseStamped
+    mine = cdr.PoseStampedEncoder(frame).encode(3, 400000000, 318.5, -88.25, -0.17, 0.98)
+    msg = PoseStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 3, 400000000
+    msg.header.frame_id = frame
+    msg.pose.position.x, msg.pose.position.y = 318.5, -88.25
+    msg.pose.orientation.z, msg.pose.orientation.w = -0.17, 0.98
+    theirs = serialize_message(msg)
+    assert len(mine) == len(theirs)
+    assert mine[-56:] == theirs[-56:]                 # the 7 doubles, after any padding
+    back = deserialize_message(mine, PoseStamped)
+    assert back == msg
+
+
+@pytest.mark.parametrize("frame", ["robot_0", "robot_12", "ab", ""])
+def test_laser_scan_encoder(frame):
+    from sensor_msgs.msg import LaserScan
+    ranges = [1.5, math.inf, 0.0, 96.484375, math.inf, 3.25, math.inf, 7.0]
+    inc = 2.0 * math.pi / 8
+    mine = cdr.LaserScanEncoder(frame, 8, 0.0, 7 * inc, inc, 0.0, 100.0).encode(13, 5, ranges)
+    msg = LaserScan()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 13, 5
+    msg.header.frame_id = frame
+    msg.angle_min, msg.angle_increment, msg.angle_max = 0.0, inc, 7 * inc
+    msg.range_min, msg.range_max = 0.0, 100.0
+    msg.ranges = array.array("f", ranges)
+    theirs = serialize_message(msg)
+    assert len(mine) == len(theirs)
+    assert mine[-40:] == theirs[-40:]                 # 8 floats and len(intensities)
+    # float32 fields: compare with what rclpy's own bytes decode to, not the float64 set
+    assert deserialize_message(mine, LaserScan) == deserialize_message(theirs, LaserScan)
+
+
+def test_clock_bytes():
+    from rosgraph_msgs.msg import Clock
+    msg = Clock()
+    msg.clock.sec, msg.clock.nanosec = 12, 999999999
+    assert cdr.clock_bytes(12, 999999999) == serialize_message(msg)
+    assert deserialize_message(cdr.clock_bytes(-1, 0), Clock).clock.sec == -1
