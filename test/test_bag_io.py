@@ -451,3 +451,35 @@ def test_module_does_not_import_rclpy_at_import_time():
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", ""])
+def test_chunked_writer_is_byte_identical_to_mcap_writer(compression):
+    """The fast writer produces exactly mcap.writer.Writer's file (defaults), including
+    out-of-order log times, an explicit flush, two channels and a metadata record."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from boxpush_ros.bag.mcap_writer import ChunkedMcapWriter
+
+    def feed(w):
+        w.start(profile="ros2", library="test")
+        schema = w.register_schema("a/msg/B", "ros2msg", b"int32 x")
+        one = w.register_channel("/one", "cdr", schema, {"k": "v"})
+        two = w.register_channel("/two", "cdr", schema, {})
+        for i in range(3000):
+            w.add_message(channel_id=two if i % 3 == 0 else one,
+                          log_time=1000 + i - (5 if i % 7 == 0 else 0),
+                          data=bytes([i % 256]) * (i % 50), publish_time=2000 + i, sequence=i)
+            if i == 1500:
+                w.flush()
+        w.add_metadata("rosbag2", {"serialized_metadata": "abc"})
+        w.finish()
+
+    kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "": CompressionType.NONE}
+    theirs, mine = io.BytesIO(), io.BytesIO()
+    feed(Writer(theirs, chunk_size=4096, compression=kind[compression]))
+    feed(ChunkedMcapWriter(mine, 4096, compression))
+    assert len(mine.getvalue()) > 50_000
+    assert mine.getvalue() == theirs.getvalue()

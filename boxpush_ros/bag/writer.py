@@ -13,8 +13,8 @@ log_time = receive time, publish_time = send time (ns), and on close a
 Metadata record ``rosbag2`` with key ``serialized_metadata`` (the bag metadata
 YAML, what ``update_metadata`` writes in Jazzy).
 
-Crash safety: the MCAP writer's output goes straight to the file descriptor
-(no user-space buffering), one ``write()`` per finished chunk, so when the
+Crash safety: the MCAP writer's (:mod:`.mcap_writer`) output goes straight to the
+file descriptor (no user-space buffering), one ``write()`` per finished chunk, so when the
 process dies (even SIGKILL) every chunk completed before is in the file and
 :class:`~boxpush_ros.bag.reader.BagReader` recovers it without footer/summary.
 """
@@ -36,7 +36,7 @@ DEFAULT_CHUNK_SIZE = 768 * 1024
 
 
 class _DirectSink:
-    """Minimal binary stream for mcap.Writer: unbuffered writes to an fd."""
+    """Minimal binary sink for the MCAP writer: unbuffered writes to an fd."""
 
     def __init__(self, path: str, fsync: bool = False):
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -95,13 +95,11 @@ class BagWriter:
         custom_data: Optional[Dict[str, str]] = None,
         fsync: bool = False,
     ):
-        from mcap.writer import CompressionType, Writer  # lazy: keep import light
+        from .mcap_writer import ChunkedMcapWriter  # lazy: keep import light
 
         self.path = os.fspath(path)
         comp = (compression or "none").lower()
-        comp_map = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                    "none": CompressionType.NONE, "": CompressionType.NONE}
-        if comp not in comp_map:
+        if comp not in ("zstd", "lz4", "none", ""):
             raise ValueError(f"unsupported chunk compression {compression!r} (zstd, lz4, none)")
         if chunk_size <= 0:
             raise ValueError("chunk_size must be positive")
@@ -122,15 +120,13 @@ class BagWriter:
         self.file_name = f"{name}_0.mcap"
         self.mcap_path = os.path.join(self.path, self.file_name)
         self._sink = _DirectSink(self.mcap_path, fsync=fsync)
-        self._writer = Writer(self._sink, chunk_size=int(chunk_size),
-                              compression=comp_map[comp])
+        self._writer = ChunkedMcapWriter(self._sink, int(chunk_size),
+                                         "" if comp == "none" else comp)
         self._writer.start(profile="ros2", library=_library_string())
         self._custom_data = dict(custom_data or {})
         self._schemas: Dict[str, int] = {}
         self._topics: Dict[str, Dict[str, Any]] = {}
-        self._min_t: Optional[int] = None
-        self._max_t: Optional[int] = None
-        self._count = 0
+        self._channel_ids: Dict[str, int] = {}
         self._closed = False
 
     # -- topics --------------------------------------------------------------
@@ -167,8 +163,8 @@ class BagWriter:
         )
         self._topics[name] = {
             "channel_id": channel_id, "type": full_type, "qos": qos, "hash": type_hash,
-            "count": 0, "seq": 0,
         }
+        self._channel_ids[name] = channel_id
         return channel_id
 
     @property
@@ -177,30 +173,23 @@ class BagWriter:
 
     @property
     def message_count(self) -> int:
-        return self._count
+        return self._writer.message_count
 
     # -- messages ------------------------------------------------------------
     def write(self, topic: str, cdr_bytes, log_time_ns: int,
               publish_time_ns: Optional[int] = None) -> None:
-        """Append one CDR-serialised message (bytes-like) at ``log_time_ns``."""
-        self._check_open()
-        info = self._topics.get(topic)
-        if info is None:
+        """Append one CDR-serialised message (bytes-like) at ``log_time_ns``.
+
+        Called once per recorded message on the lockstep's critical path: kept lean."""
+        if self._closed:
+            raise BagError(f"{self.path}: bag writer is closed")
+        channel_id = self._channel_ids.get(topic)
+        if channel_id is None:
             raise KeyError(f"topic {topic!r} was not added (call add_topic first)")
-        log_time_ns = int(log_time_ns)
         if log_time_ns < 0:
             raise ValueError("log_time_ns must be >= 0")
-        pub = log_time_ns if publish_time_ns is None else int(publish_time_ns)
-        info["seq"] = (info["seq"] + 1) & 0xFFFFFFFF
-        self._writer.add_message(channel_id=info["channel_id"], log_time=log_time_ns,
-                                 data=bytes(cdr_bytes), publish_time=pub,
-                                 sequence=info["seq"])
-        info["count"] += 1
-        self._count += 1
-        if self._min_t is None or log_time_ns < self._min_t:
-            self._min_t = log_time_ns
-        if self._max_t is None or log_time_ns > self._max_t:
-            self._max_t = log_time_ns
+        self._writer.add_message(channel_id, log_time_ns, cdr_bytes,
+                                 log_time_ns if publish_time_ns is None else publish_time_ns)
 
     def write_message(self, topic: str, msg: Any, log_time_ns: Optional[int] = None,
                       publish_time_ns: Optional[int] = None) -> None:
@@ -218,19 +207,20 @@ class BagWriter:
 
     # -- closing -------------------------------------------------------------
     def _metadata(self) -> Dict[str, Any]:
-        start = self._min_t or 0
-        duration = (self._max_t - self._min_t) if self._count else 0
+        first, last = self._writer.time_range() or (0, 0)
+        start, duration, count = first, last - first, self._writer.message_count
         topics = [
             {"name": n, "type": t["type"], "offered_qos_profiles": t["qos"],
-             "type_description_hash": t["hash"], "message_count": t["count"]}
+             "type_description_hash": t["hash"],
+             "message_count": self._writer.channel_message_count(t["channel_id"])}
             for n, t in self._topics.items()
         ]
         return build_bag_metadata(
             relative_file_paths=[self.file_name],
             files=[{"path": self.file_name, "starting_time_ns": start,
-                    "duration_ns": duration, "message_count": self._count}],
+                    "duration_ns": duration, "message_count": count}],
             topics=topics, starting_time_ns=start, duration_ns=duration,
-            message_count=self._count, custom_data=self._custom_data,
+            message_count=count, custom_data=self._custom_data,
         )
 
     def close(self) -> None:
