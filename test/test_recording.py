@@ -29,9 +29,8 @@ SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=200))
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     bag = str(tmp_path_factory.mktemp("rec") / "coop")
-    # raw subscriptions need the SingleThreadedExecutor (EventsExecutor rejects them)
+    # the EventsExecutor, as the recorder executable spins (one-argument raw callbacks)
     run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180, observers=1,
-                              executor="single",
                               extra_nodes=[recorder_factory({"output": bag, "robots": 3,
                                                                 "metadata": '{"algorithm": "cooperative"}'})])
     return bag, run

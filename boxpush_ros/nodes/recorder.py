@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import importlib
 import json
+import time
 
 from rclpy.node import Node
 from rclpy.task import Future
 
 from ..bag import BagError, BagWriter
+from ..team import cdr
 from ..team import protocol as P
 from . import qos
 from .ros_params import descriptor
@@ -99,14 +101,19 @@ class RecorderNode(Node):
             self.deferred = []
             self.ready_timer.cancel()
 
+    # One-argument callbacks: rclpy's EventsExecutor fails on raw subscriptions whose
+    # callback also takes the message info ("SystemError: null argument to internal
+    # routine"), so log and publish time are both the time of receipt, time.time_ns().
     def record(self, topic):
-        def write(data, info):
-            self.bag.write(topic, data, info["received_timestamp"], info["source_timestamp"])
+        def write(data):
+            now = time.time_ns()
+            self.bag.write(topic, data, now, now)
             self.count += 1
         return write
 
-    def on_step(self, data, info):
-        self.bag.write(P.STEP_TOPIC, data, info["received_timestamp"], info["source_timestamp"])
+    def on_step(self, data):
+        now = time.time_ns()
+        self.bag.write(P.STEP_TOPIC, data, now, now)
         self.count += 1
         # 'done' is field 12 of the step record; peek without deserializing the message
         if self.stop_when_done and _step_done(data) and not self.finished.done():
@@ -120,8 +127,7 @@ class RecorderNode(Node):
 
 
 def recorder_factory(values: dict):
-    """A RecorderNode maker for ``run_team_in_process(extra_nodes=...)`` (needs the
-    SingleThreadedExecutor: raw subscriptions)."""
+    """A RecorderNode maker for ``run_team_in_process(extra_nodes=...)``."""
     def make(context):
         from rclpy.parameter import Parameter
         return RecorderNode(context=context,
@@ -130,13 +136,11 @@ def recorder_factory(values: dict):
 
 
 def _step_done(data: bytes) -> bool:
-    from rclpy.serialization import deserialize_message
-    from std_msgs.msg import Float64MultiArray
-    msg = deserialize_message(data, Float64MultiArray)
-    return len(msg.data) > P.STEP_FIELDS.index("done") and msg.data[P.STEP_FIELDS.index("done")] == 1.0
+    """The step record's 'done' field, read from the CDR bytes (no deserialisation)."""
+    values = cdr.float64_array_values(data)
+    done = P.STEP_FIELDS.index("done")
+    return values is not None and len(values) > done and values[done] == 1.0
 
 
 def main(argv=None) -> int:
-    # rclpy's EventsExecutor fails on raw subscriptions ("SystemError: null argument
-    # to internal routine"), so the recorder spins a SingleThreadedExecutor.
-    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION, "single")
+    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION)
