@@ -28,17 +28,18 @@ from boxpush_ros.core.params import ModelParams  # noqa: E402
 from boxpush_ros.nodes.launch import DomainLease, run_team_processes  # noqa: E402
 
 
-def echo_rate(steps: int, in_process: bool) -> float:
+def echo_rate(steps: int, in_process: bool, raw: bool = False) -> float:
     script = os.path.join(ROOT, "bench", "echo.py")
     with DomainLease() as lease:
         env = dict(os.environ, ROS_DOMAIN_ID=str(lease.domain_id),
                    ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         responders = [] if in_process else [
-            subprocess.Popen([sys.executable, script, "responder", "--index", str(i)], env=env)
+            subprocess.Popen([sys.executable, script, "responder", "--index", str(i),
+                              *(["--raw"] if raw else [])], env=env)
             for i in range(3)]
         try:
             out = subprocess.run([sys.executable, script, "inprocess" if in_process else "leader",
-                                  "--steps", str(steps)], env=env, capture_output=True, text=True,
+                                  "--steps", str(steps), *(["--raw"] if raw else [])], env=env, capture_output=True, text=True,
                                  timeout=600).stdout
         finally:
             for p in responders:
@@ -60,19 +61,24 @@ def main():
     print(f"machine: {os.cpu_count()} cores; python {sys.version.split()[0]}")
     params = ModelParams().with_overrides({"episodes": str(a.episodes),
                                            "max_iterations": str(a.max_iterations)})
-    ratios = []
+    ratios, raw_ratios = [], []
     for k in range(a.repeat):
         t0 = time.monotonic()
         run = run_team_processes(params, "cooperative", timeout=1800)
         moves = sum(int(e["iterations"]) for e in run.episodes)
         team = run.steady_rate
         echo = echo_rate(a.echo_steps, in_process=False)
+        raw_echo = echo_rate(a.echo_steps, in_process=False, raw=True)
         ratios.append(team / echo)
+        raw_ratios.append(team / raw_echo)
         print(f"[{k + 1}/{a.repeat}] team (cooperative, 3 learners, separate processes): "
               f"{team:.0f} moves/s ({moves} moves, {time.monotonic() - t0:.1f} s with start-up); "
-              f"echo (1 leader + 3 responders): {echo:.0f} steps/s; ratio {team / echo:.2f}")
+              f"echo (1 leader + 3 responders): {echo:.0f} steps/s, ratio {team / echo:.2f}; "
+              f"raw echo: {raw_echo:.0f} steps/s, ratio {team / raw_echo:.2f}")
     print(f"ratio team/echo: median {statistics.median(ratios):.2f} "
           f"(min {min(ratios):.2f}, max {max(ratios):.2f}; target >= 0.6)")
+    print(f"ratio team/raw echo (both sides serialized bytes, informational): median "
+          f"{statistics.median(raw_ratios):.2f} (min {min(raw_ratios):.2f}, max {max(raw_ratios):.2f})")
 
 
 if __name__ == "__main__":

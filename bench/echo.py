@@ -1,8 +1,12 @@
 """A bare lockstep echo: one node publishes a tick, N nodes answer it, repeat.
 
 The reference the team system is compared with (same executor, same process layout):
-    python bench/echo.py leader --responders 3 --steps 5000
-    python bench/echo.py responder --index 0        (one process per responder)
+    python bench/echo.py leader --responders 3 --steps 5000 [--raw]
+    python bench/echo.py responder --index 0 [--raw]    (one process per responder)
+
+By default each side builds and reads rclpy message objects.  With ``--raw`` both sides
+use raw subscriptions and publish serialized bytes (boxpush_ros.team.cdr), the technique
+the team's nodes use: the fastest this layout gets in Python.
 """
 
 from __future__ import annotations
@@ -18,17 +22,22 @@ from std_msgs.msg import Float64MultiArray
 
 sys.path.insert(0, __file__.rsplit("/bench/", 1)[0])
 from boxpush_ros.nodes.runner import make_executor  # noqa: E402
+from boxpush_ros.team import cdr  # noqa: E402
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
+PING = cdr.Float64ArrayEncoder([], 13)
+PONG = cdr.Float64ArrayEncoder([], 6)
+
+
 class Leader(Node):
-    def __init__(self, responders, steps, **kw):
+    def __init__(self, responders, steps, raw=False, **kw):
         super().__init__("echo_leader", **kw)
-        self.n, self.steps, self.tick, self.got = responders, steps, 0, set()
+        self.n, self.steps, self.tick, self.got, self.raw = responders, steps, 0, set(), raw
         self.pub = self.create_publisher(Float64MultiArray, "/echo/ping", QOS)
         self.subs = [self.create_subscription(Float64MultiArray, f"/echo/pong_{i}",
-                                              lambda m, i=i: self.on_pong(i, m), QOS)
+                                              lambda m, i=i: self.on_pong(i, m), QOS, raw=raw)
                      for i in range(responders)]
         self.t0 = None
         self.done = rclpy.task.Future()
@@ -43,10 +52,12 @@ class Leader(Node):
 
     def send(self):
         self.got = set()
-        self.pub.publish(Float64MultiArray(data=[float(self.tick)] * 13))
+        values = [float(self.tick)] * 13
+        self.pub.publish(PING.encode(values) if self.raw else Float64MultiArray(data=values))
 
     def on_pong(self, i, msg):
-        if msg.data[0] != self.tick:
+        data = cdr.float64_array_values(msg) if self.raw else msg.data
+        if data[0] != self.tick:
             return
         self.got.add(i)
         if len(self.got) == self.n:
@@ -59,13 +70,17 @@ class Leader(Node):
 
 
 class Responder(Node):
-    def __init__(self, index, **kw):
+    def __init__(self, index, raw=False, **kw):
         super().__init__(f"echo_responder_{index}", **kw)
         self.pub = self.create_publisher(Float64MultiArray, f"/echo/pong_{index}", QOS)
-        self.create_subscription(Float64MultiArray, "/echo/ping", self.on_ping, QOS)
+        self.create_subscription(Float64MultiArray, "/echo/ping",
+                                 self.on_raw_ping if raw else self.on_ping, QOS, raw=raw)
 
     def on_ping(self, msg):
         self.pub.publish(Float64MultiArray(data=list(msg.data[:6])))
+
+    def on_raw_ping(self, data):
+        self.pub.publish(PONG.encode(cdr.float64_array_values(data)[:6]))
 
 
 def spin_until(ex, future, timeout):
@@ -81,24 +96,25 @@ def main():
     ap.add_argument("--index", type=int, default=0)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--executor", default="events")
+    ap.add_argument("--raw", action="store_true", help="raw subscriptions, serialized bytes")
     a = ap.parse_args()
     rclpy.init()
     ex = make_executor(a.executor)
     if a.role == "responder":
-        ex.add_node(Responder(a.index))
+        ex.add_node(Responder(a.index, a.raw))
         try:
             while rclpy.ok():
                 ex.spin_once(timeout_sec=0.5)
         except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
             pass
         return
-    leader = Leader(a.responders, a.steps)
+    leader = Leader(a.responders, a.steps, a.raw)
     ex.add_node(leader)
     if a.role == "inprocess":
         for i in range(a.responders):
-            ex.add_node(Responder(i))
+            ex.add_node(Responder(i, a.raw))
     spin_until(ex, leader.done, 300)
-    print(f"echo {a.role} {a.executor}: {getattr(leader, 'rate', float('nan')):.0f} steps/s")
+    print(f"echo {a.role} {a.executor}{' raw' if a.raw else ''}: {getattr(leader, 'rate', float('nan')):.0f} steps/s")
 
 
 if __name__ == "__main__":

@@ -110,3 +110,30 @@ def test_clock_bytes():
     msg.clock.sec, msg.clock.nanosec = 12, 999999999
     assert cdr.clock_bytes(12, 999999999) == serialize_message(msg)
     assert deserialize_message(cdr.clock_bytes(-1, 0), Clock).clock.sec == -1
+
+
+def test_padding_spans_and_fast_decoding_ignore_unset_padding(monkeypatch):
+    """rclpy leaves the padding after labels uninitialised; the bag decoder's fast path
+    must not send such messages to the (25x slower) rclpy deserializer."""
+    from boxpush_ros.analysis import bagdata
+    dims = [(",".join(P.STEP_FIELDS), 17, 17), (P.RANGES_LABEL, 3, 8)]
+    enc = cdr.Float64ArrayEncoder(dims, P.step_length(3))
+    pads = cdr.float64_array_padding(enc.prefix + bytes(8 * P.step_length(3)))
+    # "sector_ranges" + NUL is 14 bytes: 2 bytes of padding follow it
+    assert any(b - a == 2 for a, b in pads)
+    assert all(a < b <= len(enc.prefix) for a, b in pads)
+    blobs = []
+    for k in range(20):
+        buf = bytearray(enc.encode([float(k)] * P.step_length(3)))
+        for a, b in pads:
+            buf[a:b] = bytes([(k * 37 + 1) % 256]) * (b - a)   # garbage, as rclpy leaves it
+        blobs.append(bytes(buf))
+    assert len(set(b[:len(enc.prefix)] for b in blobs)) == 20
+    monkeypatch.setattr(bagdata, "deserialize", lambda *a: pytest.fail("slow path used"))
+    out = bagdata.decode_float64_arrays(blobs)
+    assert [a[0] for a in out] == [float(k) for k in range(20)]
+    # a real layout difference (another label of the same length) is not masked
+    other = cdr.Float64ArrayEncoder([(",".join(P.STEP_FIELDS), 17, 17), ("sector_rangez", 3, 8)],
+                                    P.step_length(3)).encode([1.0] * P.step_length(3))
+    monkeypatch.setattr(bagdata, "deserialize", lambda *a: type("M", (), {"data": [9.0]})())
+    assert bagdata.decode_float64_arrays(blobs[:10] + [other])[10][0] == 9.0

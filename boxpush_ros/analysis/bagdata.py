@@ -28,7 +28,7 @@ import numpy as np
 from ..bag import BagError, BagReader, deserialize
 from ..core.params import ALGORITHMS, ModelParams
 from ..team import protocol as P
-from ..team.cdr import float64_array_layout
+from ..team.cdr import float64_array_layout, float64_array_padding
 
 __all__ = ["BagRun", "load_bag", "decode_float64_arrays", "decode_float64_matrix", "is_bag_path"]
 
@@ -94,7 +94,10 @@ def _decode_groups(blobs: List[bytes]):
             continue
         prefix, start, count = lay
         raw = np.frombuffer(b"".join(blobs[i] for i in idx), dtype=np.uint8).reshape(len(idx), length)
-        same = (raw[:, :prefix] == raw[0, :prefix]).all(axis=1)
+        significant = np.ones(prefix, dtype=bool)   # the layout, less rclpy's unset padding
+        for a, b in float64_array_padding(blobs[idx[0]]):
+            significant[a:b] = False
+        same = (raw[:, :prefix][:, significant] == raw[0, :prefix][significant]).all(axis=1)
         vals = np.ascontiguousarray(raw[same, start:start + 8 * count]).view("<f8")
         idx_a = np.asarray(idx, dtype=np.int64)
         fast.append((idx_a[same], vals.reshape(-1, count)))

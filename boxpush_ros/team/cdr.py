@@ -21,37 +21,60 @@ def _align(pos: int, n: int) -> int:
     return 4 + (-(-(pos - 4) // n)) * n
 
 
-def float64_array_layout(buf: bytes) -> Optional[Tuple[int, int, int]]:
-    """(end of the layout and length fields, byte offset of data[0], len(data)) of a
-    ``std_msgs/Float64MultiArray`` whose serialized size is exactly that; None when it
-    is not one.  The alignment padding between the two offsets is not initialised by
-    the serializer: it is never compared."""
+def _walk_float64_array(buf: bytes):
+    """(end of the layout and length fields, offset of data[0], len(data), alignment
+    padding spans [(start, end), ...] inside the layout) or None."""
     try:
         if len(buf) < 16 or buf[0:2] != b"\x00\x01":
             return None
+        pads = []
+
+        def align(pos, n):
+            aligned = _align(pos, n)
+            if aligned > pos:
+                pads.append((pos, aligned))
+            return aligned
+
         pos = 4
         (n_dims,) = struct.unpack_from("<I", buf, pos)
         pos += 4
         if n_dims > 64:
             return None
         for _ in range(n_dims):
-            pos = _align(pos, 4)
+            pos = align(pos, 4)
             (n,) = struct.unpack_from("<I", buf, pos)
             pos += 4 + n
-            pos = _align(pos, 4)
+            pos = align(pos, 4)
             pos += 8                  # size, stride
-        pos = _align(pos, 4)
+        pos = align(pos, 4)
         pos += 4                      # data_offset
-        pos = _align(pos, 4)
+        pos = align(pos, 4)
         (count,) = struct.unpack_from("<I", buf, pos)
         pos += 4
         prefix = pos
         pos = _align(pos, 8)
         if pos + 8 * count != len(buf) and not (count == 0 and prefix == len(buf)):
             return None
-        return prefix, pos, count
+        return prefix, pos, count, pads
     except struct.error:
         return None
+
+
+def float64_array_layout(buf: bytes) -> Optional[Tuple[int, int, int]]:
+    """(end of the layout and length fields, byte offset of data[0], len(data)) of a
+    ``std_msgs/Float64MultiArray`` whose serialized size is exactly that; None when it
+    is not one.  The alignment padding between the two offsets is not initialised by
+    the serializer: it is never compared."""
+    walked = _walk_float64_array(buf)
+    return None if walked is None else walked[:3]
+
+
+def float64_array_padding(buf: bytes) -> Optional[list]:
+    """The alignment padding spans [(start, end), ...] inside the layout of a serialized
+    Float64MultiArray (after label strings), or None.  rclpy leaves these bytes
+    uninitialised, so two messages with equal layouts may differ there."""
+    walked = _walk_float64_array(buf)
+    return None if walked is None else walked[3]
 
 
 def float64_array_values(buf: bytes) -> Optional[tuple]:
