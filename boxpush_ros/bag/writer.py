@@ -9,8 +9,9 @@ MCAP content mirrors ``rosbag2_storage_mcap/src/mcap_storage.cpp``:
 schema name ``pkg/msg/Type``, schema encoding ``ros2msg`` (full definition from
 :mod:`.schema`), channel message encoding ``cdr``, channel metadata
 ``offered_qos_profiles`` (YAML string) and ``topic_type_hash`` (RIHS01),
-log_time = receive time, publish_time = send time (ns), and on close a
-Metadata record ``rosbag2`` with key ``serialized_metadata`` (the bag metadata
+log_time = receive time, publish_time = send time (ns) as the caller gives them
+(the boxpush recorder and world_sim give their time of receipt or of sending for
+both), and on close a Metadata record ``rosbag2`` with key ``serialized_metadata`` (the bag metadata
 YAML, what ``update_metadata`` writes in Jazzy).
 
 Crash safety: the MCAP writer's (:mod:`.mcap_writer`) output goes straight to the

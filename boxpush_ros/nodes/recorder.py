@@ -6,7 +6,10 @@ Subscribes with raw (serialized) subscriptions, so the CDR bytes go into the MCA
 file untouched, with the QoS each topic is offered with (transient-local topics are
 recorded from their latched value on).  It takes the episode topic last, after every
 other subscription sees its publisher: a world_sim waiting for ``observers`` then
-starts only when nothing can be missed.  SIGINT/SIGTERM close the bag properly;
+starts only when nothing can be missed.  Each message's log and publish time are its
+time of receipt (rosbag2 takes the publish time from the sender's timestamp, which
+rclpy's EventsExecutor cannot deliver with raw messages; the two differ by the
+delivery latency, ~0.1 ms here).  SIGINT/SIGTERM close the bag properly;
 after a SIGKILL every chunk written before it still reads back (boxpush_ros.bag).
 """
 
