@@ -4,9 +4,10 @@
         --params-file config/paper.yaml
 
 Subscribes to the world's step record (which carries the box pose and the robots'
-sector ranges: one message per observation); publishes its push command, a Q-delta after each update and a Q-table snapshot at each episode end
-(transient local, so a restarted learner catches up).  The logic is
-:class:`boxpush_ros.team.learner.LearnerCore`; this node only moves messages.
+sector ranges: one message per observation); publishes its push command, a Q-delta
+after each update and a Q-table snapshot at each episode end (transient local, so a
+restarted learner catches up).  The logic is :class:`boxpush_ros.team.learner.LearnerCore`;
+this node only moves messages.
 """
 
 from __future__ import annotations
@@ -140,19 +141,22 @@ class LearnerNode(Node):
             self.get_logger().info(f"robot {self.robot_id} ({self.core.algorithm}) ready")
 
     # --- inputs -----------------------------------------------------------------------
-    def on_step(self, data: bytes):
+    def _values(self, data: bytes):
+        """A raw Float64MultiArray's data, or None (counted malformed) if it is not one."""
         values = cdr.float64_array_values(data)
         if values is None:
             self.core.dropped["malformed"] += 1
-        else:
+        return values
+
+    def on_step(self, data: bytes):
+        values = self._values(data)
+        if values is not None:
             self.core.on_step(values)
         self.pump()
 
     def on_delta(self, robot, data: bytes):
-        values = cdr.float64_array_values(data)
-        if values is None:
-            self.core.dropped["malformed"] += 1
-        else:
+        values = self._values(data)
+        if values is not None:
             self.core.on_delta(robot, values)
         self.pump()
 

@@ -1,10 +1,11 @@
 """LearnerCore: one robot's side of the distributed run, without rclpy.
 
 It is fed the world's step records (each with the box pose and the robots' sector
-ranges: one message per observation) and its peers' Q-deltas, in any order and with duplicates or strays, and emits what the robot
-sends: push commands, Q-deltas and Q-table snapshots.  Observations are processed
-strictly in tick order, and an update waits until the peer values it depends on
-have arrived, which keeps the run deterministic and equal to the headless engine:
+ranges: one message per observation) and its peers' Q-deltas, in any order and with
+duplicates or strays, and emits what the robot sends: push commands, Q-deltas and
+Q-table snapshots.  Observations are processed strictly in tick order, and an update
+waits until the peer values it depends on have arrived, which keeps the run
+deterministic and equal to the headless engine:
 
 * ``single``/``separate``: own table; peers' deltas are ignored.
 * ``shared``: a replica of the one table; every robot's transition of a step is
