@@ -36,16 +36,23 @@ def _record_bytes(record) -> bytes:
     return builder.end()
 
 
+def chunk_compression(name) -> str:
+    """The writer's name for a chunk compression: "zstd", "lz4" or "" (none)."""
+    comp = (name or "none").lower()
+    if comp not in ("zstd", "lz4", "none", ""):
+        raise ValueError(f"unsupported chunk compression {name!r} (zstd, lz4, none)")
+    return "" if comp == "none" else comp
+
+
 def _compressor(compression: str):
+    compression = chunk_compression(compression)
     if compression == "zstd":
         import zstandard
         return zstandard.compress
     if compression == "lz4":
         import lz4.frame
         return lz4.frame.compress
-    if compression == "":
-        return None
-    raise ValueError(f"unsupported chunk compression {compression!r} (zstd, lz4, none)")
+    return None
 
 
 class ChunkedMcapWriter:
@@ -55,7 +62,7 @@ class ChunkedMcapWriter:
         self._sink = sink
         self._pos = 0
         self._chunk_size = chunk_size
-        self._compression = compression
+        self._compression = chunk_compression(compression)
         self._compress = _compressor(compression)
         self._schemas: List[Schema] = []
         self._channels: List[Channel] = []

@@ -11,12 +11,12 @@ schema name ``pkg/msg/Type``, schema encoding ``ros2msg`` (full definition from
 ``offered_qos_profiles`` (YAML string) and ``topic_type_hash`` (RIHS01),
 log_time = receive time, publish_time = send time (ns) as the caller gives them
 (the boxpush recorder and world_sim give their time of receipt or of sending for
-both), and on close a Metadata record ``rosbag2`` with key ``serialized_metadata`` (the bag metadata
-YAML, what ``update_metadata`` writes in Jazzy).
+both), and on close a Metadata record ``rosbag2`` with key ``serialized_metadata``
+(the bag metadata YAML, what ``update_metadata`` writes in Jazzy).
 
 Crash safety: the MCAP writer's (:mod:`.mcap_writer`) output goes straight to the
-file descriptor (no user-space buffering), one ``write()`` per finished chunk, so when the
-process dies (even SIGKILL) every chunk completed before is in the file and
+file descriptor (no user-space buffering), one ``write()`` per finished chunk, so
+when the process dies (even SIGKILL) every chunk completed before is in the file and
 :class:`~boxpush_ros.bag.reader.BagReader` recovers it without footer/summary.
 """
 
@@ -96,12 +96,10 @@ class BagWriter:
         custom_data: Optional[Dict[str, str]] = None,
         fsync: bool = False,
     ):
-        from .mcap_writer import ChunkedMcapWriter  # lazy: keep import light
+        from .mcap_writer import ChunkedMcapWriter, chunk_compression  # lazy: keep import light
 
         self.path = os.fspath(path)
-        comp = (compression or "none").lower()
-        if comp not in ("zstd", "lz4", "none", ""):
-            raise ValueError(f"unsupported chunk compression {compression!r} (zstd, lz4, none)")
+        comp = chunk_compression(compression)   # checked before anything is created
         if chunk_size <= 0:
             raise ValueError("chunk_size must be positive")
         if os.path.lexists(self.path):
@@ -121,13 +119,11 @@ class BagWriter:
         self.file_name = f"{name}_0.mcap"
         self.mcap_path = os.path.join(self.path, self.file_name)
         self._sink = _DirectSink(self.mcap_path, fsync=fsync)
-        self._writer = ChunkedMcapWriter(self._sink, int(chunk_size),
-                                         "" if comp == "none" else comp)
+        self._writer = ChunkedMcapWriter(self._sink, int(chunk_size), comp)
         self._writer.start(profile="ros2", library=_library_string())
         self._custom_data = dict(custom_data or {})
         self._schemas: Dict[str, int] = {}
         self._topics: Dict[str, Dict[str, Any]] = {}
-        self._channel_ids: Dict[str, int] = {}
         self._closed = False
 
     # -- topics --------------------------------------------------------------
@@ -165,7 +161,6 @@ class BagWriter:
         self._topics[name] = {
             "channel_id": channel_id, "type": full_type, "qos": qos, "hash": type_hash,
         }
-        self._channel_ids[name] = channel_id
         return channel_id
 
     @property
@@ -184,12 +179,12 @@ class BagWriter:
         Called once per recorded message on the lockstep's critical path: kept lean."""
         if self._closed:
             raise BagError(f"{self.path}: bag writer is closed")
-        channel_id = self._channel_ids.get(topic)
-        if channel_id is None:
+        info = self._topics.get(topic)
+        if info is None:
             raise KeyError(f"topic {topic!r} was not added (call add_topic first)")
         if log_time_ns < 0:
             raise ValueError("log_time_ns must be >= 0")
-        self._writer.add_message(channel_id, log_time_ns, cdr_bytes,
+        self._writer.add_message(info["channel_id"], log_time_ns, cdr_bytes,
                                  log_time_ns if publish_time_ns is None else publish_time_ns)
 
     def write_message(self, topic: str, msg: Any, log_time_ns: Optional[int] = None,

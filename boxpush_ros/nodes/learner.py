@@ -114,9 +114,7 @@ class LearnerNode(Node):
         # Reused for every send: building rclpy messages costs more than sending them.
         self.cmd_msg = TwistStamped()
         self.cmd_msg.header.frame_id = P.robot_frame(me)
-        n_delta = len(P.DELTA_FIELDS)
-        self.delta_encoder = cdr.Float64ArrayEncoder([(",".join(P.DELTA_FIELDS), n_delta, n_delta)],
-                                                     n_delta)
+        self.delta_encoder = cdr.Float64ArrayEncoder(P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.get_logger().info(f"robot {me} ({algorithm}) waiting for the world and its peers")
 

@@ -138,11 +138,13 @@ def recorder_factory(values: dict):
     return make
 
 
+_DONE = P.STEP_FIELDS.index("done")
+
+
 def _step_done(data: bytes) -> bool:
     """The step record's 'done' field, read from the CDR bytes (no deserialisation)."""
     values = cdr.float64_array_values(data)
-    done = P.STEP_FIELDS.index("done")
-    return values is not None and len(values) > done and values[done] == 1.0
+    return values is not None and len(values) > _DONE and values[_DONE] == 1.0
 
 
 def main(argv=None) -> int:

@@ -49,17 +49,11 @@ def labelled_array(label: str, values) -> Float64MultiArray:
     return msg
 
 
-def step_layout(n_robots: int) -> list:
-    """layout.dim of a step record, (label, size, stride): the fields, then the ranges."""
-    n_fields = len(P.STEP_FIELDS)
-    return [(",".join(P.STEP_FIELDS), n_fields, n_fields), (P.RANGES_LABEL, n_robots, N_SECTORS)]
-
-
 def step_message(n_robots: int) -> Float64MultiArray:
     """An all-zero step record as an rclpy message."""
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
-                      for label, size, stride in step_layout(n_robots)]
+                      for label, size, stride in P.step_layout(n_robots)]
     msg.data = array.array("d", [0.0] * P.step_length(n_robots))
     return msg
 
@@ -121,7 +115,7 @@ class WorldSimNode(Node):
         if self.get_parameter("record").value:
             self._open_bag(self.get_parameter("record").value,
                            self.get_parameter("record_metadata").value)
-        self._make_messages()
+        self._make_encoders()
         self.timer = self.create_timer(min(0.05, self.step_timeout / 4), self.on_timer)
         self.publish_scene()
         self.get_logger().info(
@@ -220,7 +214,7 @@ class WorldSimNode(Node):
                     pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
 
-    def _make_messages(self):
+    def _make_encoders(self):
         """Encoders of the per-tick messages: building rclpy messages costs more than
         sending them, so the world publishes serialized bytes (boxpush_ros.team.cdr)."""
         self.pose_encoder = cdr.PoseStampedEncoder(P.WORLD_FRAME)
@@ -229,7 +223,7 @@ class WorldSimNode(Node):
             cdr.LaserScanEncoder(P.robot_frame(i), N_SECTORS, 0.0, (N_SECTORS - 1) * increment,
                                  increment, 0.0, float(self.world.params.sensing_radius))
             for i in range(self.n_robots)]
-        self.step_encoder = cdr.Float64ArrayEncoder(step_layout(self.n_robots),
+        self.step_encoder = cdr.Float64ArrayEncoder(P.step_layout(self.n_robots),
                                                     P.step_length(self.n_robots))
 
     def _finish_recording(self):

@@ -15,6 +15,7 @@ import struct
 from typing import Optional, Tuple
 
 _HEADER = b"\x00\x01\x00\x00"   # CDR little endian, no options
+_STAMP = struct.Struct("<iI")    # builtin_interfaces/Time: sec, nanosec
 
 
 def _align(pos: int, n: int) -> int:
@@ -142,7 +143,7 @@ def _header_prefix(frame_id: str) -> Tuple[bytes, int]:
 
 def clock_bytes(sec: int, nanosec: int) -> bytes:
     """A serialized ``rosgraph_msgs/Clock``."""
-    return _HEADER + struct.pack("<iI", sec, nanosec)
+    return _HEADER + _STAMP.pack(sec, nanosec)
 
 
 class PoseStampedEncoder:
@@ -152,11 +153,10 @@ class PoseStampedEncoder:
     def __init__(self, frame_id: str):
         frame, end = _header_prefix(frame_id)
         self._frame = frame + b"\x00" * (_align(end, 8) - end)
-        self._pack = struct.Struct("<iI").pack
         self._pose = struct.Struct("<7d").pack
 
     def encode(self, sec: int, nanosec: int, x: float, y: float, qz: float, qw: float) -> bytes:
-        return (_HEADER + self._pack(sec, nanosec) + self._frame
+        return (_HEADER + _STAMP.pack(sec, nanosec) + self._frame
                 + self._pose(x, y, 0.0, 0.0, 0.0, qz, qw))
 
 
@@ -171,8 +171,7 @@ class LaserScanEncoder:
         self._middle = (frame + b"\x00" * pad
                         + struct.pack("<7fI", angle_min, angle_max, angle_increment, 0.0, 0.0,
                                       range_min, range_max, n))
-        self._stamp = struct.Struct("<iI").pack
         self._ranges = struct.Struct(f"<{n}fI").pack   # the ranges, then len(intensities) = 0
 
     def encode(self, sec: int, nanosec: int, ranges) -> bytes:
-        return _HEADER + self._stamp(sec, nanosec) + self._middle + self._ranges(*ranges, 0)
+        return _HEADER + _STAMP.pack(sec, nanosec) + self._middle + self._ranges(*ranges, 0)

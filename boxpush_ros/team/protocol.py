@@ -94,6 +94,16 @@ def step_length(n_robots: int) -> int:
     return len(STEP_FIELDS) + n_robots * N_SECTORS
 
 
+def step_layout(n_robots: int) -> list:
+    """layout.dim of a step record, (label, size, stride): the fields, then the ranges."""
+    n_fields = len(STEP_FIELDS)
+    return [(",".join(STEP_FIELDS), n_fields, n_fields), (RANGES_LABEL, n_robots, N_SECTORS)]
+
+
+# layout.dim of a Q-delta record
+DELTA_LAYOUT = [(",".join(DELTA_FIELDS), len(DELTA_FIELDS), len(DELTA_FIELDS))]
+
+
 def pack_step(values: dict, ranges) -> list:
     """A step record's data: STEP_FIELDS, then the (n_robots, 8) ranges robot-major."""
     return pack(STEP_FIELDS, values) + [float(v) for v in np.ravel(ranges)]
