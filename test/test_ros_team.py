@@ -191,3 +191,14 @@ def test_experiment_cli_writes_the_same_csv_as_train(tmp_path):
                          str(tmp_path / "headless")], env=env, capture_output=True, text=True, timeout=120)
     assert tr.returncode == 0, tr.stderr
     assert (tmp_path / "ros" / "episodes.csv").read_text() == (tmp_path / "headless" / "episodes.csv").read_text()
+
+
+def test_learners_count_the_recording_world_among_their_readers():
+    """When world_sim records it reads every q_table and q_delta: the learners must wait
+    for that reader too, or it stands in for a monitor or peer not yet matched."""
+    from boxpush_ros.nodes.launch import node_parameters
+    _, plain = node_parameters(SHORT, "shared", 1, 0, 5.0)
+    world, recording = node_parameters(SHORT, "shared", 1, 0, 5.0, {"record": "/tmp/x"})
+    assert (plain["observers"], plain["delta_observers"]) == (1, 0)
+    assert (recording["observers"], recording["delta_observers"]) == (2, 1)
+    assert world["record"] == "/tmp/x" and "record" not in recording

@@ -67,7 +67,7 @@ def experiment(argv=None) -> int:
                   f"({'one process' if args.in_process else 'separate processes'})",
                   file=sys.stderr, flush=True)
         # world_sim records the run itself: its own topics as it publishes them and the
-        # learners' through its subscriptions (half the cost of a recorder process).
+        # learners' through its subscriptions (a fraction of a recorder process's cost).
         record = {"record": os.path.join(out, "bags", alg),
                   "record_metadata": bag_metadata(params, alg, args)} if args.record else None
         try:

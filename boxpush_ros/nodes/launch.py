@@ -86,11 +86,18 @@ class TeamRun:
 
 
 def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
-                    step_timeout: float) -> tuple[dict, dict]:
+                    step_timeout: float, world_extra: dict | None = None) -> tuple[dict, dict]:
+    """(world_sim, learner) parameters; ``world_extra`` is merged into the world's."""
     model = ros_parameter_values(params)
     world = {**model, "algorithm": algorithm, "trials": trials, "seed": seed,
-             "step_timeout": step_timeout}
-    learner = {**model, "algorithm": algorithm, "seed": seed, "observers": 1}  # the monitor
+             "step_timeout": step_timeout, **(world_extra or {})}
+    # A learner's readers besides itself and its peers: the monitor (q_table), and the
+    # world when it records (q_table and q_delta). Counting only the monitor let the
+    # world's reader stand in for a monitor not yet matched, which then missed every
+    # snapshot; the same holds for a peer's q_delta reader.
+    records = 1 if world.get("record") else 0
+    learner = {**model, "algorithm": algorithm, "seed": seed, "observers": 1 + records,
+               "delta_observers": records}
     return world, learner
 
 
@@ -113,7 +120,8 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
 
     spec = get_spec(algorithm)
     expected = trials * (params.episodes + (1 if params.greedy_eval else 0))
-    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout)
+    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
+                                         world_extra)
     lease = DomainLease() if domain_id is None else None
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=lease.domain_id if lease else domain_id)
@@ -128,7 +136,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         nodes += learners
         nodes += [make(context) for make in extra_nodes]
         world = WorldSimNode(context=context, parameter_overrides=overrides(
-            {**world_p, "observers": 1 + observers, **(world_extra or {})}))
+            {**world_p, "observers": 1 + observers}))
         nodes.append(world)
         ex = make_executor(executor, context=context)
         for n in nodes:
@@ -211,7 +219,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
 
     spec = get_spec(algorithm)
     expected = trials * (params.episodes + (1 if params.greedy_eval else 0))
-    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout)
+    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
+                                         world_extra)
     with DomainLease() as lease:
         env = dict(os.environ, ROS_DOMAIN_ID=str(lease.domain_id),
                    ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
@@ -219,7 +228,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                      "-r", f"__node:=learner_{i}"] for i in range(spec.n_robots)]
         commands += [list(c) for c in extra_commands]
         commands.append([executable_path("world_sim"),
-                         *ros_args({**world_p, "observers": 1 + observers, **(world_extra or {})})])
+                         *ros_args({**world_p, "observers": 1 + observers})])
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=lease.domain_id)
         procs, logs = [], []

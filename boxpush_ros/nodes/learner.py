@@ -76,6 +76,9 @@ class LearnerNode(Node):
         self.declare_parameter("observers", 0, descriptor(
             "subscribers of this robot's q_table (monitors, recorders) to wait for before ready",
             0, 1000, integer=True))
+        self.declare_parameter("delta_observers", 0, descriptor(
+            "subscribers of this robot's q_delta besides its peers (recorders) to wait for "
+            "before ready", 0, 1000, integer=True))
         algorithm = declare_team_parameters(self, "base seed, as given to world_sim")
         self.robot_id = self.get_parameter("robot_id").value
         self.core = LearnerCore(model_params_from_node(self), algorithm, self.robot_id,
@@ -127,7 +130,8 @@ class LearnerNode(Node):
             + self.get_parameter("observers").value
         matched = (all(s.get_publisher_count() >= 1 for s in self.world_subs)
                    and self.cmd_pub.get_subscription_count() >= 1
-                   and self.delta_pub.get_subscription_count() >= len(self.peers)
+                   and self.delta_pub.get_subscription_count()
+                   >= len(self.peers) + self.get_parameter("delta_observers").value
                    and all(s.get_publisher_count() >= 1 for s in self.peer_subs)
                    and self.table_pub.get_subscription_count() >= table_readers)
         if matched:
