@@ -1,10 +1,12 @@
-"""Shared pieces of the command-line front-ends: one-line errors, --set, progress."""
+"""Shared pieces of the command-line front-ends: one-line errors, --set.
+
+Progress bars and lines: :mod:`boxpush_ros.cli.progress`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 from ..core.params import ALGORITHMS, ModelParams
 
@@ -64,25 +66,6 @@ def params_from_args(args, base: ModelParams | None = None) -> ModelParams:
         return (base or ModelParams()).with_overrides(overrides)
     except ValueError as e:
         raise CliError(str(e)) from None
-
-
-class Progress:
-    """Progress on stderr for runs longer than a couple of seconds, at most once a second."""
-
-    def __init__(self, label: str, delay: float = 2.0, stream=None):
-        self.label, self.delay = label, delay
-        self.stream = stream or sys.stderr
-        self.t0 = self.last = time.monotonic()
-        self.shown = False
-
-    def __call__(self, done, total, detail=""):
-        now = time.monotonic()
-        if now - self.t0 < self.delay or (now - self.last < 1.0 and done < total):
-            return
-        self.last, self.shown = now, True
-        pct = 100.0 * done / total if total else 100.0
-        print(f"{self.label}: {pct:5.1f}% ({done}/{total}) {now - self.t0:6.1f} s {detail}",
-              file=self.stream, flush=True)
 
 
 def run_cli(main_fn, argv, prog):

@@ -20,6 +20,7 @@ from ..analysis.summary import format_summary, summarize
 from ..results import table_from_summaries, write_episodes_csv, write_run_json
 from .common import CliError, Parser, add_model_arguments, params_from_args, parse_algorithms, \
     run_cli
+from .progress import Progress
 from .train import prepare_out_dir
 
 PROG = "experiment"
@@ -70,18 +71,21 @@ def experiment(argv=None) -> int:
         # learners' through its subscriptions (a fraction of a recorder process's cost).
         record = {"record": os.path.join(out, "bags", alg),
                   "record_metadata": bag_metadata(params, alg, args)} if args.record else None
+        progress = Progress(f"{PROG}: {alg}", unit="episodes",
+                            mode="off" if args.quiet else "auto")
         try:
-            if args.in_process:
-                run = run_team_in_process(
-                    params, alg, args.seeds, args.seed, args.timeout, executor=args.executor,
-                    step_timeout=args.step_timeout, world_extra=record)
-            else:
-                log_dir = os.path.join(out, "logs", alg) if out else None
-                if log_dir:
-                    os.makedirs(log_dir, exist_ok=True)
-                run = run_team_processes(
-                    params, alg, args.seeds, args.seed, args.timeout, log_dir=log_dir,
-                    step_timeout=args.step_timeout, world_extra=record)
+            with progress:
+                if args.in_process:
+                    run = run_team_in_process(
+                        params, alg, args.seeds, args.seed, args.timeout, executor=args.executor,
+                        step_timeout=args.step_timeout, world_extra=record, progress=progress)
+                else:
+                    log_dir = os.path.join(out, "logs", alg) if out else None
+                    if log_dir:
+                        os.makedirs(log_dir, exist_ok=True)
+                    run = run_team_processes(
+                        params, alg, args.seeds, args.seed, args.timeout, log_dir=log_dir,
+                        step_timeout=args.step_timeout, world_extra=record, progress=progress)
         except (RuntimeError, TimeoutError, ValueError) as e:
             raise CliError(f"{alg}: {e}") from None
         runs[alg], walls[alg] = run.episodes, run.wall_time

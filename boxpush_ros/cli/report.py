@@ -18,7 +18,6 @@ runs it.
 
 from __future__ import annotations
 
-import glob
 import json
 import math
 import os
@@ -27,13 +26,13 @@ import re
 import shlex
 import subprocess
 import sys
-import threading
 import time
 from datetime import datetime, timezone
 
 import numpy as np
 
 from .common import CliError, Parser, run_cli
+from .progress import Progress
 
 PROG = "report"
 ALGS = ("single", "separate", "shared", "cooperative")
@@ -71,39 +70,6 @@ def log(msg: str) -> None:
 
 # -- 1. the ROS 2 run -------------------------------------------------------------------
 
-class EpisodeTail(threading.Thread):
-    """Prints the latest per-episode line of the running world_sim every ``period`` s."""
-
-    def __init__(self, log_root: str, total: int, period: float = 10.0):
-        super().__init__(daemon=True)
-        self.log_root, self.total, self.period = log_root, total, period
-        self.stop = threading.Event()
-        self.t0 = time.monotonic()
-
-    def run(self):
-        last = None
-        pat = re.compile(r"trial (\d+) episode (\d+): (\d+) iterations")
-        while not self.stop.wait(self.period):
-            logs = glob.glob(os.path.join(self.log_root, "*", "world_sim_*.log"))
-            if not logs:
-                continue
-            newest = max(logs, key=os.path.getmtime)
-            alg = os.path.basename(os.path.dirname(newest))
-            try:
-                with open(newest, "rb") as f:
-                    f.seek(max(0, os.path.getsize(newest) - 4096))
-                    tail = f.read().decode("utf-8", "replace").splitlines()
-            except OSError:
-                continue
-            hits = [pat.search(t) for t in tail]
-            hits = [h for h in hits if h]
-            if hits and (alg, hits[-1].group(2)) != last:
-                h = hits[-1]
-                last = (alg, h.group(2))
-                log(f"ros2 {alg}: episode {int(h.group(2)) + 1}/{self.total} done "
-                    f"({h.group(3)} iterations), {time.monotonic() - self.t0:.0f} s")
-
-
 def run_ros(out: str, episodes: int, max_iterations: int, seed: int, timeout: float) -> dict:
     cmd = [sys.executable, "-m", "boxpush_ros", "experiment", "--algorithm", "all",
            "--episodes", str(episodes), "--max-iterations", str(max_iterations),
@@ -112,13 +78,9 @@ def run_ros(out: str, episodes: int, max_iterations: int, seed: int, timeout: fl
     log(f"step 1/4: the paper's protocol through ROS 2 ({episodes} episodes, cap "
         f"{max_iterations}, seed {seed}, all four algorithms one after another, recorded)")
     log("  $ " + " ".join(shlex.quote(c) for c in ["python", *cmd[1:]]))
-    tail = EpisodeTail(os.path.join(out, "logs"), episodes + 1)
     t0 = time.monotonic()
-    tail.start()
-    try:
-        rc = subprocess.call(cmd, stdout=subprocess.DEVNULL)
-    finally:
-        tail.stop.set()
+    # experiment reports its progress on stderr (a bar on a terminal, lines in a log)
+    rc = subprocess.call(cmd, stdout=subprocess.DEVNULL)
     wall = time.monotonic() - t0
     if rc != 0:
         raise CliError(f"the ROS 2 run failed (experiment exit code {rc}); logs in {out}/logs")
@@ -507,8 +469,8 @@ def report(argv=None) -> int:
 
     log(f"step 2/4: headless study, {trials} trials x 4 algorithms")
     t0 = time.monotonic()
-    study = run_study(params, trials, args.seed,
-                      progress=lambda d, t: log(f"  study: {d}/{t} trials"))
+    with Progress("[reproduce]   study", unit="trials", delay=0.0) as progress:
+        study = run_study(params, trials, args.seed, progress=progress)
     walls["study"] = time.monotonic() - t0
     os.makedirs(os.path.join(out, "study"), exist_ok=True)
     write_episodes_csv(os.path.join(out, "study", "episodes.csv"), study.table)

@@ -13,8 +13,9 @@ import time
 from ..analysis.summary import format_summary, summarize
 from ..core.trials import run_comparison, trial_of_run
 from ..results import table_from_batch, write_episodes_csv, write_run_json
-from .common import CliError, Parser, Progress, add_model_arguments, params_from_args, \
-    parse_algorithms, run_cli
+from .common import CliError, Parser, add_model_arguments, params_from_args, parse_algorithms, \
+    run_cli
+from .progress import Progress
 
 PROG = "train"
 
@@ -46,10 +47,11 @@ def train(argv=None) -> int:
     algorithms = parse_algorithms(args.algorithm)
     params = params_from_args(args)
     out = prepare_out_dir(args.out, args.force)
-    progress = None if args.quiet else Progress(PROG)
+    progress = Progress(PROG, unit="episodes", mode="off" if args.quiet else "auto")
     t0 = time.monotonic()
     try:
-        result = run_comparison(params, algorithms, args.seeds, args.seed, progress=progress)
+        with progress:
+            result = run_comparison(params, algorithms, args.seeds, args.seed, progress=progress)
     except ValueError as e:
         raise CliError(str(e)) from None
     wall = time.monotonic() - t0

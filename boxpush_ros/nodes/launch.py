@@ -104,11 +104,12 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
 def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                         timeout: float = 600.0, executor: str = "events", domain_id=None,
                         extra_nodes=(), step_timeout: float = 5.0, observers: int = 0,
-                        world_extra: dict | None = None) -> TeamRun:
+                        world_extra: dict | None = None, progress=None) -> TeamRun:
     """All nodes on one executor in this process; ``extra_nodes(context)`` adds more.
 
     ``observers``: extra subscribers of the episode topic (e.g. a recorder) that the
-    world waits for, besides this function's monitor.
+    world waits for, besides this function's monitor.  ``progress(done, total)`` is
+    called with the episode summaries received so far.
     """
     import rclpy
     from rclpy.parameter import Parameter
@@ -129,7 +130,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     try:
         def overrides(d):
             return [Parameter(k, value=v) for k, v in d.items()]
-        monitor = TeamMonitor(spec.n_robots, expected, context=context)
+        monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
         nodes.append(monitor)
         learners = [LearnerNode(f"learner_{i}", context=context, parameter_overrides=overrides(
             {**learner_p, "robot_id": i})) for i in range(spec.n_robots)]
@@ -205,12 +206,14 @@ def ros_args(values: dict) -> list:
 def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                        timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
                        step_timeout: float = 5.0, observers: int = 0,
-                       extras_required: bool = True, world_extra: dict | None = None) -> TeamRun:
+                       extras_required: bool = True, world_extra: dict | None = None,
+                       progress=None) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
     extra episode-topic subscribers among them that the world waits for.  With
     ``extras_required`` the run fails as soon as one of them exits with an error.
+    ``progress(done, total)`` is called with the episode summaries received so far.
     """
     import rclpy
 
@@ -234,7 +237,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         procs, logs = [], []
         monitor = None
         try:
-            monitor = TeamMonitor(spec.n_robots, expected, context=context)
+            monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
             ex = make_executor("events", context=context)
             ex.add_node(monitor)
             t0 = time.monotonic()

@@ -21,9 +21,10 @@ SNAPSHOT_READER_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST,
 
 
 class TeamMonitor(Node):
-    def __init__(self, n_robots: int, expected_episodes: int, **node_kwargs):
+    def __init__(self, n_robots: int, expected_episodes: int, progress=None, **node_kwargs):
         super().__init__("team_monitor", **node_kwargs)
         self.expected = expected_episodes
+        self.progress = progress    # progress(episodes received, expected) or None
         self.episodes = []
         self.arrivals = []      # time.monotonic() of each summary: steady-state step rates
         self.tables = {}
@@ -42,6 +43,9 @@ class TeamMonitor(Node):
             self.arrivals.append(time.monotonic())
         except P.MessageError:
             self.dropped += 1
+            return
+        if self.progress is not None:
+            self.progress(len(self.episodes), self.expected)
 
     def on_table(self, robot, msg):
         try:
