@@ -57,10 +57,11 @@ class Episode:
         self.path = np.full((p.max_iterations + 1, 3), np.nan)
 
     def run(self, epsilon=0.0, learn=True):
-        return engine.run_episode(
-            self.n_robots, self.turn_taking, self.cooperative, self.tables, self.contacts,
-            self.neighbors, self.keys, self.obstacles, self.q, self.decisions, self.latest_s,
-            self.latest_a, epsilon, learn, self.start, self.effects, self.c, self.path, True)
+        team = engine.Team(self.n_robots, self.turn_taking, self.cooperative, self.tables,
+                           self.contacts, self.neighbors, self.keys, self.obstacles)
+        learning = engine.Learning(self.q, self.decisions, self.latest_s, self.latest_a)
+        model = engine.Model(self.c, self.effects, self.start)
+        return engine.run_episode(team, learning, model, epsilon, learn, self.path, True)
 
 
 # States below are worked out by hand: no obstacles -> sector code 0; theta bits from
@@ -240,6 +241,14 @@ def test_cooperative_turn_order_restarts_each_episode():
     np.testing.assert_array_equal(ep.decisions, [2, 2, 0])
 
 
+def coop_step(i, s_i, a_i, tables, nb, q, ls, la, c):
+    """engine.cooperative_step for a 3-robot cooperative team."""
+    team = engine.Team(3, True, True, tables, np.zeros((3, 2)), nb,
+                       np.zeros(3, dtype=np.uint64), np.zeros((0, 2)))
+    learning = engine.Learning(q, np.zeros(3, dtype=np.uint64), ls, la)
+    engine.cooperative_step(i, s_i, a_i, team, learning, np.zeros(3), np.zeros(3, bool), c)
+
+
 def test_cooperative_step_hand_numbers():
     c_norm = constants(ModelParams())
     c_sum = constants(ModelParams().with_overrides({"coop_normalize": False}))
@@ -250,7 +259,7 @@ def test_cooperative_step_hand_numbers():
         q[0, 5, 1], q[1, 7, 2], q[2, 9, 3] = 2.0, 4.0, 1.0
         ls = np.array([5, 7, 0], dtype=np.int64)
         la = np.array([1, 2, -1], dtype=np.int64)
-        engine.cooperative_step(2, 9, 3, 3, tables, nb, q, ls, la, c)
+        coop_step(2, 9, 3, tables, nb, q, ls, la, c)
         assert q[2, 9, 3] == pytest.approx(expected, abs=1e-12)
         assert (ls[2], la[2]) == (9, 3)
         assert (q[0, 5, 1], q[1, 7, 2]) == (2.0, 4.0)   # neighbours untouched
@@ -264,10 +273,10 @@ def test_cooperative_step_zero_and_partial_neighbours():
     q[0, 4, 4] = 1.5
     ls = np.zeros(3, dtype=np.int64)
     la = np.full(3, -1, dtype=np.int64)
-    engine.cooperative_step(0, 4, 4, 3, tables, nb, q, ls, la, c)
+    coop_step(0, 4, 4, tables, nb, q, ls, la, c)
     assert q[0, 4, 4] == 1.5                          # nobody acted yet: unchanged
     q[1, 6, 0] = -1.0
-    engine.cooperative_step(1, 6, 0, 3, tables, nb, q, ls, la, c)
+    coop_step(1, 6, 0, tables, nb, q, ls, la, c)
     # robot 1: only robot 0 has acted: 0.3 * -1 + 0.7 * 1.5
     assert q[1, 6, 0] == pytest.approx(-0.3 + 1.05, abs=1e-12)
     assert q[0, 4, 4] == 1.5
@@ -296,7 +305,7 @@ def fast_params(**extra):
 
 
 def assert_same_result(a, b):
-    for f in engine.EPISODE_FIELDS:
+    for f in engine.EPISODE_MEASURES:
         np.testing.assert_array_equal(a.episodes[f], b.episodes[f], err_msg=f)
     np.testing.assert_array_equal(a.q_tables, b.q_tables)
     assert a.env_steps == b.env_steps
@@ -336,7 +345,7 @@ def test_batched_equals_unbatched_all_algorithms():
         assert batch.n_tables[k] == n == {"single": 1, "shared": 1}.get(alg, 3)
         np.testing.assert_array_equal(batch.q_tables[k, :n], alone.q_tables[0, :n])
         assert not batch.q_tables[k, n:].any()
-        for f in engine.EPISODE_FIELDS:
+        for f in engine.EPISODE_MEASURES:
             np.testing.assert_array_equal(batch.episodes[f][k], alone.episodes[f][0],
                                           err_msg=f"{alg} {f}")
 
@@ -362,7 +371,7 @@ def test_greedy_evaluation_does_not_learn():
     without = engine.run_batch(fast_params(greedy_eval=False), "shared", [1], [2])
     assert with_eval.episodes["iterations"].shape[1] == without.episodes["iterations"].shape[1] + 1
     np.testing.assert_array_equal(with_eval.q_tables, without.q_tables)
-    for f in engine.EPISODE_FIELDS:
+    for f in engine.EPISODE_MEASURES:
         np.testing.assert_array_equal(with_eval.episodes[f][:, :-1], without.episodes[f])
     learning = engine.run_batch(fast_params(eval_learn=True), "shared", [1], [2])
     assert not np.array_equal(learning.q_tables, with_eval.q_tables)

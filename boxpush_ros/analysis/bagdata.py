@@ -26,7 +26,9 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from ..bag import BagError, BagReader, deserialize
+from ..core.algorithms import get_spec
 from ..core.params import ALGORITHMS, ModelParams
+from ..core.schedule import rounds_of
 from ..team import protocol as P
 from ..team.cdr import float64_array_layout, float64_array_padding
 
@@ -497,6 +499,7 @@ def _episode_table(summaries, steps, alg, warnings, path) -> dict:
         m = steps["m"]
         idx, starts, ends = _episode_groups(m)
         seeds = {int(s["trial"]): (s["layout_seed"], s["learning_seed"]) for s in summaries}
+        spec = get_spec(alg) if alg in ALGORITHMS else None
         rebuilt = 0
         for a, b in zip(starts, ends):
             rec = m[idx[a:b]]
@@ -514,7 +517,7 @@ def _episode_table(summaries, steps, alg, warnings, path) -> dict:
             ls, lr = seeds.get(key[0], (-1, -1))
             rows[key] = {"trial": key[0], "episode": key[1], "phase": rec[0, _STEP_IDX["phase"]],
                          "iterations": it,
-                         "rounds": -(-it // 3) if alg == "cooperative" else it,
+                         "rounds": rounds_of(it, spec.turn_taking, spec.n_robots) if spec else it,
                          "reached_goal": int(last[_STEP_IDX["reached_goal"]]), "return": ret,
                          "collisions": int(moves[:, _STEP_IDX["collided"]].sum()),
                          "layout_seed": ls, "learning_seed": lr}

@@ -11,15 +11,16 @@ bit for bit.  Episodes are run in chunks so that callers can show progress.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from . import qlearning, rng, state, world
+from . import qlearning, rng, schedule, state, world
 from .algorithms import get_spec
 from .jit import njit, prange
-from .params import ModelParams, constants
+from .params import Constants, ModelParams, constants
+from .schedule import EPISODE_MEASURES, rounds_of
 
-EPISODE_FIELDS = ("iterations", "rounds", "reached_goal", "return", "collisions")
 MAX_ROBOTS = 3
 
 
@@ -30,9 +31,33 @@ def neighbor_matrix(contacts, neighbor_range: float) -> np.ndarray:
     return (d <= neighbor_range) & ~np.eye(len(c), dtype=bool)
 
 
-def rounds_of(iterations: int, turn_taking: bool, n_robots: int) -> int:
-    """Rounds (every robot acted once) in an episode of ``iterations`` box moves."""
-    return -(-iterations // n_robots) if turn_taking else iterations
+class Team(NamedTuple):
+    """One run's fixed setup.  Robot axes are padded to MAX_ROBOTS; robots
+    ``n_robots..`` are unused."""
+    n_robots: int
+    turn_taking: bool        # one robot acts per move (schedule.acts)
+    cooperative: bool        # Eq. 4 after each TD update
+    tables: np.ndarray       # (MAX_ROBOTS,) int64: the table robot i reads and writes
+    contacts: np.ndarray     # (MAX_ROBOTS, 2): contact points in the box frame
+    neighbors: np.ndarray    # (MAX_ROBOTS, MAX_ROBOTS) bool: j is a neighbour of i
+    keys: np.ndarray         # (MAX_ROBOTS,) uint64: each robot's random stream key
+    obstacles: np.ndarray    # (n_obstacles, 2): obstacle centres of the run's layout
+
+
+class Learning(NamedTuple):
+    """One run's learning state, updated in place by ``run_episode``.  Together with the
+    trial and episode index it is everything a run carries from one episode to the next."""
+    q: np.ndarray            # (n_tables, 8192, 6) Q-tables
+    decisions: np.ndarray    # (MAX_ROBOTS,) uint64: decisions drawn per robot
+    latest_s: np.ndarray     # (MAX_ROBOTS,) int64: cooperative, each robot's latest state
+    latest_a: np.ndarray     # (MAX_ROBOTS,) int64: ... and action; -1 = none yet
+
+
+class Model(NamedTuple):
+    """What every run of a batch shares: the model constants and the start pose."""
+    c: Constants
+    effects: np.ndarray      # (6, 3): world.action_effects
+    start: np.ndarray        # (3,): start x, y, phi (radians)
 
 
 @dataclass
@@ -90,32 +115,32 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
         obstacles[k] = world.generate_obstacles(p, layout_seeds[k])
         world.check_start_pose(obstacles[k], p, c)
 
-    n_eps = p.episodes + (1 if p.greedy_eval else 0)
+    n_eps = schedule.n_episodes(p)
     eps = np.array([qlearning.epsilon_for_episode(p, e) for e in range(n_eps)])
-    learn = np.array([e < p.episodes or p.eval_learn for e in range(n_eps)], dtype=np.bool_)
+    learn = np.array([schedule.learns_in_episode(p, e) for e in range(n_eps)], dtype=np.bool_)
     q = np.zeros((n_runs, int(n_tables.max(initial=1)), state.N_STATES, world.N_ACTIONS))
     decisions = np.zeros((n_runs, MAX_ROBOTS), dtype=np.uint64)
     latest_s = np.zeros((n_runs, MAX_ROBOTS), dtype=np.int64)
     latest_a = np.full((n_runs, MAX_ROBOTS), -1, dtype=np.int64)
-    out = np.zeros((len(EPISODE_FIELDS), n_runs, n_eps))
+    out = np.zeros((len(EPISODE_MEASURES), n_runs, n_eps))
     paths = (np.full((n_runs, n_eps, p.max_iterations + 1, 3), np.nan) if record_paths
              else np.zeros((n_runs, n_eps, 1, 3)))  # one unused pose per episode
     steps = np.zeros(n_runs, dtype=np.int64)
-    start = np.array([p.start_x, p.start_y, np.radians(p.start_phi_deg)])
-    effects = world.action_effects(p)
+    model = Model(c, world.action_effects(p), np.array([p.start_x, p.start_y,
+                                                        np.radians(p.start_phi_deg)]))
 
     chunk = max(1, n_eps // 20)
     for e0 in range(0, n_eps, chunk):
         e1 = min(n_eps, e0 + chunk)
         _run_chunk(e0, e1, n_robots, turn_taking, cooperative, tables, contacts, neighbors,
-                   keys, obstacles, q, decisions, latest_s, latest_a, eps, learn, start,
-                   effects, c, bool(p.coop_reset_each_episode), out, paths, record_paths,
-                   steps)
+                   keys, obstacles, q, decisions, latest_s, latest_a, eps, learn, model.c,
+                   model.effects, model.start, bool(p.coop_reset_each_episode), out, paths,
+                   record_paths, steps)
         if progress is not None:
             progress(e1 * n_runs, n_eps * n_runs)
 
     episodes = {f: out[k].astype(np.float64 if f == "return" else np.int64)
-                for k, f in enumerate(EPISODE_FIELDS)}
+                for k, f in enumerate(EPISODE_MEASURES)}
     for k, spec in enumerate(specs):
         episodes["rounds"][k] = [rounds_of(int(i), spec.turn_taking, spec.n_robots)
                                  for i in episodes["iterations"][k]]
@@ -125,17 +150,21 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
 
 @njit(parallel=True)
 def _run_chunk(e0, e1, n_robots, turn_taking, cooperative, tables, contacts, neighbors, keys,
-               obstacles, q, decisions, latest_s, latest_a, eps, learn, start, effects, c,
+               obstacles, q, decisions, latest_s, latest_a, eps, learn, c, effects, start,
                reset_latest, out, paths, record_paths, steps):
+    """Episodes e0..e1-1 of every run b of the batch (arrays with a leading run axis).
+    The bundles are built inside the parallel loop: numba's parallel loop cannot take
+    a tuple holding arrays from outside."""
     for b in prange(n_robots.shape[0]):
+        model = Model(c, effects, start)
+        team = Team(n_robots[b], turn_taking[b], cooperative[b], tables[b], contacts[b],
+                    neighbors[b], keys[b], obstacles[b])
+        learning = Learning(q[b], decisions[b], latest_s[b], latest_a[b])
         for ep in range(e0, e1):
             if reset_latest:
                 latest_a[b, :] = -1
-            path = paths[b, ep]
-            it, ret, coll, reached = run_episode(
-                n_robots[b], turn_taking[b], cooperative[b], tables[b], contacts[b],
-                neighbors[b], keys[b], obstacles[b], q[b], decisions[b], latest_s[b],
-                latest_a[b], eps[ep], learn[ep], start, effects, c, path, record_paths)
+            it, ret, coll, reached = run_episode(team, learning, model, eps[ep], learn[ep],
+                                                 paths[b, ep], record_paths)
             out[0, b, ep] = it
             out[2, b, ep] = reached
             out[3, b, ep] = ret
@@ -144,51 +173,55 @@ def _run_chunk(e0, e1, n_robots, turn_taking, cooperative, tables, contacts, nei
 
 
 @njit
-def run_episode(n_robots, turn_taking, cooperative, tables, contacts, neighbors, keys,
-                obstacles, q, decisions, latest_s, latest_a, epsilon, learn, start, effects,
-                c, path, record_path):
+def run_episode(team, learning, model, epsilon, learn, path, record_path):
     """One episode of one run.  Returns (iterations, return, collisions, reached_goal).
 
-    Updates ``q`` (the run's tables), ``decisions`` (per-robot draw counters) and the
-    cooperative ``latest_s``/``latest_a`` in place.  This is the whole protocol that
-    world_sim and the learner nodes carry out over topics.
+    ``team``: the run's :class:`Team`; ``learning``: its :class:`Learning` state, whose
+    tables, decision counters and cooperative latest pairs are updated in place;
+    ``model``: the batch's :class:`Model`; ``epsilon``: the episode's exploration rate;
+    ``learn``: whether the tables are updated; ``path``: (max_iterations + 1, 3) poses,
+    written when ``record_path``.  This is the whole protocol that world_sim and the
+    learner nodes carry out over topics.
     """
-    x, y, phi = start[0], start[1], start[2]
+    c = model.c
+    n_robots, tables, q = team.n_robots, team.tables, learning.q
+    x, y, phi = model.start[0], model.start[1], model.start[2]
     s = np.empty(MAX_ROBOTS, dtype=np.int64)
     s2 = np.empty(MAX_ROBOTS, dtype=np.int64)
     actions = np.zeros(MAX_ROBOTS, dtype=np.int64)
     acting = np.zeros(MAX_ROBOTS, dtype=np.bool_)
+    values = np.zeros(MAX_ROBOTS)
+    have = np.zeros(MAX_ROBOTS, dtype=np.bool_)
     for i in range(n_robots):
-        s[i] = state.robot_state(x, y, phi, contacts[i, 0], contacts[i, 1], obstacles, c)
+        s[i] = state.robot_state(x, y, phi, team.contacts[i, 0], team.contacts[i, 1],
+                                 team.obstacles, c)
     it, ret, coll, reached = 0, 0.0, 0, False
     if record_path:
         path[0, 0], path[0, 1], path[0, 2] = x, y, phi
-    while it < c.max_iterations and not reached:
+    while not schedule.episode_over(it, reached, c.max_iterations):
         for i in range(n_robots):
-            acting[i] = (i == it % n_robots) if turn_taking else True
+            acting[i] = schedule.acts(i, it, n_robots, team.turn_taking)
             if acting[i]:
-                u_explore, u_pick = rng.decision_uniforms(keys[i], decisions[i])
-                decisions[i] += np.uint64(1)
+                u_explore, u_pick = rng.decision_uniforms(team.keys[i], learning.decisions[i])
+                learning.decisions[i] += np.uint64(1)
                 actions[i] = qlearning.select_action(q[tables[i], s[i]], u_explore, u_pick,
                                                      epsilon)
-        tx, ty, rot = world.combined_effect(actions[:n_robots], acting[:n_robots], effects,
-                                            c.combine_mean)
+        tx, ty, rot = world.combined_effect(actions[:n_robots], acting[:n_robots],
+                                            model.effects, c.combine_mean)
         x, y, phi, reward, collided, reached = world.step_world(x, y, phi, tx, ty, rot,
-                                                                obstacles, c)
+                                                                team.obstacles, c)
         for i in range(n_robots):
-            s2[i] = state.robot_state(x, y, phi, contacts[i, 0], contacts[i, 1], obstacles, c)
+            s2[i] = state.robot_state(x, y, phi, team.contacts[i, 0], team.contacts[i, 1],
+                                      team.obstacles, c)
         if learn:
             terminal = reached and c.terminal_at_goal
             for i in range(n_robots):  # robot order: matters when robots share a table
                 if acting[i]:
-                    t = tables[i]
-                    target = qlearning.td_target(reward, q[t, s2[i]], c.gamma, terminal)
-                    q[t, s[i], actions[i]] = qlearning.td_update(q[t, s[i], actions[i]],
-                                                                 target, c.alpha)
-            if cooperative:
-                i = it % n_robots
-                cooperative_step(i, s[i], actions[i], n_robots, tables, neighbors, q,
-                                 latest_s, latest_a, c)
+                    qlearning.td_learn(q, tables[i], s[i], actions[i], reward, s2[i],
+                                       terminal, c.alpha, c.gamma)
+            if team.cooperative:
+                i = schedule.turn_of(it, n_robots)
+                cooperative_step(i, s[i], actions[i], team, learning, values, have, c)
         for i in range(n_robots):
             s[i] = s2[i]
         it += 1
@@ -200,14 +233,14 @@ def run_episode(n_robots, turn_taking, cooperative, tables, contacts, neighbors,
 
 
 @njit
-def cooperative_step(i, s_i, a_i, n_robots, tables, neighbors, q, latest_s, latest_a, c):
-    """Eq. 4 for robot i right after its TD update, with its neighbours' latest pairs."""
+def cooperative_step(i, s_i, a_i, team, learning, values, have, c):
+    """Eq. 4 for robot i right after its TD update, with its neighbours' latest pairs
+    (``values``/``have``: scratch arrays of MAX_ROBOTS)."""
+    latest_s, latest_a = learning.latest_s, learning.latest_a
     latest_s[i], latest_a[i] = s_i, a_i
-    total, count = 0.0, 0
-    for j in range(n_robots):  # robot order, as a learner node sums its neighbours
-        if neighbors[i, j] and latest_a[j] >= 0:
-            total += q[tables[j], latest_s[j], latest_a[j]]
-            count += 1
-    t = tables[i]
-    q[t, s_i, a_i] = qlearning.cooperative_update(q[t, s_i, a_i], total, count, c.omega,
-                                                  c.coop_normalize)
+    for j in range(team.n_robots):
+        have[j] = team.neighbors[i, j] and latest_a[j] >= 0
+        if have[j]:
+            values[j] = learning.q[team.tables[j], latest_s[j], latest_a[j]]
+    qlearning.pooled_update(learning.q, team.tables[i], s_i, a_i, values[:team.n_robots],
+                            have[:team.n_robots], c.omega, c.coop_normalize)

@@ -70,6 +70,16 @@ def td_update(q_sa, target, alpha):
 
 
 @njit
+def td_learn(q, t, s, a, reward, s2, terminal, alpha, gamma):
+    """The TD step of one transition on table ``t`` of ``q`` (n_tables, 8192, 6):
+    Q_t(s, a) <- Q_t(s, a) + alpha (r + gamma max_a' Q_t(s', a') - Q_t(s, a)).
+    Returns the new value."""
+    value = td_update(q[t, s, a], td_target(reward, q[t, s2], gamma, terminal), alpha)
+    q[t, s, a] = value
+    return value
+
+
+@njit
 def cooperative_update(q_own, neighbor_sum, n_neighbors, omega, normalize):
     """Eq. 4: omega Q_i(s_i, a_i) + (1 - omega) * (mean, or sum, of Q_j(s_j, a_j)).
 
@@ -80,6 +90,25 @@ def cooperative_update(q_own, neighbor_sum, n_neighbors, omega, normalize):
         return q_own
     pooled = neighbor_sum / n_neighbors if normalize else neighbor_sum
     return omega * q_own + (1.0 - omega) * pooled
+
+
+@njit
+def pooled_update(q, t, s, a, values, have, omega, normalize):
+    """Eq. 4 on table ``t`` at (s, a), pooling ``values[j]`` of every robot j with
+    ``have[j]``, summed in robot order.  Returns the new value.
+
+    What a value is (the neighbour's Q at its own latest pair, or at robot i's pair) is
+    the caller's choice; the engine reads it from the neighbours' tables, a learner
+    node from their Q-deltas.
+    """
+    total, count = 0.0, 0
+    for j in range(values.shape[0]):
+        if have[j]:
+            total += values[j]
+            count += 1
+    value = cooperative_update(q[t, s, a], total, count, omega, normalize)
+    q[t, s, a] = value
+    return value
 
 
 def epsilon_for_episode(params, episode: int, evaluating: bool = False) -> float:

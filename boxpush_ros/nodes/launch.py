@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 from ..core.algorithms import get_spec
 from ..core.params import ModelParams, _tuple_to_str
+from ..core.schedule import n_episodes
 
 DOMAIN_RANGE = range(1, 102)
 _LOCK_DIR = os.path.join(tempfile.gettempdir(), "boxpush_ros_domains")
@@ -120,7 +121,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     from .world_sim import WorldSimNode
 
     spec = get_spec(algorithm)
-    expected = trials * (params.episodes + (1 if params.greedy_eval else 0))
+    expected = trials * n_episodes(params)
     world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
                                          world_extra)
     lease = DomainLease() if domain_id is None else None
@@ -221,7 +222,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     from .runner import make_executor
 
     spec = get_spec(algorithm)
-    expected = trials * (params.episodes + (1 if params.greedy_eval else 0))
+    expected = trials * n_episodes(params)
     world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
                                          world_extra)
     with DomainLease() as lease:

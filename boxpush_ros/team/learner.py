@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import qlearning, rng, state
+from ..core import qlearning, rng, schedule, state
 from ..core.algorithms import get_spec
 from ..core.engine import neighbor_matrix
 from ..core.params import ModelParams, constants
@@ -64,7 +64,10 @@ class LearnerCore:
         self.neighbors = [j for j in range(self.spec.n_robots)
                           if neighbor_matrix(contacts, params.neighbor_range)[robot_id, j]]
         self.dropped = Counter()
-        self.q = qlearning.new_q_table(1)[0]
+        self.tables = qlearning.new_q_table(1)   # (1, 8192, 6): the compiled rules' shape
+        self.q = self.tables[0]                   # my table (a view)
+        n = self.spec.n_robots
+        self._values, self._have = np.zeros(n), np.zeros(n, dtype=np.bool_)  # Eq. 4 scratch
         self.trial = None
         self.episode = None
         self.decisions = 0
@@ -185,7 +188,7 @@ class LearnerCore:
             theta = state.theta_bits(x, y, qz, qw, self.c.goal_x, self.c.goal_y)
             self._s_now = state.encode_state(theta, state.sector_code_from_ranges(ranges))
             self._stage = "transition"
-        learning = f["phase"] == P.PHASE_TRAIN or self.params.eval_learn
+        learning = schedule.learns_in_episode(self.params, episode)
         if self._stage == "transition":
             if self._pending is not None and learning:
                 if not self._finish_transition(f, out):
@@ -251,21 +254,19 @@ class LearnerCore:
                 self._sub = "sent"
             return not f["episode_over"] or self._apply_shared(self.trial, self.episode, step)
         if self._sub != "td_done":
-            self.q[s, a] = qlearning.td_update(
-                self.q[s, a], qlearning.td_target(reward, self.q[s2], self.c.gamma, terminal),
-                self.c.alpha)
+            qlearning.td_learn(self.tables, 0, s, a, reward, s2, terminal, self.c.alpha,
+                               self.c.gamma)
             self._sub = "td_done"
         if self.spec.cooperative:
             if not self._collect_neighbors(step):
                 return False  # Eq. 4 needs the neighbours' values of the steps before
             self._latest[self.robot_id] = (s, a, None)
-            total, count = 0.0, 0
-            for j in range(self.spec.n_robots):  # robot order, as in the engine
-                if j in self.neighbors and j in self._latest:
-                    total += self._latest[j][2]
-                    count += 1
-            self.q[s, a] = qlearning.cooperative_update(self.q[s, a], total, count,
-                                                        self.c.omega, self.c.coop_normalize)
+            for j in range(self.spec.n_robots):
+                self._have[j] = j in self.neighbors and j in self._latest
+                if self._have[j]:
+                    self._values[j] = self._latest[j][2]
+            qlearning.pooled_update(self.tables, 0, s, a, self._values, self._have,
+                                    self.c.omega, self.c.coop_normalize)
         out.append(self._delta(step, s, a, s2, reward, terminal, self.q[s, a]))
         return True
 
@@ -277,14 +278,13 @@ class LearnerCore:
         """
         n = self.spec.n_robots
         for j in self.neighbors:
-            last_turn = my_step - ((my_step - j) % n or n)  # j's latest step < my_step
+            last_turn = schedule.last_turn_before(j, my_step, n)
             key = (self.trial, self.episode, last_turn)
             if last_turn < 0:
                 if self.params.coop_reset_each_episode or self._prev_len is None \
                         or self._prev_len[:2] != (self.trial, self.episode - 1):
                     continue
-                length = self._prev_len[2]
-                last_turn = length - 1 - ((length - 1 - j) % n)
+                last_turn = schedule.last_turn_before(j, self._prev_len[2], n)
                 if last_turn < 0:
                     continue
                 key = (self.trial, self.episode - 1, last_turn)
@@ -303,10 +303,9 @@ class LearnerCore:
             return False
         for r in range(self.spec.n_robots):
             d = slot[r]
-            s, a, s2 = int(d["state"]), int(d["action"]), int(d["next_state"])
-            self.q[s, a] = qlearning.td_update(
-                self.q[s, a], qlearning.td_target(d["reward"], self.q[s2], self.c.gamma,
-                                                  bool(d["terminal"])), self.c.alpha)
+            qlearning.td_learn(self.tables, 0, int(d["state"]), int(d["action"]), d["reward"],
+                               int(d["next_state"]), bool(d["terminal"]), self.c.alpha,
+                               self.c.gamma)
         self._applied = (trial, episode, step)
         del self._deltas[(trial, episode, step)]
         return True

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from ..core.schedule import EPISODE_MEASURES
 from ..core.state import N_SECTORS, N_STATES
 from ..core.world import N_ACTIONS
 
@@ -53,8 +54,8 @@ STEP_FIELDS = ("stamp_sec", "stamp_nanosec", "tick", "trial", "episode", "step",
 RANGES_LABEL = "sector_ranges"  # layout.dim[1] of a step record: n_robots x N_SECTORS
 DELTA_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "episode", "step", "robot", "state",
                 "action", "next_state", "reward", "terminal", "value")
-EPISODE_FIELDS = ("trial", "episode", "phase", "iterations", "rounds", "reached_goal",
-                  "return", "collisions", "layout_seed", "learning_seed")
+EPISODE_FIELDS = ("trial", "episode", "phase") + EPISODE_MEASURES + ("layout_seed",
+                                                                     "learning_seed")
 SNAPSHOT_HEADER = ("trial", "episode", "robot", "decisions", "n_tables")
 ALL_ROBOTS = -1     # acting_robot when every robot acts (joint move)
 NO_ROBOT = -2       # acting_robot when nobody acts (episode over, done)

@@ -11,9 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core import state, world
+from ..core import schedule, state, world
 from ..core.algorithms import get_spec
-from ..core.engine import rounds_of
 from ..core.params import ModelParams, constants
 from ..core.trials import trial_seeds
 from . import protocol as P
@@ -45,7 +44,7 @@ class WorldSim:
         self.effects = world.action_effects(self.params)
         self.contacts = np.asarray(self.params.contacts(self.algorithm), dtype=np.float64) \
             .reshape(self.spec.n_robots, 2)
-        self.n_episodes = self.params.episodes + (1 if self.params.greedy_eval else 0)
+        self.n_episodes = schedule.n_episodes(self.params)
         self.tick = 0
         self.trial = self.first_trial
         self.done = False
@@ -70,14 +69,14 @@ class WorldSim:
 
     @property
     def phase(self) -> int:
-        return P.PHASE_EVAL if self.episode >= self.params.episodes else P.PHASE_TRAIN
+        return P.PHASE_EVAL if schedule.is_eval_episode(self.params, self.episode) \
+            else P.PHASE_TRAIN
 
     def acting_robots(self) -> list:
         if self.done or self.over:
             return []
-        if self.spec.turn_taking:
-            return [self.step_index % self.spec.n_robots]
-        return list(range(self.spec.n_robots))
+        n = self.spec.n_robots
+        return [r for r in range(n) if schedule.acts(r, self.step_index, n, self.spec.turn_taking)]
 
     # --- outputs -----------------------------------------------------------------
     def observation(self) -> Observation:
@@ -159,11 +158,11 @@ class WorldSim:
         self.coll += int(collided)
         self.last = {"reward": reward, "collided": int(collided), "reached_goal": int(reached)}
         self.actions = {}
-        if reached or self.step_index >= self.params.max_iterations:
+        if schedule.episode_over(self.step_index, reached, self.c.max_iterations):
             self.over = True
             summary = {"trial": self.trial, "episode": self.episode, "phase": self.phase,
                        "iterations": self.step_index,
-                       "rounds": rounds_of(self.step_index, self.spec.turn_taking, n),
+                       "rounds": schedule.rounds_of(self.step_index, self.spec.turn_taking, n),
                        "reached_goal": int(reached), "return": self.ret,
                        "collisions": self.coll, "layout_seed": self.layout_seed,
                        "learning_seed": self.learning_seed}
