@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 PKG = pathlib.Path(__file__).resolve().parents[1] / "boxpush_ros"
-PURE_DIRS = ("core", "analysis")
+PURE_DIRS = ("core", "analysis", "envs")
 
 
 def pure_files():
@@ -58,8 +58,8 @@ def test_no_ros_imports_in_source():
 def test_relative_imports_stay_pure():
     # a relative import from core/analysis must not reach into a ROS-facing package:
     # nodes/ and cli/ are; results, bag and team are pure at import (the next test
-    # imports everything and checks that no rclpy was loaded)
-    allowed = {"core", "analysis", "results", "bag", "team"}
+    # imports everything and checks that no rclpy was loaded); envs is pure
+    allowed = {"core", "analysis", "results", "bag", "team", "envs"}
     offenders = []
     for f in pure_files():
         tree = ast.parse(f.read_text(), filename=str(f))
