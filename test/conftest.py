@@ -4,6 +4,10 @@ Every test that starts ROS 2 processes must isolate them: use the ``ros_env``
 fixture (a private ROS_DOMAIN_ID + localhost-only discovery) as the ``env`` of
 its subprocesses, or apply it to ``os.environ`` with monkeypatch for
 in-process rclpy. Add further fixtures below.
+
+Markers (pytest.ini): ``ros`` for a test that starts a ROS 2 graph (a test using
+``ros_env`` gets it automatically), ``slow`` for one that takes more than a few
+seconds. ``scripts/test --fast`` runs the rest: ``-m "not ros and not slow"``.
 """
 import os
 
@@ -32,3 +36,10 @@ def ros_env():
         env["ROS_DOMAIN_ID"] = str(lease.domain_id)
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         yield env
+
+
+def pytest_collection_modifyitems(items):
+    """A test that leases a ROS domain starts ROS 2: mark it ``ros`` even if it forgot."""
+    for item in items:
+        if "ros_env" in getattr(item, "fixturenames", ()) and item.get_closest_marker("ros") is None:
+            item.add_marker(pytest.mark.ros)

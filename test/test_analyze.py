@@ -141,6 +141,7 @@ def test_bag_and_csv_give_same_summary(bags, csv_run):
         assert repr(a) == repr(b)   # repr: NaN == NaN
 
 
+@pytest.mark.slow   # figures
 def test_cli_bag_and_csv_write_identical_summary_csv(bags, csv_run, tmp_path, capsys):
     bag_dir = os.path.dirname(bags["single"][0])      # directory containing bags/<alg>/
     assert analyze_main([bag_dir, "--out", str(tmp_path / "a"), "--quiet"]) == 0
@@ -152,6 +153,7 @@ def test_cli_bag_and_csv_write_identical_summary_csv(bags, csv_run, tmp_path, ca
     assert "skipped" in md and "Settling episode" in md
 
 
+@pytest.mark.slow   # figures
 def test_cli_on_bags_writes_pngs_and_summaries(bags, tmp_path, capsys):
     out = tmp_path / "out"
     args = [bags["single"][0], _mcap(bags["cooperative"][0]), "--out", str(out)]

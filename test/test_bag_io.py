@@ -352,21 +352,24 @@ def test_sigkill_mid_write_is_readable(tmp_path):
         from boxpush_ros.bag import BagWriter
         w = BagWriter({str(bag_dir)!r}, compression="zstd", chunk_size=4096)
         w.add_topic("/count", "std_msgs/msg/Int64")
-        i = 0
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
+        def write(i):
             w.write("/count", serialize_message(Int64(data=i)), 1_000_000 + i * 1000)
-            i += 1
-            if i % 250 == 0:
+        for i in range(1000):
+            write(i)
+            if (i + 1) % 250 == 0:
                 w.flush()
-                print("FLUSHED", i, flush=True)
-            elif i > 1000:
-                time.sleep(0.0002)  # keep writing (auto chunks) until killed
+                print("FLUSHED", i + 1, flush=True)
+        sys.stdin.readline()   # the parent watches the file from now on
+        i, deadline = 1000, time.monotonic() + 120
+        while time.monotonic() < deadline:   # automatic chunks until killed
+            write(i)
+            i += 1
         print("TIMEOUT", flush=True)
     """))
     env = dict(os.environ)
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen([sys.executable, str(script)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    mcap = bag_dir / "killed_0.mcap"
     flushed = 0
     try:
         for line in proc.stdout:
@@ -375,13 +378,20 @@ def test_sigkill_mid_write_is_readable(tmp_path):
                 if flushed >= 1000:
                     break
         assert flushed >= 1000, proc.stderr.read()
-        time.sleep(0.05)  # a few more automatic chunks, then kill mid-write
+        grown = mcap.stat().st_size + 4096     # a few more automatic chunks, then kill mid-write
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        end = time.monotonic() + 60
+        while mcap.stat().st_size < grown and proc.poll() is None and time.monotonic() < end:
+            time.sleep(0.001)
+        assert mcap.stat().st_size >= grown, "the writer wrote no automatic chunk"
         assert proc.poll() is None, "writer must still be running when killed"
         proc.send_signal(signal.SIGKILL)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=30)
+        proc.stdin.close()
         proc.stdout.close()
         proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL

@@ -40,6 +40,7 @@ def test_package_xml_is_valid_ament_python():
     assert "python3-pytest" in {d.name for d in pkg.test_depends}
 
 
+@pytest.mark.slow   # colcon
 def test_colcon_identifies_ament_python_package():
     # catkin_pkg rejecting package.xml makes colcon silently fall back to
     # plain "python"; make sure it sees ament_python.
@@ -184,6 +185,7 @@ def _ros2run_executable_path(package_name, executable_name):
     return prefix, (matches[0] if matches else None)
 
 
+@pytest.mark.slow   # colcon
 def test_colcon_install_layout(colcon_install):
     assert os.path.isfile(os.path.join(
         colcon_install, "share", "ament_index", "resource_index",
@@ -194,6 +196,7 @@ def test_colcon_install_layout(colcon_install):
         _site_packages(colcon_install), PKG, "executables.py"))
 
 
+@pytest.mark.slow   # colcon
 def test_colcon_installed_package_is_imported(ros2_run_env, colcon_install):
     out = subprocess.run(
         [sys.executable, "-c", "import boxpush_ros; print(boxpush_ros.__file__)"],
@@ -203,6 +206,7 @@ def test_colcon_installed_package_is_imported(ros2_run_env, colcon_install):
     assert out.stdout.strip().startswith(colcon_install), out.stdout
 
 
+@pytest.mark.slow   # colcon
 @pytest.mark.parametrize("name", sorted(EXECUTABLES))
 def test_ros2_run_resolves_and_runs(name, ros2_run_env, colcon_install):
     prefix, path = _ros2run_executable_path(PKG, name)
@@ -217,6 +221,7 @@ def test_ros2_run_resolves_and_runs(name, ros2_run_env, colcon_install):
     assert _usage_names(out.stdout, name), out.stdout
 
 
+@pytest.mark.slow   # colcon
 def test_only_registered_executables_installed(colcon_install):
     base = os.path.join(colcon_install, "lib", PKG)
     installed = {f for f in os.listdir(base)
@@ -224,6 +229,7 @@ def test_only_registered_executables_installed(colcon_install):
     assert installed == set(EXECUTABLES)
 
 
+@pytest.mark.slow   # colcon
 @pytest.mark.parametrize("subdir", ["config", "msg_docs"])
 def test_data_dirs_installed(subdir, colcon_install):
     src = os.path.join(REPO, subdir)

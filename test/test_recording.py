@@ -23,6 +23,8 @@ from boxpush_ros.nodes.launch import executable_path, ros_args, run_team_in_proc
 from boxpush_ros.nodes.recorder import recorder_factory
 from boxpush_ros.team import protocol as P
 
+pytestmark = pytest.mark.ros   # every test here starts ROS 2 nodes or executables
+
 SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=200))
 
 
@@ -178,7 +180,11 @@ def test_recorder_closes_the_bag_on_sigterm(tmp_path, ros_env):
     bag = str(tmp_path / "b")
     p = subprocess.Popen([executable_path("recorder"), *ros_args({"output": bag, "robots": 1})],
                          env=ros_env, stderr=subprocess.PIPE, text=True)
-    time.sleep(3)
+    line = ""   # signal only once the node is up (its handlers are installed then)
+    end = time.monotonic() + 60
+    while "recording" not in line and time.monotonic() < end and p.poll() is None:
+        line = p.stderr.readline()
+    assert "recording" in line and p.poll() is None, line
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=20)
     assert p.returncode == 0, err
@@ -193,21 +199,28 @@ def test_recorder_refuses_an_existing_bag(tmp_path, ros_env):
     assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_sigkilled_recorder_leaves_a_readable_bag(tmp_path):
     """Kill -9 the recorder mid-run: every chunk written before the kill reads back."""
     bag = str(tmp_path / "killed")
     params = ModelParams().with_overrides(dict(episodes=6, max_iterations=400))
-    cmd = [executable_path("recorder"), *ros_args({"output": bag, "robots": 1, "chunk_size": 16384})]
+    pid_file = tmp_path / "recorder.pid"
+    # the shell writes its PID and exec's the recorder, which keeps that PID
+    cmd = ["sh", "-c", f'echo $$ > "{pid_file}" && exec "$0" "$@"', executable_path("recorder"),
+           *ros_args({"output": bag, "robots": 1, "chunk_size": 16384})]
 
     def kill_when_recording():
         end = time.monotonic() + 120
+        mcap = os.path.join(bag, "killed_0.mcap")
         while time.monotonic() < end:
-            mcap = os.path.join(bag, "killed_0.mcap")
             if os.path.exists(mcap) and os.path.getsize(mcap) > 200_000:
                 break
             time.sleep(0.05)
-        out = subprocess.run(["pkill", "-9", "-f", f"output:='{bag}'"])
-        killed.append(out.returncode == 0)
+        try:
+            os.kill(int(pid_file.read_text()), signal.SIGKILL)
+            killed.append(True)
+        except (OSError, ValueError):
+            killed.append(False)
 
     killed = []
     t = threading.Thread(target=kill_when_recording)
@@ -225,6 +238,7 @@ def test_sigkilled_recorder_leaves_a_readable_bag(tmp_path):
     assert ticks == sorted(ticks) and ticks[0] == 0.0
 
 
+@pytest.mark.slow
 def test_world_sim_records_the_run_itself(tmp_path):
     """record:= on world_sim (what experiment --record uses): a complete bag, same results."""
     from boxpush_ros.analysis.bagdata import load_bag

@@ -142,6 +142,10 @@ def quick_run(tmp_path_factory):
     return out, proc
 
 
+# the first test also pays for the fixture (scripts/reproduce --quick: ROS 2 team runs)
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_quick_reproduce_writes_the_report(quick_run):
     out, proc = quick_run
     report = out / "report.md"
@@ -170,6 +174,9 @@ def test_quick_reproduce_writes_the_report(quick_run):
         assert f"ros_analysis/{name}" in figs, name
 
 
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_quick_reproduce_recorded_one_bag_per_algorithm(quick_run):
     out, _proc = quick_run
     for alg in ALGS:

@@ -43,6 +43,8 @@ def assert_matches_engine(run, params, algorithm, trials):
         assert np.array_equal(table, ref.q_tables[trials - 1, spec.table_of_robot[i]])
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_in_process_team_equals_headless(algorithm):
     run = run_team_in_process(SHORT, algorithm, trials=2, timeout=120)
@@ -50,11 +52,15 @@ def test_in_process_team_equals_headless(algorithm):
     assert all(not d for d in run.dropped.values())
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_single_threaded_executor_gives_the_same(tmp_path):
     run = run_team_in_process(SHORT, "shared", trials=1, timeout=120, executor="single")
     assert_matches_engine(run, SHORT, "shared", 1)
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", ["cooperative", "shared"])
 def test_separate_processes_equal_headless(algorithm, tmp_path):
     run = run_team_processes(SHORT, algorithm, trials=1, timeout=180, log_dir=str(tmp_path))
@@ -104,6 +110,8 @@ class Rogue(Node):
         self.table.publish(nan_table)
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_bad_messages_are_dropped_counted_and_learning_continues():
     run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180,
                               extra_nodes=[Rogue])
@@ -140,6 +148,8 @@ def test_learner_rejects_unknown_robot_id(ros_env):
     assert r.returncode == 2 and "robot_id" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_params_file_runs_a_team(ros_env, tmp_path):
     """config/paper.yaml loads with --params-file, overridden by -p; the team finishes."""
     paper = os.path.join(ROOT, "config", "paper.yaml")
@@ -154,6 +164,7 @@ def test_params_file_runs_a_team(ros_env, tmp_path):
     assert learner.returncode == 0, out
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signals_stop_nodes_cleanly(sig, ros_env):
     procs = [subprocess.Popen([executable_path(exe), "--ros-args", "-p", "algorithm:=separate"],
@@ -179,6 +190,8 @@ def test_domain_leases_are_exclusive():
         assert a.domain_id != b.domain_id
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_experiment_cli_writes_the_same_csv_as_train(tmp_path):
     env = dict(os.environ)
     base = ["--algorithm", "single,cooperative", "--episodes", "2", "--max-iterations", "120",

@@ -38,6 +38,7 @@ def test_interleaved_delivery_equals_engine(algorithm):
     assert_equivalent(ModelParams().with_overrides(SHORT), algorithm, interleave=random.Random(7))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("overrides", [
     dict(coop_reset_each_episode="false"), dict(coop_normalize="false", omega="0.6"),
     dict(neighbor_range="75"), dict(combine="sum"), dict(eval_learn="true"),

@@ -43,6 +43,8 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension  # noqa:
 
 from boxpush_ros.nodes.launch import executable_path  # noqa: E402
 
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
 # --- QoS, as in msg_docs/README.md "Topics" -------------------------------------
 STEP_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
