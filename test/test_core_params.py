@@ -3,12 +3,14 @@ naming the parameter and its allowed range)."""
 
 import dataclasses
 import math
+import pathlib
 
 import pytest
 
 from boxpush_ros.core import algorithms, engine, world
 from boxpush_ros.core.params import (ALGORITHMS, ModelParams, check_algorithm, constants,
-                                     parameter_table)
+                                     parameter_table, parameter_table_markdown,
+                                     replace_parameter_table)
 
 P = ModelParams()
 
@@ -74,6 +76,18 @@ def test_with_overrides_copies_and_parses():
     with pytest.raises(dataclasses.FrozenInstanceError):
         P.alpha = 0.9                                  # type: ignore[misc]
     assert {row[0] for row in parameter_table()} >= {"alpha", "gamma", "epsilon", "omega"}
+
+
+def test_model_md_parameter_table_is_the_generated_one():
+    """docs/MODEL.md's table is parameter_table_markdown()'s output, row for row."""
+    path = pathlib.Path(__file__).resolve().parents[1] / "docs" / "MODEL.md"
+    text = path.read_text(encoding="utf-8")
+    table = parameter_table_markdown()
+    assert len(table.splitlines()) == 2 + len(dataclasses.fields(ModelParams))
+    assert "| `coop_normalize` | `True` | our choice |" in table
+    assert replace_parameter_table(text) == text, (
+        "docs/MODEL.md's parameter table is stale: run "
+        "python -m boxpush_ros.core.params --write docs/MODEL.md")
 
 
 # ----------------------------------------------------------------------------- invalid

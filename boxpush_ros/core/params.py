@@ -129,6 +129,25 @@ def parameter_table():
             for f in dataclasses.fields(ModelParams)]
 
 
+def parameter_table_markdown() -> str:
+    """docs/MODEL.md's "All parameters" table, rendered from :func:`parameter_table`.
+
+    Regenerate the docs after changing a parameter:
+    ``python -m boxpush_ros.core.params --write docs/MODEL.md``."""
+    rows = ["| name | default | origin | meaning |", "|---|---|---|---|"]
+    rows += [f"| `{name}` | `{default}` | {origin} | {doc.replace('|', chr(92) + '|')} |"
+             for name, default, origin, doc in parameter_table()]
+    return "\n".join(rows) + "\n"
+
+
+def replace_parameter_table(markdown: str) -> str:
+    """``markdown`` (docs/MODEL.md) with its parameter table replaced by the generated one."""
+    start = markdown.index("| name | default | origin | meaning |")
+    end = markdown.find("\n\n", start)
+    end = len(markdown) if end < 0 else end + 1
+    return markdown[:start] + parameter_table_markdown() + markdown[end:]
+
+
 def parse_value(name, current, raw):
     """Parse ``raw`` (usually a string from --set or a ROS parameter) to ``current``'s type."""
     if not isinstance(raw, str):
@@ -258,3 +277,14 @@ def constants(p: ModelParams) -> Constants:
         float(p.rotation_offset), float(p.r_free), float(p.r_collision), float(p.alpha),
         float(p.gamma), float(p.omega), bool(p.coop_normalize), p.combine == "mean",
         bool(p.terminal_at_goal), int(p.max_iterations))
+
+
+if __name__ == "__main__":
+    import sys
+    if sys.argv[1:2] == ["--write"] and len(sys.argv) == 3:
+        with open(sys.argv[2], encoding="utf-8") as fh:
+            text = fh.read()
+        with open(sys.argv[2], "w", encoding="utf-8") as fh:
+            fh.write(replace_parameter_table(text))
+    else:
+        print(parameter_table_markdown(), end="")
