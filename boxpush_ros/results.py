@@ -109,13 +109,23 @@ def versions() -> dict:
     return out
 
 
-def write_run_json(path, params, **extra) -> None:
+def write_run_json(path, params, **extra) -> dict:
+    """Write ``run.json`` (parameters, versions, ``extra``) atomically; return its content."""
     doc = {"parameters": {k: _json_safe(v) for k, v in params.to_dict().items()},
            "versions": versions(), **extra}
     tmp = f"{path}.partial"
     with open(tmp, "w") as f:
         json.dump(doc, f, indent=2, default=str)
         f.write("\n")
+    os.replace(tmp, path)
+    return doc
+
+
+def write_text(path, text: str) -> None:
+    """Write a text file atomically (a reader never sees half of it)."""
+    tmp = f"{path}.partial"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
     os.replace(tmp, path)
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from boxpush_ros.analysis.bagdata import load_bag
-from boxpush_ros.analysis.report import settling_episode, summary_rows
+from boxpush_ros.analysis.summary import settling_episode, summary_rows
 from boxpush_ros.bag.synthetic import record_team_bag
 from boxpush_ros.bag import BagError, BagWriter
 from boxpush_ros.cli.analyze import main as analyze_main

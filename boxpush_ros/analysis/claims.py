@@ -25,9 +25,8 @@ import math
 
 import numpy as np
 
-from .report import settling_episode
 from .stats import format_ci, mean_ci
-from .summary import per_trial_matrix
+from .summary import per_trial_matrix, settling_episode
 
 HOLDS, PARTLY, FAILS, NA = "holds", "partly", "does not hold", "n/a"
 TEAM = ("separate", "shared", "cooperative")
@@ -64,7 +63,7 @@ def trial_metrics(table: dict, explore: dict | None = None, extra: dict | None =
     """{algorithm: {metric: (trials,) array}} plus ``"_windows"``.
 
     Metrics: ``first`` / ``last`` (mean iterations of the first / last window), ``all`` (mean
-    over all training episodes), ``settle`` (settling episode, :func:`report.settling_episode`),
+    over all training episodes), ``settle`` (settling episode, :func:`summary.settling_episode`),
     ``peak_early`` (max iterations in the first quarter + 10 episodes, i.e. 1-20 of 80),
     ``late_drop`` (mean of the "mid" window minus the "end" window: > 0 = still improving),
     ``capped``, ``collisions``, ``eval_reached``, ``eval_collisions``, and from ``explore``

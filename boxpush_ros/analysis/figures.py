@@ -13,6 +13,12 @@ arrays, Q-tables), never a bag, so the same figures come from a bag
 * :func:`all_paths_figure` -- every episode's path of one or more runs (Fig. 8).
 * :func:`q_coverage_figure` -- share of visited states (nonzero Q rows) per robot and a
   heat map over goal-bearing bits x obstacle sector code.
+* :func:`exploration_figure`, :func:`ablation_figure` -- a study's exploration and movement,
+  and the ablation levels (mean and 95% CI over trials).
+
+Figure sets (each writes its PNGs and returns ``[(file name, what it shows)]``):
+:func:`run_figures` (``analyze``: one run's Figs. 3-8 from an episode table and bag
+data) and :func:`study_figures` (``report``: the study and the ablations).
 """
 
 from __future__ import annotations
@@ -28,12 +34,14 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle, Polygon, Wedge  # noqa: E402
 
+from ..core.params import ALGORITHMS  # noqa: E402
 from ..core.state import N_SECTORS, N_THETA_BINS  # noqa: E402
-from .stats import mean_ci_curve  # noqa: E402
+from .stats import mean_ci, mean_ci_curve  # noqa: E402
 from .summary import algorithms_in, per_trial_matrix  # noqa: E402
 
 __all__ = ["ALGORITHM_LABELS", "ALGORITHM_COLORS", "iterations_figure", "comparison_figure",
-           "path_figure", "all_paths_figure", "q_coverage_figure", "save"]
+           "path_figure", "all_paths_figure", "q_coverage_figure", "exploration_figure",
+           "ablation_figure", "run_figures", "study_figures", "save"]
 
 ALGORITHM_LABELS = {
     "single": "Single-agent Q-learning",
@@ -239,3 +247,141 @@ def q_coverage_figure(q_tables: dict, title=None) -> Figure:
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
+
+
+# -- a study: exploration, movement, ablations ------------------------------------------
+
+def _ci_bars(samples):
+    """(means, yerr) of a list of per-trial value arrays, for bar/errorbar plots."""
+    cis = [mean_ci(v) for v in samples]
+    return [c[0] for c in cis], np.array([[c[0] - c[1] for c in cis], [c[2] - c[0] for c in cis]])
+
+
+def exploration_figure(study, algorithms=ALGORITHMS) -> Figure:
+    """Cells visited, displacement per move and moves without effect per algorithm (mean and
+    95% CI over the study's trials)."""
+    algorithms = list(algorithms)
+    fig = Figure(figsize=(10.0, 3.8), layout="constrained")
+    for k, (attr, label) in enumerate((("cells", "distinct 20x20 cells visited\n(all training "
+                                        "episodes)"),
+                                       ("displacement", "mean box-centre displacement\nper move"),
+                                       ("still", "share of moves that leave\nthe pose unchanged"))):
+        ax = fig.add_subplot(1, 3, k + 1)
+        means, yerr = _ci_bars([getattr(study, attr)[a] for a in algorithms])
+        ax.bar(range(len(algorithms)), means, color=[ALGORITHM_COLORS[a] for a in algorithms],
+               yerr=yerr, capsize=4)
+        ax.set_xticks(range(len(algorithms)), algorithms, fontsize=8)
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(f"Exploration and movement, mean and 95% CI over {study.n_trials} trials",
+                 fontsize=10)
+    return fig
+
+
+def ablation_figure(rows, algorithms=ALGORITHMS) -> Figure:
+    """Mean iterations over all training episodes per algorithm at each ablation level
+    (``rows`` of :func:`analysis.ablation.run_ablations`)."""
+    algorithms = list(algorithms)
+    fig = Figure(figsize=(11.0, 4.4), layout="constrained")
+    ax = fig.add_subplot()
+    labels = [f"{r['parameter']}={r['level']}" for r in rows]
+    x = np.arange(len(labels))
+    for j, alg in enumerate(algorithms):
+        means, yerr = _ci_bars([r["metrics"][alg]["all"] for r in rows])
+        ax.errorbar(x + (j - 1.5) * 0.18, means, yerr=yerr, fmt="o", ms=4, capsize=2,
+                    color=ALGORITHM_COLORS[alg], label=alg)
+    ax.set_xticks(x, labels, rotation=35, ha="right", fontsize=8)
+    ax.set_ylabel("mean iterations per training episode")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncols=4)
+    ax.set_title("Ablations: mean iterations over all training episodes (95% CI)", fontsize=10)
+    return fig
+
+
+def study_figures(fig_dir: str, study, ablation_rows) -> list:
+    """The study's figures in ``fig_dir``: [(path relative to fig_dir's parent, what)]."""
+    os.makedirs(fig_dir, exist_ok=True)
+    out = []
+
+    def put(fig, name, what):
+        save(fig, os.path.join(fig_dir, name))
+        out.append((f"{os.path.basename(fig_dir)}/{name}", what))
+
+    t, cap = study.table, study.params.max_iterations
+    put(comparison_figure(t, list(ALGORITHMS)), "study_comparison.png",
+        f"mean iterations per episode with 95% CI bands, {study.n_trials} trials (Fig. 7 with "
+        f"statistics)")
+    for alg in ALGORITHMS:
+        put(iterations_figure(t, alg, cap), f"study_iterations_{alg}.png",
+            f"{alg}: every trial (thin) and the mean with its 95% CI (Figs. 3b-6b with statistics)")
+    put(exploration_figure(study), "study_exploration.png", "claim 6 and the joint-move effect: "
+        "cells visited, displacement per move, moves without effect (mean, 95% CI)")
+    if ablation_rows:
+        put(ablation_figure(ablation_rows), "ablation_iterations.png",
+            "mean iterations per algorithm at each ablation level")
+    return out
+
+
+# -- one run's figures (analyze) --------------------------------------------------------
+
+def _final_episodes(table, trial):
+    sel = table["trial"] == trial
+    train = table["episode"][sel & (table["phase"] == "train")]
+    ev = table["episode"][sel & (table["phase"] == "eval")]
+    return (int(train.max()) if train.size else None), (int(ev.min()) if ev.size else None)
+
+
+def run_figures(out: str, table: dict, caps: dict, runs: dict, box_every: int = 10,
+                notes: list | None = None) -> list:
+    """Paper Figs. 3-8 of an episode table in ``out``: [(file name, what)].
+
+    ``caps``: algorithm -> iteration cap; ``runs``: algorithm -> bag data
+    (:class:`analysis.bagdata.BagRun` with paths) for the path and Q-table figures;
+    algorithms without one get a note in ``notes``."""
+    written = []
+    notes = notes if notes is not None else []
+
+    def put(fig, name, what):
+        save(fig, os.path.join(out, name))
+        written.append((name, what))
+
+    algs = algorithms_in(table)
+    for alg in algs:
+        put(iterations_figure(table, alg, caps.get(alg)), f"iterations_{alg}.png",
+            f"iterations per episode, {alg} (paper Figs. 3b-6b)")
+    put(comparison_figure(table, algs), "comparison.png",
+        "mean iterations per episode, all algorithms (paper Fig. 7)")
+    for alg in algs:
+        if alg not in runs:
+            notes.append(f"{alg}: path and Q-table figures skipped (no bag with step records; "
+                         "episodes.csv has no paths)")
+    for alg, run in runs.items():
+        trial = run.trials()[0]
+        tr_ep, ev_ep = _final_episodes(run.table, trial)
+        p = run.params
+        kw = dict(box=run.box_size, every=box_every, arena=run.arena,
+                  obstacle_radius=float(p.obstacle_radius) if p else 10.0)
+        put(path_figure(run.paths.get((trial, tr_ep)), run.paths.get((trial, ev_ep)),
+                        run.obstacles.get(trial), run.goal,
+                        title=f"{ALGORITHM_LABELS.get(alg, alg)}, trial {trial}", **kw),
+            f"path_{alg}.png", f"final training and greedy paths, {alg} (paper Figs. 3a-6a)")
+        if run.q_tables:
+            put(q_coverage_figure(run.q_tables, title=f"{alg}: Q-table coverage after "
+                                  f"trial {int(max(h['trial'] for h in run.q_table_headers.values()))}"),
+                f"q_coverage_{alg}.png", f"Q-table coverage per robot, {alg}")
+    pick = [a for a in ("single",) if a in runs] + \
+        [a for a in ("separate", "shared", "cooperative") if a in runs][:1]
+    if not pick:
+        pick = list(runs)[:2]
+    if pick:
+        panels = []
+        for alg in pick:
+            run = runs[alg]
+            trial = run.trials()[0]
+            eps = sorted(e for t, e in run.paths if t == trial)
+            panels.append((f"{alg}, trial {trial}", [run.paths[(trial, e)] for e in eps],
+                           run.obstacles.get(trial), run.goal))
+        put(all_paths_figure(panels, arena=runs[pick[0]].arena), "all_paths.png",
+            "every episode's path, single- vs multi-agent (paper Fig. 8)")
+    return written

@@ -1,10 +1,21 @@
-"""Per-algorithm summary of an episode table: the numbers every front-end prints.
+"""Per-algorithm summary of an episode table: the numbers every front-end prints, and
+``analyze``'s ``summary.csv`` / ``summary.md``.
 
 Trial-level statistics: each trial contributes one value (e.g. its mean iterations
 over the last 20 training episodes) and the interval is a 95% t-interval over trials.
+Numbers:
+
+* mean iterations over the first 10 and the last 20 training episodes;
+* settling episode (:func:`settling_episode`);
+* share of capped episodes (iterations = max_iterations), collisions per episode;
+* greedy evaluation episode: iterations and the share of trials reaching the goal.
 """
 
 from __future__ import annotations
+
+import csv
+import math
+import os
 
 import numpy as np
 
@@ -71,3 +82,117 @@ def format_summary(rows: list) -> str:
                      f"{format_ci(*r['last20']):<30} {cap:>7.1%}  "
                      f"{'n/a' if np.isnan(reach) else f'{reach:.0%}':>19}")
     return "\n".join(lines)
+
+
+# -- analyze's summary.csv / summary.md -------------------------------------------
+
+SETTLE_WINDOW = 5
+SETTLE_TOLERANCE = 0.20
+
+SETTLING_DEFINITION = (
+    f"**Settling episode**: per trial, the first training episode e (1-based) such that the "
+    f"trailing {SETTLE_WINDOW}-episode moving average of iterations (over episodes "
+    f"max(1, k-{SETTLE_WINDOW - 1})..k) stays within ±{SETTLE_TOLERANCE:.0%} of the trial's mean "
+    f"over its last {LAST_WINDOW} training episodes for every episode k ≥ e. A curve that is "
+    f"settled from the first episode gives 1; the last episode always qualifies, so the value "
+    f"is at most the number of training episodes.")
+
+METRICS = (("first10", "iterations, first 10"), ("last20", "iterations, last 20"),
+           ("settle_episode", "settling episode"), ("capped_share", "capped share"),
+           ("collisions_per_episode", "collisions / episode"),
+           ("eval_iterations", "greedy eval iterations"), ("eval_reached", "greedy eval reach rate"))
+
+CSV_COLUMNS = ("algorithm", "trials", "episodes", "max_iterations") + tuple(
+    f"{m}_{s}" for m, _ in METRICS for s in ("mean", "lo", "hi"))
+
+
+def settling_episode(curve) -> float:
+    """1-based settling episode of one trial's iteration curve (see SETTLING_DEFINITION)."""
+    c = np.asarray(curve, dtype=np.float64)
+    n = c.size
+    if n == 0:
+        return math.nan
+    final = c[-LAST_WINDOW:].mean()
+    csum = np.concatenate([[0.0], np.cumsum(c)])
+    k = np.arange(n)
+    lo = np.maximum(k - (SETTLE_WINDOW - 1), 0)
+    ma = (csum[k + 1] - csum[lo]) / (k + 1 - lo)
+    ok = np.abs(ma - final) <= SETTLE_TOLERANCE * final
+    bad = np.flatnonzero(~ok)
+    return float(bad[-1] + 2) if bad.size else 1.0
+
+
+def summary_rows(table: dict, max_iterations) -> list:
+    """One dict per algorithm: summarize()'s numbers plus the settling episode.
+
+    ``max_iterations``: an int, a dict algorithm -> int (sources may differ), or None
+    (capped share unknown: NaN)."""
+    rows = []
+    for alg in algorithms_in(table):
+        cap = max_iterations.get(alg) if isinstance(max_iterations, dict) else max_iterations
+        sub = {c: v[table["algorithm"] == alg] for c, v in table.items()}
+        r = summarize(sub, cap if cap else math.inf)[0]
+        if not cap:
+            r["capped_share"] = (math.nan,) * 3
+        r["settle_episode"] = mean_ci([settling_episode(row) for row in per_trial_matrix(sub, alg)])
+        r["max_iterations"] = cap
+        rows.append(r)
+    return rows
+
+
+def write_summary_csv(path: str, rows: list) -> None:
+    tmp = f"{path}.partial"
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CSV_COLUMNS)
+        for r in rows:
+            cells = [r["algorithm"], r["trials"], r["episodes"],
+                     "" if r["max_iterations"] is None else r["max_iterations"]]
+            for m, _ in METRICS:
+                cells += ["" if math.isnan(v) else repr(float(v)) for v in r[m]]
+            w.writerow(cells)
+    os.replace(tmp, path)
+
+
+def _pct(ci) -> str:
+    m, lo, hi = ci
+    if math.isnan(m):
+        return "n/a"
+    if math.isnan(lo):
+        return f"{m:.0%}"
+    return f"{m:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def summary_markdown(rows: list, sources: list, figures: list, notes: list) -> str:
+    out = ["# boxpush_ros analysis", "", "## Inputs", ""]
+    out += [f"* `{s}`" for s in sources]
+    out += ["", "## Summary (mean [95% CI over trials])", "",
+            "| algorithm | trials | episodes | iterations, first 10 | iterations, last 20 | "
+            "settling episode | capped | collisions / episode | greedy eval iterations | "
+            "greedy reaches goal |",
+            "|---|---:|---:|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['algorithm']} | {r['trials']} | {r['episodes']} | "
+                   f"{format_ci(*r['first10'])} | {format_ci(*r['last20'])} | "
+                   f"{format_ci(*r['settle_episode'], digits=1)} | {_pct(r['capped_share'])} | "
+                   f"{format_ci(*r['collisions_per_episode'], digits=2)} | "
+                   f"{format_ci(*r['eval_iterations'])} | {_pct(r['eval_reached'])} |")
+    caps = sorted({str(r['max_iterations']) for r in rows})
+    out += ["", "## Definitions", "",
+            f"* Each trial contributes one value per metric; intervals are 95% Student-t "
+            f"intervals over trials (none with a single trial).",
+            f"* Iterations, first {FIRST_WINDOW} / last {LAST_WINDOW}: mean box moves per "
+            f"training episode over the trial's first {FIRST_WINDOW} / last {LAST_WINDOW} "
+            f"training episodes.",
+            f"* {SETTLING_DEFINITION}",
+            f"* Capped: share of training episodes that hit the iteration cap "
+            f"(max_iterations = {', '.join(caps)}).",
+            "* Collisions / episode: colliding (not applied) moves per training episode.",
+            "* Greedy evaluation: the episode after training with epsilon = 0; reach rate = "
+            "share of trials whose greedy episode reached the goal.", ""]
+    if figures:
+        out += ["## Figures", ""] + [f"* [{f}]({f}) — {d}" for f, d in figures] + [""]
+    if notes:
+        out += ["## Notes", ""] + [f"* {n}" for n in notes] + [""]
+    return "\n".join(out)
+

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -205,100 +206,69 @@ def max_iterations_of(sources, override, notes) -> dict:
     return caps
 
 
-# -- figures --------------------------------------------------------------------------
-
-def _final_episodes(table, trial):
-    sel = table["trial"] == trial
-    train = table["episode"][sel & (table["phase"] == "train")]
-    ev = table["episode"][sel & (table["phase"] == "eval")]
-    return (int(train.max()) if train.size else None), (int(ev.min()) if ev.size else None)
-
-
-def make_figures(out, table, caps, sources, box_every, notes) -> list:
-    from ..analysis import figures as F
-    from ..analysis.summary import algorithms_in
-
-    written = []
-
-    def put(fig, name, what):
-        F.save(fig, os.path.join(out, name))
-        written.append((name, what))
-
-    algs = algorithms_in(table)
-    for alg in algs:
-        put(F.iterations_figure(table, alg, caps.get(alg)), f"iterations_{alg}.png",
-            f"iterations per episode, {alg} (paper Figs. 3b-6b)")
-    put(F.comparison_figure(table, algs), "comparison.png",
-        "mean iterations per episode, all algorithms (paper Fig. 7)")
-    runs = {}
-    for s in sources:
-        if s.run is not None and s.run.paths:
-            runs.setdefault(s.run.algorithm, s.run)
-    for alg in algs:
-        if alg not in runs:
-            notes.append(f"{alg}: path and Q-table figures skipped (no bag with step records; "
-                         "episodes.csv has no paths)")
-    for alg, run in runs.items():
-        trial = run.trials()[0]
-        tr_ep, ev_ep = _final_episodes(run.table, trial)
-        p = run.params
-        kw = dict(box=run.box_size, every=box_every, arena=run.arena,
-                  obstacle_radius=float(p.obstacle_radius) if p else 10.0)
-        put(F.path_figure(run.paths.get((trial, tr_ep)), run.paths.get((trial, ev_ep)),
-                          run.obstacles.get(trial), run.goal,
-                          title=f"{F.ALGORITHM_LABELS.get(alg, alg)}, trial {trial}", **kw),
-            f"path_{alg}.png", f"final training and greedy paths, {alg} (paper Figs. 3a-6a)")
-        if run.q_tables:
-            put(F.q_coverage_figure(run.q_tables, title=f"{alg}: Q-table coverage after "
-                                    f"trial {int(max(h['trial'] for h in run.q_table_headers.values()))}"),
-                f"q_coverage_{alg}.png", f"Q-table coverage per robot, {alg}")
-    pick = [a for a in ("single",) if a in runs] + \
-        [a for a in ("separate", "shared", "cooperative") if a in runs][:1]
-    if not pick:
-        pick = list(runs)[:2]
-    if pick:
-        panels = []
-        for alg in pick:
-            run = runs[alg]
-            trial = run.trials()[0]
-            eps = sorted(e for t, e in run.paths if t == trial)
-            panels.append((f"{alg}, trial {trial}", [run.paths[(trial, e)] for e in eps],
-                           run.obstacles.get(trial), run.goal))
-        put(F.all_paths_figure(panels, arena=runs[pick[0]].arena), "all_paths.png",
-            "every episode's path, single- vs multi-agent (paper Fig. 8)")
-    return written
-
-
 # -- main -----------------------------------------------------------------------------
 
-def analyze(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.box_every < 1:
-        raise CliError(f"--box-every must be >= 1, got {args.box_every}")
-    if args.max_iterations is not None and args.max_iterations < 1:
-        raise CliError(f"--max-iterations must be >= 1, got {args.max_iterations}")
-    check_out(args.out, args.force)
-    notes = []
-    sources = load_sources(args.inputs, notes)
-    table = merge_tables([s.table for s in sources])
-    caps = max_iterations_of(sources, args.max_iterations, notes)
+@dataclass
+class Analysis:
+    """What ``analyze`` produced: the values its files were written from."""
+    sources: list           # Source per input (its bag data in .run)
+    table: dict             # merged episode table
+    caps: dict              # algorithm -> iteration cap
+    rows: list              # summary rows (analysis.summary.summary_rows)
+    figures: list           # [(file name in out, what it shows)]
+    notes: list             # what was skipped or assumed
 
-    from ..analysis.report import summary_markdown, summary_rows, write_summary_csv, write_text
-    from ..analysis.summary import format_summary
+    @property
+    def bag_runs(self) -> dict:
+        """algorithm -> the first bag's data (with paths) of that algorithm."""
+        runs = {}
+        for s in self.sources:
+            if s.run is not None and s.run.paths:
+                runs.setdefault(s.run.algorithm, s.run)
+        return runs
+
+
+def run_analysis(inputs: list, out: str, *, force: bool = False, max_iterations=None,
+                 box_every: int = 10) -> Analysis:
+    """Read and check every input, then write the figures, summary.csv and summary.md to
+    ``out``; return the values they came from."""
+    if box_every < 1:
+        raise CliError(f"--box-every must be >= 1, got {box_every}")
+    if max_iterations is not None and max_iterations < 1:
+        raise CliError(f"--max-iterations must be >= 1, got {max_iterations}")
+    check_out(out, force)
+    notes = []
+    sources = load_sources(inputs, notes)
+    table = merge_tables([s.table for s in sources])
+    caps = max_iterations_of(sources, max_iterations, notes)
+
+    from ..analysis import figures as F
+    from ..analysis.summary import summary_markdown, summary_rows, write_summary_csv
+    from ..results import write_text
 
     rows = summary_rows(table, caps)
-    os.makedirs(args.out, exist_ok=True)
-    written = make_figures(args.out, table, caps, sources, args.box_every, notes)
-    write_summary_csv(os.path.join(args.out, "summary.csv"), rows)
+    result = Analysis(sources, table, caps, rows, [], notes)
+    os.makedirs(out, exist_ok=True)
+    result.figures = F.run_figures(out, table, caps, result.bag_runs, box_every, notes)
+    write_summary_csv(os.path.join(out, "summary.csv"), rows)
     srcs = [f"{s.path} ({s.kind}: {', '.join(s.algorithms)}, "
             f"{len(set(s.table['trial'].tolist()))} trial(s), {len(s.table['episode'])} episodes)"
             for s in sources]
-    write_text(os.path.join(args.out, "summary.md"), summary_markdown(rows, srcs, written, notes))
+    write_text(os.path.join(out, "summary.md"), summary_markdown(rows, srcs, result.figures, notes))
+    return result
+
+
+def analyze(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    result = run_analysis(args.inputs, args.out, force=args.force,
+                          max_iterations=args.max_iterations, box_every=args.box_every)
     if not args.quiet:
-        print(format_summary(rows))
-        for n in notes:
+        from ..analysis.summary import format_summary
+        print(format_summary(result.rows))
+        for n in result.notes:
             print(f"{PROG}: note: {n}", file=sys.stderr)
-        print(f"{PROG}: wrote {len(written)} figure(s), summary.md and summary.csv to {args.out}")
+        print(f"{PROG}: wrote {len(result.figures)} figure(s), summary.md and summary.csv to "
+              f"{args.out}")
     return 0
 
 

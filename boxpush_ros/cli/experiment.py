@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 from ..analysis.summary import format_summary, summarize
 from ..results import table_from_summaries, write_episodes_csv, write_run_json
@@ -45,6 +46,75 @@ def build_parser() -> Parser:
     return p
 
 
+@dataclass
+class ExperimentResult:
+    table: dict                 # episode table (results.EPISODE_COLUMNS), as episodes.csv
+    runs: dict                  # algorithm -> TeamRun
+    wall_time_s: float          # all algorithms, with start-up
+    mode: str                   # "ros2-processes" or "ros2-in-process"
+    run_json: dict | None = None   # what run.json holds (None without --out)
+
+
+def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | None = None,
+                   record: bool = False, in_process: bool = False, executor: str = "events",
+                   timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
+                   log=None, progress=None) -> ExperimentResult:
+    """Each algorithm through the ROS 2 graph, one team after another; episodes.csv and
+    run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``.
+
+    ``log(line)`` receives status lines; ``progress(algorithm)`` makes the algorithm's
+    :class:`.progress.Progress`, called with the episode summaries the team monitor has
+    received (progress from the episode topic, not from log lines)."""
+    from ..nodes.launch import run_team_in_process, run_team_processes
+
+    say = log or (lambda _line: None)
+    if record:
+        taken = [a for a in algorithms if os.path.exists(os.path.join(out, "bags", a))]
+        if taken:
+            raise CliError(f"bag '{os.path.join(out, 'bags', taken[0])}' exists; choose another --out")
+        os.makedirs(os.path.join(out, "bags"), exist_ok=True)
+    mode = "ros2-in-process" if in_process else "ros2-processes"
+    runs = {}
+    t0 = time.monotonic()
+    for alg in algorithms:
+        say(f"{alg}: {trials} trial(s) through ROS 2 "
+            f"({'one process' if in_process else 'separate processes'})")
+        # world_sim records the run itself: its own topics as it publishes them and the
+        # learners' through its subscriptions (a fraction of a recorder process's cost).
+        extra = {"record": os.path.join(out, "bags", alg),
+                 "record_metadata": bag_metadata(params, alg, trials, seed)} if record else None
+        bar = progress(alg) if progress else Progress(alg, mode="off")
+        try:
+            with bar:
+                if in_process:
+                    run = run_team_in_process(
+                        params, alg, trials, seed, timeout, executor=executor,
+                        step_timeout=step_timeout, world_extra=extra, progress=bar)
+                else:
+                    log_dir = os.path.join(out, "logs", alg) if out else None
+                    if log_dir:
+                        os.makedirs(log_dir, exist_ok=True)
+                    run = run_team_processes(
+                        params, alg, trials, seed, timeout, log_dir=log_dir,
+                        step_timeout=step_timeout, world_extra=extra, progress=bar)
+        except (RuntimeError, TimeoutError, ValueError) as e:
+            raise CliError(f"{alg}: {e}") from None
+        runs[alg] = run
+        moves = sum(int(e["iterations"]) for e in run.episodes)
+        say(f"{alg}: {len(run.episodes)} episodes, {moves} box moves in {run.wall_time:.1f} s "
+            f"with start-up; {run.steady_rate:.0f} moves/s once running")
+    table = table_from_summaries({a: r.episodes for a, r in runs.items()}, params.episodes)
+    result = ExperimentResult(table, runs, time.monotonic() - t0, mode)
+    if out:
+        write_episodes_csv(os.path.join(out, "episodes.csv"), table)
+        result.run_json = write_run_json(
+            os.path.join(out, "run.json"), params, command=list(command or [PROG]), mode=mode,
+            algorithms=list(algorithms), trials=trials, base_seed=seed,
+            wall_time_s=result.wall_time_s,
+            wall_time_per_algorithm_s={a: r.wall_time for a, r in runs.items()})
+    return result
+
+
 def experiment(argv=None) -> int:
     args = build_parser().parse_args(argv)
     algorithms = parse_algorithms(args.algorithm)
@@ -54,64 +124,26 @@ def experiment(argv=None) -> int:
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
     out = prepare_out_dir(args.out, args.force)
-    if args.record:
-        taken = [a for a in algorithms if os.path.exists(os.path.join(out, "bags", a))]
-        if taken:
-            raise CliError(f"bag '{os.path.join(out, 'bags', taken[0])}' exists; choose another --out")
-        os.makedirs(os.path.join(out, "bags"), exist_ok=True)
-    from ..nodes.launch import run_team_in_process, run_team_processes
-    runs, walls = {}, {}
-    t0 = time.monotonic()
-    for alg in algorithms:
-        if not args.quiet:
-            print(f"{PROG}: {alg}: {args.seeds} trial(s) through ROS 2 "
-                  f"({'one process' if args.in_process else 'separate processes'})",
-                  file=sys.stderr, flush=True)
-        # world_sim records the run itself: its own topics as it publishes them and the
-        # learners' through its subscriptions (a fraction of a recorder process's cost).
-        record = {"record": os.path.join(out, "bags", alg),
-                  "record_metadata": bag_metadata(params, alg, args)} if args.record else None
-        progress = Progress(f"{PROG}: {alg}", unit="episodes",
-                            mode="off" if args.quiet else "auto")
-        try:
-            with progress:
-                if args.in_process:
-                    run = run_team_in_process(
-                        params, alg, args.seeds, args.seed, args.timeout, executor=args.executor,
-                        step_timeout=args.step_timeout, world_extra=record, progress=progress)
-                else:
-                    log_dir = os.path.join(out, "logs", alg) if out else None
-                    if log_dir:
-                        os.makedirs(log_dir, exist_ok=True)
-                    run = run_team_processes(
-                        params, alg, args.seeds, args.seed, args.timeout, log_dir=log_dir,
-                        step_timeout=args.step_timeout, world_extra=record, progress=progress)
-        except (RuntimeError, TimeoutError, ValueError) as e:
-            raise CliError(f"{alg}: {e}") from None
-        runs[alg], walls[alg] = run.episodes, run.wall_time
-        if not args.quiet:
-            moves = sum(int(e["iterations"]) for e in run.episodes)
-            print(f"{PROG}: {alg}: {len(run.episodes)} episodes, {moves} box moves in "
-                  f"{run.wall_time:.1f} s with start-up; {run.steady_rate:.0f} moves/s once running",
-                  file=sys.stderr, flush=True)
-    table = table_from_summaries(runs, params.episodes)
-    if out:
-        write_episodes_csv(os.path.join(out, "episodes.csv"), table)
-        write_run_json(os.path.join(out, "run.json"), params, command=[PROG, *(argv or sys.argv[1:])],
-                       mode="ros2-in-process" if args.in_process else "ros2-processes",
-                       algorithms=algorithms, trials=args.seeds, base_seed=args.seed,
-                       wall_time_s=time.monotonic() - t0, wall_time_per_algorithm_s=walls)
+    log = None if args.quiet else (lambda line: print(f"{PROG}: {line}", file=sys.stderr,
+                                                      flush=True))
+    result = run_experiment(params, algorithms, args.seeds, args.seed, out=out,
+                            record=args.record, in_process=args.in_process,
+                            executor=args.executor, timeout=args.timeout,
+                            step_timeout=args.step_timeout,
+                            command=[PROG, *(argv or sys.argv[1:])], log=log,
+                            progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
+                                                          mode="off" if args.quiet else "auto"))
     if not args.quiet:
-        print(format_summary(summarize(table, params.max_iterations)))
+        print(format_summary(summarize(result.table, params.max_iterations)))
         if out:
             print(f"results in {out}/episodes.csv and {out}/run.json")
     return 0
 
 
-def bag_metadata(params, algorithm, args) -> str:
+def bag_metadata(params, algorithm, trials: int, seed: int) -> str:
     """The bag's custom_data: what was run (analyze reads the parameters from it)."""
     from ..results import _json_safe
-    return json.dumps({"algorithm": algorithm, "trials": args.seeds, "base_seed": args.seed,
+    return json.dumps({"algorithm": algorithm, "trials": trials, "base_seed": seed,
                        "params": {k: _json_safe(v) for k, v in params.to_dict().items()}})
 
 
