@@ -19,4 +19,5 @@ EXECUTABLES = {
     "report": "boxpush_ros.cli.report:main",
     "recorder": "boxpush_ros.nodes.recorder:main",
     "replay": "boxpush_ros.cli.replay:main",
+    "explore": "boxpush_ros.cli.explore:main",
 }

@@ -1,0 +1,170 @@
+"""``explore``: the design loader, the map's reading (flips, interactions, closest reading),
+and a tiny design end to end -- in this process and on a real Dask LocalCluster of two
+workers (byte-identical explore.csv), with the cache resuming an interrupted run."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from boxpush_ros.analysis import explore as X
+from boxpush_ros.analysis.ablation import run_study
+from boxpush_ros.analysis.claims import FAILS, HOLDS, PARTLY
+from boxpush_ros.cli.explore import main as explore_main
+from boxpush_ros.core.params import ModelParams
+
+TINY = "combine: [mean, sum]\nstep_length: [10, 20]\n"
+BASE_ARGS = ["--seeds", "3", "--episodes", "4", "--max-iterations", "150", "--quiet"]
+
+
+def write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("no_such_parameter: [1, 2]\n", "unknown parameter 'no_such_parameter'"),
+    ("step_length: [10, abc]\n", "parameter 'step_length' level 'abc'"),
+    ("step_length: [10, -5]\n", "parameter 'step_length' level '-5'"),
+    ("combine: [mean, product]\n", "parameter 'combine' level 'product'"),
+    ("combine: []\n", "needs a non-empty list"),
+    ("step_length: [10, 10.0]\n", "given twice"),
+    ("- combine\n", "expected a mapping"),
+    ("combine: [mean\n", "not valid YAML"),
+])
+def test_design_errors_name_the_problem(tmp_path, text, message):
+    path = write(tmp_path, "d.yaml", text)
+    with pytest.raises(X.DesignError) as e:
+        X.load_design(path)
+    assert message in str(e.value) and path in str(e.value) and "\n" not in str(e.value)
+
+
+def test_design_levels_and_order(tmp_path):
+    path = write(tmp_path, "d.yaml", "neighbor_range: [.inf, 75]\neval_learn: [false, true]\n")
+    d = X.load_design(path)
+    assert d == {"neighbor_range": ["inf", "75"], "eval_learn": ["false", "true"]}
+    assert X.configurations(d) == [
+        {"neighbor_range": "inf", "eval_learn": "false"},
+        {"neighbor_range": "inf", "eval_learn": "true"},
+        {"neighbor_range": "75", "eval_learn": "false"},
+        {"neighbor_range": "75", "eval_learn": "true"}]
+
+
+def test_shipped_designs_load():
+    for name in ("explore.yaml", "explore_reduced.yaml"):
+        d = X.load_design(X.shipped_design(name))
+        assert len(X.configurations(d)) >= 4
+
+
+def test_cli_bad_input_exits_2(tmp_path, capsys):
+    bad = write(tmp_path, "bad.yaml", "stepp_length: [1, 2]\n")
+    out = str(tmp_path / "out")
+    for argv in (["--design", bad, "--out", out],
+                 ["--design", write(tmp_path, "ok.yaml", TINY), "--seeds", "0", "--out", out],
+                 ["--design", write(tmp_path, "ok2.yaml", TINY), "--workers", "-1",
+                  "--out", out],
+                 ["--design", str(tmp_path / "missing.yaml"), "--out", out],
+                 ["--out", out, "--set", "step_length=-1"]):
+        assert explore_main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("explore: error: ") and "\n" not in err, err
+    assert not os.path.exists(os.path.join(out, "explore.csv"))
+
+
+def test_help_exits_0():
+    r = subprocess.run([sys.executable, "-m", "boxpush_ros", "explore", "--help"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "--scheduler" in r.stdout and "--design" in r.stdout
+
+
+def fake(design, verdicts):
+    """An Exploration with given verdicts (per config: list of 6) and no numbers."""
+    configs = X.configurations(design)
+    claims = [[{"id": i + 1, "verdict": v} for i, v in enumerate(vs)] for vs in verdicts]
+    return X.Exploration(design, ModelParams(), 2, 0, "test", configs, [{}] * len(configs),
+                         claims)
+
+
+def test_flips_interactions_and_closest_reading():
+    design = {"a": ["x", "y"], "b": ["u", "v"], "c": ["p", "q"]}
+    # claim 1 holds only where a=y and b=v (an interaction); claim 2 is flipped by c alone
+    vs = []
+    for cfg in X.configurations(design):
+        v1 = HOLDS if (cfg["a"], cfg["b"]) == ("y", "v") else FAILS
+        v2 = PARTLY if cfg["c"] == "q" else FAILS
+        vs.append([v1, v2, FAILS, FAILS, FAILS, FAILS])
+    ex = fake(design, vs)
+    eff = {r["parameter"]: r for r in X.main_effects(ex)}
+    assert eff["a"]["comparisons"] == 4 * 6 and eff["a"]["flips"] == 2
+    assert eff["a"]["per_claim"][1] == 2 and eff["b"]["per_claim"][1] == 2
+    assert eff["c"]["flips"] == 4 and eff["c"]["per_claim"] == {1: 0, 2: 4, 3: 0, 4: 0, 5: 0,
+                                                                 6: 0}
+    assert X.main_effects(ex)[0]["parameter"] == "c"
+    inter = {r["parameters"]: r for r in X.interactions(ex)}
+    assert inter[("a", "b")]["interactions"] == 2 and inter[("a", "b")]["per_claim"][1] == 2
+    assert inter[("a", "c")]["interactions"] == 0 and inter[("b", "c")]["interactions"] == 0
+    best = X.closest(ex)
+    assert [ex.configs[i] for i in best] == [{"a": "y", "b": "v", "c": "q"}]
+    readings = X.claim_readings(ex)
+    assert [name for name, _ in readings[1]] == ["a", "b"]
+    assert dict(readings[1])["a"] == {"x": {FAILS: 4}, "y": {HOLDS: 2, FAILS: 2}}
+    assert [name for name, _ in readings[2]] == ["c"]
+    md = "\n".join(X.markdown(ex, figure=None))
+    assert "**1 of 6**" in md and "a=y, b=v, c=q" in md
+
+
+def test_tiny_design_end_to_end_dask_equals_in_process_and_resumes(tmp_path):
+    design = write(tmp_path, "tiny.yaml", TINY)
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    assert explore_main(["--design", design, "--out", a, "--workers", "0", *BASE_ARGS]) == 0
+    csv_a = open(os.path.join(a, "explore.csv"), "rb").read()
+    lines = csv_a.decode().splitlines()
+    assert len(lines) == 1 + 4
+    header = lines[0].split(",")
+    assert header[:2] == ["combine", "step_length"]
+    assert header[-6:] == [f"claim_{i}" for i in range(1, 7)]
+    assert "cooperative_all_mean" in header and "separate_settle_hi" in header
+    for line in lines[1:]:
+        assert all(v in (HOLDS, PARTLY, FAILS) for v in line.split(",")[-6:]), line
+    for name in ("explore.md", "explore.png", "explore_run.json"):
+        assert os.path.getsize(os.path.join(a, name)) > 0
+
+    # the same verdicts as the report's own study of that configuration
+    params = ModelParams().with_overrides({"episodes": "4", "max_iterations": "150",
+                                           "combine": "sum", "step_length": "20"})
+    direct = [c["verdict"] for c in run_study(params, 3, 0).claims()]
+    assert lines[4].split(",")[-6:] == direct
+
+    # a real LocalCluster of two worker processes gives the same bytes
+    assert explore_main(["--design", design, "--out", b, "--workers", "2", *BASE_ARGS]) == 0
+    assert open(os.path.join(b, "explore.csv"), "rb").read() == csv_a
+
+    # resume: a lost unit and a half-written one are recomputed, nothing else
+    cache = os.path.join(a, "cache")
+    files = sorted(f for f in os.listdir(cache) if f.endswith(".json"))
+    assert len(files) == 4 * 4
+    os.remove(os.path.join(cache, files[0]))
+    with open(os.path.join(cache, files[1]), "w") as f:
+        f.write('{"key": "trunc')
+    os.remove(os.path.join(a, "explore.csv"))
+    assert explore_main(["--design", design, "--out", a, "--workers", "2", *BASE_ARGS]) == 0
+    import json
+    run = json.load(open(os.path.join(a, "explore_run.json")))
+    assert run["units_run"] == 2 and run["configurations_cached_at_start"] <= 3
+    assert open(os.path.join(a, "explore.csv"), "rb").read() == csv_a
+    assert explore_main(["--design", design, "--out", a, "--workers", "0", *BASE_ARGS]) == 0
+    run = json.load(open(os.path.join(a, "explore_run.json")))
+    assert run["units_run"] == 0 and run["configurations_cached_at_start"] == 4
+    assert open(os.path.join(a, "explore.csv"), "rb").read() == csv_a
+
+
+def test_cache_key_follows_parameters_trials_seed_and_code():
+    p = ModelParams()
+    k = X.unit_key("single", p, 3, 0, "c1")
+    assert k == X.unit_key("single", ModelParams(), 3, 0, "c1")
+    others = {X.unit_key("shared", p, 3, 0, "c1"), X.unit_key("single", p, 4, 0, "c1"),
+              X.unit_key("single", p, 3, 1, "c1"), X.unit_key("single", p, 3, 0, "c2"),
+              X.unit_key("single", p.with_overrides({"omega": "0.5"}), 3, 0, "c1")}
+    assert k not in others and len(others) == 5
