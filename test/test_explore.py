@@ -73,6 +73,7 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert not os.path.exists(os.path.join(out, "explore.csv"))
 
 
+@pytest.mark.slow
 def test_help_exits_0():
     r = subprocess.run([sys.executable, "-m", "boxpush_ros", "explore", "--help"],
                        capture_output=True, text=True, timeout=60)
@@ -115,6 +116,7 @@ def test_flips_interactions_and_closest_reading():
     assert "**1 of 6**" in md and "a=y, b=v, c=q" in md
 
 
+@pytest.mark.slow
 def test_tiny_design_end_to_end_dask_equals_in_process_and_resumes(tmp_path):
     design = write(tmp_path, "tiny.yaml", TINY)
     a, b = str(tmp_path / "a"), str(tmp_path / "b")

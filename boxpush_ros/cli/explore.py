@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 
 from .common import CliError, Parser, params_from_args, run_cli
+from .progress import Progress
 
 PROG = "explore"
 
@@ -42,44 +42,6 @@ def build_parser() -> Parser:
                    help="set a model parameter for every configuration; repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
-
-
-class Progress:
-    """Configurations done / total, rate and ETA on stderr: a tqdm bar on a terminal, a
-    plain line at most every ``period`` seconds otherwise."""
-
-    def __init__(self, label: str, period: float = 10.0, stream=None):
-        self.label, self.period = label, period
-        self.stream = stream or sys.stderr
-        self.t0 = self.last = time.monotonic()
-        self.start = None
-        self.bar = None
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.monotonic()
-        if self.start is None:
-            self.start = done
-        if self.bar is None and self.stream.isatty():
-            try:
-                from tqdm import tqdm
-                self.bar = tqdm(total=total, initial=done, desc=self.label, unit="config",
-                                file=self.stream)
-            except ImportError:
-                self.bar = False
-        if self.bar:
-            self.bar.update(done - self.bar.n)
-            if done >= total:
-                self.bar.close()
-            return
-        if done < total and now - self.last < self.period and done != self.start:
-            return
-        self.last = now
-        ran, dt = done - self.start, now - self.t0
-        rate = ran / dt if dt > 0 and ran else 0.0
-        eta = f"ETA {(total - done) / rate:.0f} s" if rate and done < total else ""
-        print(f"{self.label}: {done}/{total} configurations, {dt:.0f} s, "
-              f"{rate * 60:.1f} configurations/min {eta}".rstrip(), file=self.stream,
-              flush=True)
 
 
 def explore(argv=None) -> int:
@@ -111,11 +73,12 @@ def explore(argv=None) -> int:
     if not args.quiet:
         print(f"{PROG}: {n} configurations x {args.seeds} trials x 4 algorithms; {engine}",
               file=sys.stderr, flush=True)
+    progress = Progress(PROG, unit="configurations", mode="off" if args.quiet else "auto")
     try:
         ex = X.run_design(design, base, args.seeds, args.seed, cache_dir=cache, client=client,
-                          engine=engine, numba_threads=threads,
-                          progress=None if args.quiet else Progress(PROG))
+                          engine=engine, numba_threads=threads, progress=progress)
     finally:
+        progress.close()
         if client is not None:
             cluster = client.cluster
             client.close()
