@@ -15,32 +15,31 @@ import gymnasium as gym
 import numpy as np
 
 import boxpush_ros.envs  # noqa: F401  (registers boxpush_ros/BoxPush-v0)
-from boxpush_ros.core import qlearning, rng
+from boxpush_ros.core import qlearning, rng, schedule
 from boxpush_ros.core.params import ModelParams
 from boxpush_ros.core.trials import trial_seeds
 
 
 def q_learning(params=ModelParams(), base_seed=0, trial=0):
-    """Train one trial; returns (episodes: list of dicts, Q-table (8192, 6))."""
+    """Train one trial; returns (episodes: list of dicts, Q-table (1, 8192, 6))."""
     layout_seed, learning_seed = trial_seeds(base_seed, trial)
     env = gym.make("boxpush_ros/BoxPush-v0", params=params)
-    q = qlearning.new_q_table()[0]
+    q = qlearning.new_q_table(1)  # (1, 8192, 6): one table
     key = rng.stream_key(np.uint64(learning_seed), np.uint64(0))  # robot 0's stream
     decision, episodes = 0, []
-    for episode in range(params.episodes + params.greedy_eval):  # + the greedy episode
+    for episode in range(schedule.n_episodes(params)):  # training + the greedy episode
         epsilon = qlearning.epsilon_for_episode(params, episode)
-        learn = episode < params.episodes or params.eval_learn
+        learn = schedule.learns_in_episode(params, episode)
         s, _ = env.reset(seed=layout_seed)
         ret, collisions, done = 0.0, 0, False
         while not done:
             u_explore, u_pick = rng.decision_uniforms(key, decision)
             decision += 1
-            a = qlearning.select_action(q[s], u_explore, u_pick, epsilon)
+            a = qlearning.select_action(q[0, s], u_explore, u_pick, epsilon)
             s2, r, terminated, truncated, info = env.step(a)
-            if learn:
-                terminal = terminated and params.terminal_at_goal
-                target = qlearning.td_target(r, q[s2], params.gamma, terminal)
-                q[s, a] = qlearning.td_update(q[s, a], target, params.alpha)
+            if learn:  # the engine's TD step on table 0 (Eq. 1)
+                qlearning.td_learn(q, 0, s, a, r, s2, terminated and params.terminal_at_goal,
+                                   params.alpha, params.gamma)
             s, ret, collisions = s2, ret + r, collisions + info["collided"]
             done = terminated or truncated
         episodes.append({"iterations": info["moves"], "reached_goal": terminated,

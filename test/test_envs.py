@@ -232,10 +232,9 @@ def test_parallel_env_equals_the_engine(algorithm):
             decision += 1
             obs2, rew, term, trunc, info = env.step(acts)
             for i, a in enumerate(E.AGENTS):  # robot order, as the engine
-                t, s, s2 = spec.table_of_robot[i], obs[a]["state"], obs2[a]["state"]
-                target = qlearning.td_target(rew[a], q[t, s2], p.gamma,
-                                             term[a] and p.terminal_at_goal)
-                q[t, s, acts[a]] = qlearning.td_update(q[t, s, acts[a]], target, p.alpha)
+                qlearning.td_learn(q, spec.table_of_robot[i], obs[a]["state"], acts[a],
+                                   rew[a], obs2[a]["state"], term[a] and p.terminal_at_goal,
+                                   p.alpha, p.gamma)
             obs, ret, coll = obs2, ret + rew["robot_0"], coll + info["robot_0"]["collided"]
             poses.append(tuple(obs["robot_0"]["pose"]))
         assert_episode_equal(r, ep, poses, ret, coll, term["robot_0"])
@@ -280,4 +279,8 @@ def test_q_learning_example_reproduces_train_single():
     for field in ("iterations", "reached_goal", "return", "collisions"):
         assert [e[field] for e in episodes] == r.episodes[field][0].tolist(), field
     assert any(e["reached_goal"] for e in episodes)  # the goal ends an episode
-    assert np.array_equal(q, r.q_tables[0, 0])
+    assert np.array_equal(q, r.q_tables[0, :1])
+    # docs/EXTENDING.md shows this very loop
+    source = (ROOT / "examples" / "q_learning.py").read_text()
+    loop = source[source.index("def q_learning("):source.index("\n\n\nif __name__")]
+    assert loop in (ROOT / "docs" / "EXTENDING.md").read_text()

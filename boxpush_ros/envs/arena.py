@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from ..core import state, world
+from ..core import schedule, state, world
 from ..core.params import ModelParams, constants
 
 OBSERVATIONS = ("state", "raw")
@@ -136,8 +136,9 @@ class Arena:
 
     @property
     def truncated(self) -> bool:
-        """The iteration cap is reached without the goal."""
-        return not self.reached and self.moves >= self.c.max_iterations
+        """The episode is over (``schedule.episode_over``) without the goal: the cap."""
+        return not self.reached and schedule.episode_over(self.moves, self.reached,
+                                                          self.c.max_iterations)
 
     def state_of(self, robot: int) -> np.int64:
         """The robot's 13-bit state as an ``np.int64`` (the dtype of ``Discrete``)."""

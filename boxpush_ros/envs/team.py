@@ -28,9 +28,9 @@ import gymnasium
 from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.utils import AgentSelector, wrappers
+from pettingzoo.utils import wrappers
 
-from ..core import world
+from ..core import schedule, world
 from ..core.params import ModelParams
 from .arena import (Arena, check_observation, check_render_mode, layout_seed_for,
                     model_params, observation_space)
@@ -137,8 +137,7 @@ class raw_env(_TeamBase, AECEnv):
 
     def reset(self, seed=None, options=None):
         layout = self._start(seed, options)
-        self._selector = AgentSelector(self.agents)
-        self.agent_selection = self._selector.reset()
+        self.agent_selection = self._turn()
         self.rewards = dict.fromkeys(self.agents, 0.0)
         self._cumulative_rewards = dict.fromkeys(self.agents, 0.0)
         self.terminations = dict.fromkeys(self.agents, False)
@@ -150,9 +149,10 @@ class raw_env(_TeamBase, AECEnv):
         if self.terminations[agent] or self.truncations[agent]:
             self._was_dead_step(action)
             return
-        robot = self.robot_of[agent]
         a = self.arena.check_action(action, f"step(): {agent}")
-        acting = [i == robot for i in range(N_TEAM)]
+        move = self.arena.moves
+        acting = [schedule.acts(i, move, N_TEAM, True) for i in range(N_TEAM)]
+        assert acting[self.robot_of[agent]]
         reward, collided, reached = self.arena.move([a] * N_TEAM, acting)
         truncated = self.arena.truncated
         self._cumulative_rewards[agent] = 0.0
@@ -163,8 +163,12 @@ class raw_env(_TeamBase, AECEnv):
         if reached or truncated:
             self.terminations = dict.fromkeys(self.agents, reached)
             self.truncations = dict.fromkeys(self.agents, truncated)
-        self.agent_selection = self._selector.next()
+        self.agent_selection = self._turn()
         self._accumulate_rewards()
+
+    def _turn(self):
+        """The agent whose turn the next move is (``schedule.turn_of``)."""
+        return self.possible_agents[schedule.turn_of(self.arena.moves, N_TEAM)]
 
 
 def parallel_env(**options) -> BoxPushTeamParallelEnv:

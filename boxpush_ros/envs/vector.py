@@ -17,7 +17,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..core import state, world
+from ..core import schedule, state, world
 from ..core.jit import njit
 from ..core.params import ModelParams, constants
 from .arena import check_seed, model_params
@@ -55,9 +55,9 @@ def step_worlds(actions, poses, moves, done, obstacles, contact, effects, start,
             poses[b, 0], poses[b, 1], poses[b, 2] = x, y, phi
             moves[b] += 1
             rewards[b] = r
+            done[b] = schedule.episode_over(moves[b], reached, c.max_iterations)
             terminated[b] = reached
-            truncated[b] = not reached and moves[b] >= c.max_iterations
-            done[b] = terminated[b] or truncated[b]
+            truncated[b] = done[b] and not reached
         obs[b] = state.robot_state(poses[b, 0], poses[b, 1], poses[b, 2], contact[0],
                                    contact[1], obstacles[b], c)
 
