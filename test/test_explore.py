@@ -146,7 +146,8 @@ def test_tiny_design_end_to_end_dask_equals_in_process_and_resumes(tmp_path):
     # resume: a lost unit and a half-written one are recomputed, nothing else
     cache = os.path.join(a, "cache")
     files = sorted(f for f in os.listdir(cache) if f.endswith(".json"))
-    assert len(files) == 4 * 4
+    # 16 units less those combine cannot change: single and (turn-taking) cooperative
+    assert len(files) == 4 * 4 - 2 - 2
     os.remove(os.path.join(cache, files[0]))
     with open(os.path.join(cache, files[1]), "w") as f:
         f.write('{"key": "trunc')
@@ -170,3 +171,41 @@ def test_cache_key_follows_parameters_trials_seed_and_code():
               X.unit_key("single", p, 3, 1, "c1"), X.unit_key("single", p, 3, 0, "c2"),
               X.unit_key("single", p.with_overrides({"omega": "0.5"}), 3, 0, "c1")}
     assert k not in others and len(others) == 5
+
+
+ALTERNATIVE = {"omega": "0.7", "coop_normalize": "false", "neighbor_range": "50",
+               "coop_reset_each_episode": "false", "combine": "sum",
+               "team_contacts": "-60,0;0,-30;0,30", "single_contact": "-60,10"}
+
+
+def _levels(name):
+    """Non-default levels of a parameter to try: its other choices, or ALTERNATIVE."""
+    import dataclasses
+    f = {f.name: f for f in dataclasses.fields(ModelParams)}[name]
+    if f.metadata.get("choices"):
+        return [c for c in f.metadata["choices"] if c != f.default]
+    return [ALTERNATIVE[name]]
+
+
+def test_unread_parameters_change_nothing():
+    """Every parameter explore keys at its default for an algorithm leaves that
+    algorithm's results unchanged (tiny runs, every non-default level)."""
+    base = ModelParams().with_overrides({"episodes": "3", "max_iterations": "120"})
+    checked = 0
+    for alg in ("single", "separate", "shared", "cooperative"):
+        ref = run_study(base, 2, 0, algorithms=[alg]).metrics()[alg]
+        for name in X.unread_parameters(alg, base):
+            for level in _levels(name):
+                p = base.with_overrides({name: level})
+                assert name in X.unread_parameters(alg, p) or name == "coop_schedule"
+                got = run_study(p, 2, 0, algorithms=[alg]).metrics()[alg]
+                for k in ref:
+                    assert (got[k] == ref[k]).all() or (
+                        (got[k] != got[k]) & (ref[k] != ref[k])).all(), (alg, name, level, k)
+                assert X.canonical(alg, p) == X.canonical(alg, base)
+                checked += 1
+    assert checked >= 18
+    # and what an algorithm does read is never dropped
+    assert "combine" not in X.unread_parameters("separate", base)
+    assert "omega" not in X.unread_parameters("cooperative", base)
+    assert "step_length" not in X.unread_parameters("single", base)

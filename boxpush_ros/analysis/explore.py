@@ -12,7 +12,9 @@ a full study: the four algorithms on trials 0..n-1 of ``base_seed``
 
 Results are cached per configuration and algorithm, one JSON file per *unit* keyed by
 the algorithm, every parameter value, the trials, the base seed and the code version
-(:func:`code_version`).  A rerun computes only the missing units; the main process writes
+(:func:`code_version`); parameters the algorithm never reads are keyed at their
+defaults (:func:`unread_parameters`), so configurations that differ only in, say, the
+cooperative parameters share the other three algorithms' units.  A rerun computes only the missing units; the main process writes
 each unit as soon as its task returns, so an interrupted run loses only the tasks in
 flight.  The tables are always built from the cached files, so every engine -- in this
 process, a Dask ``LocalCluster``, or a remote Dask scheduler -- gives byte-identical
@@ -165,6 +167,37 @@ def unit_key(algorithm: str, params: ModelParams, n_trials: int, base_seed: int,
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:24]
 
 
+# Parameters an algorithm never reads (engine.run_batch / run_episode): a unit's key uses
+# their default instead, so configurations that differ only in them share that unit
+# (e.g. the single-agent study does not depend on the cooperative parameters).
+# test_explore.test_unread_parameters_change_nothing checks every entry on tiny runs.
+COOPERATIVE_ONLY = ("omega", "coop_normalize", "neighbor_range", "coop_reset_each_episode",
+                    "iteration_unit", "coop_pool", "coop_schedule")
+
+
+def unread_parameters(algorithm: str, params: ModelParams) -> tuple:
+    """Names of the parameters that cannot change ``algorithm``'s results under ``params``."""
+    names = set(params.to_dict())
+    out = set()
+    if algorithm != "cooperative":
+        out.update(COOPERATIVE_ONLY)
+    if algorithm == "single":
+        out.update(("team_contacts", "combine"))      # one robot: no joint move to combine
+    else:
+        out.add("single_contact")
+    if algorithm == "cooperative" and getattr(params, "coop_schedule", "turns") == "turns":
+        out.add("combine")                            # one robot acts per move
+    return tuple(sorted(out & names))
+
+
+def canonical(algorithm: str, params: ModelParams) -> ModelParams:
+    """``params`` with the parameters ``algorithm`` does not read at their defaults."""
+    import dataclasses
+    default = ModelParams()
+    return dataclasses.replace(params, **{n: getattr(default, n)
+                                          for n in unread_parameters(algorithm, params)})
+
+
 class Cache:
     """One JSON file per unit under ``root``; written atomically, unreadable = missing."""
 
@@ -257,7 +290,8 @@ def plan(design: dict, base: ModelParams, n_trials: int, base_seed: int, cache: 
     keys, tasks, planned = [], [], set()
     for i, cfg in enumerate(configs):
         params = base.with_overrides(cfg)
-        k = {a: unit_key(a, params, n_trials, base_seed, code) for a in ALGORITHMS}
+        k = {a: unit_key(a, canonical(a, params), n_trials, base_seed, code)
+             for a in ALGORITHMS}
         keys.append(k)
         todo = [a for a in ALGORITHMS if k[a] not in planned and cache.get(k[a]) is None]
         if todo:
