@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from boxpush_ros.analysis.bagdata import load_bag  # noqa: E402
-from boxpush_ros.bag.synthetic import record_team_bag  # noqa: E402
+from boxpush_ros.testing.team_bag import record_team_bag  # noqa: E402
 from boxpush_ros.bag import BagReader, deserialize  # noqa: E402
 from boxpush_ros.core.params import ModelParams  # noqa: E402
 from boxpush_ros.team import protocol as P  # noqa: E402

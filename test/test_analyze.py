@@ -1,6 +1,6 @@
 """Tests of the analysis front-end: bag -> analysis data, figures, the ``analyze`` CLI.
 
-Bags are made without DDS by ``analysis.testing.record_team_bag`` (the loopback team,
+Bags are made without DDS by ``boxpush_ros.testing.team_bag.record_team_bag`` (the loopback team,
 writing what world_sim and the learners publish).  Small runs: 3 episodes of <= 200 moves.
 """
 
@@ -14,7 +14,7 @@ import pytest
 
 from boxpush_ros.analysis.bagdata import load_bag
 from boxpush_ros.analysis.summary import settling_episode, summary_rows
-from boxpush_ros.bag.synthetic import record_team_bag
+from boxpush_ros.testing.team_bag import record_team_bag
 from boxpush_ros.bag import BagError, BagWriter
 from boxpush_ros.cli.analyze import main as analyze_main
 from boxpush_ros.core.params import ModelParams

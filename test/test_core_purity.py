@@ -90,3 +90,18 @@ def test_importing_everything_loads_no_rclpy():
                           env=env, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "BAD []" in proc.stdout
+
+
+def test_bag_does_not_import_team_or_nodes():
+    # bag/ is the storage layer: the test-bag builder that runs a team lives in testing/
+    offenders = []
+    for f in sorted((PKG / "bag").rglob("*.py")):
+        tree = ast.parse(f.read_text(), filename=str(f))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                name = node.module or ""
+                top = name.split(".")[0] if node.level >= 2 else \
+                    (name.split(".")[1] if name.startswith("boxpush_ros.") else "")
+                if top in ("team", "nodes", "cli", "analysis", "testing"):
+                    offenders.append(f"{f.relative_to(PKG.parent)}: {'.' * node.level}{name}")
+    assert not offenders, offenders

@@ -140,7 +140,7 @@ class WorldSimNode(Node):
             return
         self.started = True
         self.get_logger().info("all learners ready: starting")
-        self.publish_observation()
+        self.publish_observation(self.world.observation())
 
     def on_cmd(self, robot: int, data: bytes):
         self._record(P.robot_topic(robot, "cmd"), data)
@@ -188,19 +188,7 @@ class WorldSimNode(Node):
 
     # --- stepping -----------------------------------------------------------------
     def step_world(self, skip_missing=False):
-        summary = self.world.advance(skip_missing)
-        self.publish_observation()
-        if summary is not None:
-            self._send(self.episode_pub, P.EPISODE_TOPIC, labelled_array(
-                ",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary)))
-            self.get_logger().info(
-                f"trial {summary['trial']} episode {summary['episode']}: {summary['iterations']} "
-                f"iterations, goal {'reached' if summary['reached_goal'] else 'not reached'}",
-                throttle_duration_sec=1.0)
-            self.world.advance()   # next episode, next trial, or done
-            if self.world.episode == 0 and not self.world.done:
-                self.publish_scene()
-            self.publish_observation()
+        self.world.step(self, skip_missing)   # publishes through the WorldSink methods
         if self.world.done:
             self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes"
                                    + (f"; dropped {dict(self.dropped)}" if self.dropped else ""))
@@ -235,8 +223,16 @@ class WorldSimNode(Node):
                 pub.wait_for_all_acked(Duration(seconds=5))
             self.finished.set_result(0)
 
-    def publish_observation(self):
-        o = self.world.observation()
+    # --- the WorldSink: what team.world_sim.WorldSim.step publishes ---------------------
+    def publish_episode(self, summary: dict):
+        self._send(self.episode_pub, P.EPISODE_TOPIC, labelled_array(
+            ",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary)))
+        self.get_logger().info(
+            f"trial {summary['trial']} episode {summary['episode']}: {summary['iterations']} "
+            f"iterations, goal {'reached' if summary['reached_goal'] else 'not reached'}",
+            throttle_duration_sec=1.0)
+
+    def publish_observation(self, o):
         # The step record first: it is what the learners wait for.
         data = self.step_encoder.encode(P.pack_step(o.step, o.ranges))
         self.step_pub.publish(data)

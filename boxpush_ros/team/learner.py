@@ -5,7 +5,16 @@ ranges: one message per observation) and its peers' Q-deltas, in any order and w
 duplicates or strays, and emits what the robot sends: push commands, Q-deltas and
 Q-table snapshots.  Observations are processed strictly in tick order, and an update
 waits until the peer values it depends on have arrived, which keeps the run
-deterministic and equal to the headless engine:
+deterministic and equal to the headless engine.
+
+Processing one observation is a small state machine (:class:`Stage`, one handler per
+stage, diagram in msg_docs/learner_protocol.md): a handler either moves on to the
+next stage or reports that it waits for a peer's delta; the next ``poll`` resumes at
+the stage where it stopped.  What a learner carries from one episode into the next is
+one object, :class:`Memory` (``LearnerCore.memory``), so that an episode's start can be
+saved with ``memory.copy()`` and returned to with ``LearnerCore.restore_memory``.
+
+Per algorithm:
 
 * ``single``/``separate``: own table; peers' deltas are ignored.
 * ``shared``: a replica of the one table; every robot's transition of a step is
@@ -16,8 +25,9 @@ deterministic and equal to the headless engine:
 
 from __future__ import annotations
 
+import enum
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -48,6 +58,40 @@ class Snapshot:
     tables: np.ndarray
 
 
+class Stage(enum.Enum):
+    """Where the learner is in processing the oldest unprocessed observation."""
+    IDLE = "idle"          # no observation in progress: take the next one in tick order
+    OBSERVE = "observe"    # roll trial/episode over, encode my state
+    TD = "td"              # own table: TD update of my pending action
+    POOL = "pool"          # cooperative: Eq. 4 once the neighbours' deltas are in (waits)
+    SHARE = "share"        # shared: publish my transition to the replicas
+    SYNC = "sync"          # shared: apply every robot's transition of the step (waits)
+    DECIDE = "decide"      # act (command) if it is my turn, or end the episode (snapshot)
+    DONE = "done"          # the world said done: nothing more to do
+
+
+@dataclass
+class Memory:
+    """What a learner carries from one episode into the next.
+
+    At an episode's first observation it is the whole episode-start state of the
+    learner (with the trial's stream key, derived from ``trial``): a copy taken there
+    and given back to :meth:`LearnerCore.restore_memory` replays the episode exactly.
+    ``tables`` has a leading table axis (one table today) as the compiled rules take it.
+    """
+    tables: np.ndarray                      # (1, 8192, 6)
+    trial: int | None = None
+    episode: int | None = None
+    decisions: int = 0                      # decisions drawn in this trial
+    latest: dict = field(default_factory=dict)  # cooperative: robot -> (state, action, value)
+    prev_len: tuple | None = None           # (trial, episode, moves) of the previous episode
+    applied: tuple | None = None            # shared: last (trial, episode, step) in the replica
+
+    def copy(self) -> "Memory":
+        return Memory(self.tables.copy(), self.trial, self.episode, self.decisions,
+                      dict(self.latest), self.prev_len, self.applied)
+
+
 class LearnerCore:
     def __init__(self, params: ModelParams, algorithm: str, robot_id: int, base_seed: int = 0):
         self.params = params
@@ -64,26 +108,30 @@ class LearnerCore:
         self.neighbors = [j for j in range(self.spec.n_robots)
                           if neighbor_matrix(contacts, params.neighbor_range)[robot_id, j]]
         self.dropped = Counter()
-        self.tables = qlearning.new_q_table(1)   # (1, 8192, 6): the compiled rules' shape
-        self.q = self.tables[0]                   # my table (a view)
+        self.memory = Memory(qlearning.new_q_table(1))
         n = self.spec.n_robots
         self._values, self._have = np.zeros(n), np.zeros(n, dtype=np.bool_)  # Eq. 4 scratch
-        self.trial = None
-        self.episode = None
-        self.decisions = 0
         self.key = 0
         self.last_stamp = -1
         self.last_tick = None   # ticks are consecutive: a gap means a message is late
         self._obs = {}          # stamp -> (step fields, own ranges)
         self._deltas = {}       # (trial, episode, step) -> {robot: fields}
-        self._pending = None    # (stamp, step, s, a) of my last action
-        self._stage = None      # progress through the observation being processed
-        self._sub = None        # progress through the pending transition's update
-        self._latest = {}       # cooperative: robot -> (state, action, value)
-        self._applied = None    # shared: the last step whose transitions are in the replica
-        self._prev_len = None   # (trial, episode, iterations) of the previous episode
+        self._pending = None    # (stamp, step, s, a) of my last action, until its delta
+        self.stage = Stage.IDLE
         self.shared = self.spec.table_of_robot.count(0) > 1
-        self.done = False
+        self._handlers = {Stage.OBSERVE: self._observe, Stage.TD: self._td,
+                          Stage.POOL: self._pool, Stage.SHARE: self._share,
+                          Stage.SYNC: self._sync, Stage.DECIDE: self._decide}
+
+    # --- the carried state, by name ---------------------------------------------------
+    q = property(lambda self: self.memory.tables[0], doc="my table (8192, 6), a view")
+    trial = property(lambda self: self.memory.trial)
+    episode = property(lambda self: self.memory.episode)
+    decisions = property(lambda self: self.memory.decisions)
+
+    @property
+    def done(self) -> bool:
+        return self.stage is Stage.DONE
 
     # --- inputs -------------------------------------------------------------------
     def on_step(self, data):
@@ -149,74 +197,132 @@ class LearnerCore:
 
     def restore(self, header: dict, table: np.ndarray):
         """Continue from a snapshot (a restarted or late-joining learner)."""
-        self.q[...] = table
-        self.trial = int(header["trial"])
-        self.episode = int(header["episode"])
-        self.decisions = int(header["decisions"])
-        self.key = self._stream_key(self.trial)
+        m = self.memory
+        m.tables[0] = table
+        m.trial, m.episode = int(header["trial"]), int(header["episode"])
+        m.decisions = int(header["decisions"])
+        self.key = self._stream_key(m.trial)
 
-    # --- processing -----------------------------------------------------------------
+    def restore_memory(self, memory: Memory):
+        """Return to a copy of :attr:`memory` taken at an episode's start.  Observations
+        and deltas already buffered stay; the caller decides which to drop or replay."""
+        self.memory = memory.copy()
+        self.key = self._stream_key(memory.trial) if memory.trial is not None else 0
+        self._pending = None
+        self.stage = Stage.IDLE
+
+    # --- processing: the state machine -------------------------------------------------
     def poll(self) -> list:
         """Process every observation that can be processed now; return outgoing messages."""
         out = []
-        while not self.done and self._obs:
+        while self.stage is not Stage.DONE and self._obs:
             stamp = min(self._obs)
-            obs = self._obs[stamp]
-            if self.last_tick is not None and obs[0]["tick"] != self.last_tick + 1:
-                break  # an earlier tick is still on its way
-            if not self._process(stamp, obs, out):
-                break  # waiting for peers' deltas
+            f, ranges = self._obs[stamp]
+            if self.stage is Stage.IDLE:
+                if self.last_tick is not None and f["tick"] != self.last_tick + 1:
+                    break  # an earlier tick is still on its way
+                self.stage = Stage.OBSERVE
+            while self.stage not in (Stage.IDLE, Stage.DONE):
+                nxt = self._handlers[self.stage](stamp, f, ranges, out)
+                if nxt is None:
+                    return out  # waiting for peers' deltas: resume here next poll
+                self.stage = nxt
             del self._obs[stamp]
             self.last_stamp = stamp
-            self.last_tick = obs[0]["tick"]
-            self._stage = None
+            self.last_tick = f["tick"]
         return out
 
-    def _process(self, stamp, obs, out) -> bool:
-        f, ranges = obs
+    def _learning(self) -> bool:
+        return schedule.learns_in_episode(self.params, self.memory.episode)
+
+    def _observe(self, stamp, f, ranges, out):
+        """A new observation: trial/episode roll-over, my state; what comes next."""
         if f["done"]:
-            self.done = True
-            return True
-        trial, episode, step = int(f["trial"]), int(f["episode"]), int(f["step"])
-        if self._stage is None:
-            if trial != self.trial:
-                self._new_trial(trial)
-            if episode != self.episode:
-                self._new_episode(episode)
-            self._step = step
-            x, y, qz, qw = f["x"], f["y"], f["qz"], f["qw"]
-            theta = state.theta_bits(x, y, qz, qw, self.c.goal_x, self.c.goal_y)
-            self._s_now = state.encode_state(theta, state.sector_code_from_ranges(ranges))
-            self._stage = "transition"
-        learning = schedule.learns_in_episode(self.params, episode)
-        if self._stage == "transition":
-            if self._pending is not None and learning:
-                if not self._finish_transition(f, out):
-                    return False
+            return Stage.DONE
+        trial, episode = int(f["trial"]), int(f["episode"])
+        if trial != self.memory.trial:
+            self._new_trial(trial)
+        if episode != self.memory.episode:
+            self._new_episode(episode)
+        theta = state.theta_bits(f["x"], f["y"], f["qz"], f["qw"], self.c.goal_x, self.c.goal_y)
+        self._s_now = state.encode_state(theta, state.sector_code_from_ranges(ranges))
+        if self._pending is None or not self._learning():
             self._pending = None
-            self._stage, self._sub = "act", None
-        if self._stage == "act":
-            if f["episode_over"]:
-                self._prev_len = (trial, episode, step)
-                out.append(Snapshot(self._snapshot_header(), self.q[None].copy()))
-                return True
-            acting = int(f["acting_robot"])
-            if acting in (P.ALL_ROBOTS, self.robot_id):
-                if self.shared and learning and step > 0 \
-                        and not self._apply_shared(trial, episode, step - 1):
-                    return False
-                out.append(self._act(stamp, step, episode))
-        return True
+            return Stage.DECIDE
+        return Stage.SHARE if self.shared else Stage.TD
+
+    def _td(self, stamp, f, ranges, out):
+        """TD update of my pending action on my own table (its result is observed)."""
+        _, _, s, a = self._pending
+        qlearning.td_learn(self.memory.tables, 0, s, a, f["reward"], self._s_now,
+                           self._terminal(f), self.c.alpha, self.c.gamma)
+        if self.spec.cooperative:
+            return Stage.POOL
+        self._send_delta(f, out)
+        return Stage.DECIDE
+
+    def _pool(self, stamp, f, ranges, out):
+        """Eq. 4 with the neighbours' latest values; waits until their deltas are in."""
+        _, step, s, a = self._pending
+        if not self._collect_neighbors(step):
+            return None  # Eq. 4 needs the neighbours' values of the steps before
+        latest = self.memory.latest
+        latest[self.robot_id] = (s, a, None)
+        for j in range(self.spec.n_robots):
+            self._have[j] = j in self.neighbors and j in latest
+            if self._have[j]:
+                self._values[j] = latest[j][2]
+        qlearning.pooled_update(self.memory.tables, 0, s, a, self._values, self._have,
+                                self.c.omega, self.c.coop_normalize)
+        self._send_delta(f, out)
+        return Stage.DECIDE
+
+    def _share(self, stamp, f, ranges, out):
+        """Shared: publish my transition; the replica takes every robot's transition of
+        the step, in robot order, before the next action (or the episode's snapshot)."""
+        step = self._pending[1]
+        d = self._send_delta(f, out, value=float("nan"))
+        self._deltas.setdefault((self.memory.trial, self.memory.episode, step), {})[
+            self.robot_id] = d.fields
+        return Stage.SYNC if f["episode_over"] else Stage.DECIDE
+
+    def _sync(self, stamp, f, ranges, out):
+        """Shared: the replica applies step - 1 (the step just observed) once every
+        robot's transition of it is in."""
+        if not self._apply_shared(self.memory.trial, self.memory.episode, int(f["step"]) - 1):
+            return None
+        return Stage.DECIDE
+
+    def _decide(self, stamp, f, ranges, out):
+        """My action if I act in this step, or the episode's end (my table's snapshot)."""
+        m = self.memory
+        step = int(f["step"])
+        if f["episode_over"]:
+            m.prev_len = (m.trial, m.episode, step)
+            out.append(Snapshot(self._snapshot_header(), m.tables.copy()))
+            return Stage.IDLE
+        acting = int(f["acting_robot"])
+        if acting in (P.ALL_ROBOTS, self.robot_id):
+            if self.shared and self._learning() and step > 0 \
+                    and m.applied != (m.trial, m.episode, step - 1):
+                return Stage.SYNC
+            out.append(self._act(stamp, step, m.episode))
+        return Stage.IDLE
+
+    # --- helpers ------------------------------------------------------------------------
+    def _terminal(self, f) -> bool:
+        return bool(f["reached_goal"]) and self.c.terminal_at_goal
 
     def _new_trial(self, trial):
-        self.trial = trial
-        self.q[...] = 0.0
-        self.decisions = 0
+        m = self.memory
+        m.trial = trial
+        m.tables[...] = 0.0
+        m.decisions = 0
         self.key = self._stream_key(trial)
-        self.episode = None
-        self._latest.clear()
-        self._prev_len = None
-        self._applied = None
+        m.episode = None
+        m.latest.clear()
+        m.prev_len = None
+        m.applied = None
         self._deltas = {k: v for k, v in self._deltas.items() if k[0] >= trial}
 
     def _stream_key(self, trial) -> np.uint64:
@@ -224,51 +330,20 @@ class LearnerCore:
         return np.uint64(rng.stream_key(np.uint64(seed), np.uint64(self.robot_id)))
 
     def _new_episode(self, episode):
-        self.episode = episode
+        self.memory.episode = episode
         self._pending = None
         if self.params.coop_reset_each_episode:
-            self._latest.clear()
+            self.memory.latest.clear()
         self._deltas = {k: v for k, v in self._deltas.items() if not self._is_stale(k)}
 
     def _act(self, stamp, step, episode) -> Command:
+        m = self.memory
         eps = qlearning.epsilon_for_episode(self.params, episode)
-        u_explore, u_pick = rng.decision_uniforms(np.uint64(self.key), np.uint64(self.decisions))
-        self.decisions += 1
-        a = int(qlearning.select_action(self.q[self._s_now], u_explore, u_pick, eps))
+        u_explore, u_pick = rng.decision_uniforms(np.uint64(self.key), np.uint64(m.decisions))
+        m.decisions += 1
+        a = int(qlearning.select_action(m.tables[0, self._s_now], u_explore, u_pick, eps))
         self._pending = (stamp, step, self._s_now, a)
         return Command(stamp, a, tuple(float(v) for v in self.effects[a]))
-
-    def _finish_transition(self, f, out) -> bool:
-        """TD update (and Eq. 4) for my pending action, once its result is known."""
-        _, step, s, a = self._pending
-        reward = f["reward"]
-        terminal = bool(f["reached_goal"]) and self.c.terminal_at_goal
-        s2 = self._s_now
-        if self.shared:
-            # Publish my transition; the replica takes every robot's transition of the
-            # step, in robot order, before the next action (or the episode's snapshot).
-            if self._sub != "sent":
-                d = self._delta(step, s, a, s2, reward, terminal, float("nan"))
-                self._deltas.setdefault((self.trial, self.episode, step), {})[self.robot_id] = d.fields
-                out.append(d)
-                self._sub = "sent"
-            return not f["episode_over"] or self._apply_shared(self.trial, self.episode, step)
-        if self._sub != "td_done":
-            qlearning.td_learn(self.tables, 0, s, a, reward, s2, terminal, self.c.alpha,
-                               self.c.gamma)
-            self._sub = "td_done"
-        if self.spec.cooperative:
-            if not self._collect_neighbors(step):
-                return False  # Eq. 4 needs the neighbours' values of the steps before
-            self._latest[self.robot_id] = (s, a, None)
-            for j in range(self.spec.n_robots):
-                self._have[j] = j in self.neighbors and j in self._latest
-                if self._have[j]:
-                    self._values[j] = self._latest[j][2]
-            qlearning.pooled_update(self.tables, 0, s, a, self._values, self._have,
-                                    self.c.omega, self.c.coop_normalize)
-        out.append(self._delta(step, s, a, s2, reward, terminal, self.q[s, a]))
-        return True
 
     def _collect_neighbors(self, my_step) -> bool:
         """Take in each neighbour's delta of its latest turn before ``my_step``.
@@ -276,47 +351,57 @@ class LearnerCore:
         Without the per-episode reset that turn may be the previous episode's last.
         Returns False while one is still missing.
         """
-        n = self.spec.n_robots
+        m, n = self.memory, self.spec.n_robots
         for j in self.neighbors:
             last_turn = schedule.last_turn_before(j, my_step, n)
-            key = (self.trial, self.episode, last_turn)
+            key = (m.trial, m.episode, last_turn)
             if last_turn < 0:
-                if self.params.coop_reset_each_episode or self._prev_len is None \
-                        or self._prev_len[:2] != (self.trial, self.episode - 1):
+                if self.params.coop_reset_each_episode or m.prev_len is None \
+                        or m.prev_len[:2] != (m.trial, m.episode - 1):
                     continue
-                last_turn = schedule.last_turn_before(j, self._prev_len[2], n)
+                last_turn = schedule.last_turn_before(j, m.prev_len[2], n)
                 if last_turn < 0:
                     continue
-                key = (self.trial, self.episode - 1, last_turn)
+                key = (m.trial, m.episode - 1, last_turn)
             fields = self._deltas.get(key, {}).get(j)
             if fields is None:
                 return False
-            self._latest[j] = (int(fields["state"]), int(fields["action"]), fields["value"])
+            m.latest[j] = (int(fields["state"]), int(fields["action"]), fields["value"])
         return True
 
     def _apply_shared(self, trial, episode, step) -> bool:
         """Apply every robot's transition of ``step`` to the replica, in robot order."""
-        if self._applied == (trial, episode, step):
+        m = self.memory
+        if m.applied == (trial, episode, step):
             return True
         slot = self._deltas.get((trial, episode, step), {})
         if len(slot) < self.spec.n_robots:
             return False
         for r in range(self.spec.n_robots):
             d = slot[r]
-            qlearning.td_learn(self.tables, 0, int(d["state"]), int(d["action"]), d["reward"],
+            qlearning.td_learn(m.tables, 0, int(d["state"]), int(d["action"]), d["reward"],
                                int(d["next_state"]), bool(d["terminal"]), self.c.alpha,
                                self.c.gamma)
-        self._applied = (trial, episode, step)
+        m.applied = (trial, episode, step)
         del self._deltas[(trial, episode, step)]
         return True
 
-    def _delta(self, step, s, a, s2, reward, terminal, value) -> Delta:
-        sec, nsec = P.split_stamp(self._pending[0])
-        return Delta({"stamp_sec": sec, "stamp_nanosec": nsec, "trial": self.trial,
-                      "episode": self.episode, "step": step, "robot": self.robot_id,
-                      "state": s, "action": a, "next_state": s2, "reward": reward,
-                      "terminal": int(terminal), "value": value})
+    def _send_delta(self, f, out, value=None) -> Delta:
+        """My pending transition's delta (``value``: my table's new Q(s, a) unless
+        given); the pending action is then complete."""
+        stamp, step, s, a = self._pending
+        if value is None:
+            value = self.memory.tables[0, s, a]
+        sec, nsec = P.split_stamp(stamp)
+        d = Delta({"stamp_sec": sec, "stamp_nanosec": nsec, "trial": self.memory.trial,
+                   "episode": self.memory.episode, "step": step, "robot": self.robot_id,
+                   "state": s, "action": a, "next_state": self._s_now, "reward": f["reward"],
+                   "terminal": int(self._terminal(f)), "value": value})
+        out.append(d)
+        self._pending = None
+        return d
 
     def _snapshot_header(self) -> dict:
-        return {"trial": self.trial, "episode": self.episode, "robot": self.robot_id,
-                "decisions": self.decisions, "n_tables": 1}
+        m = self.memory
+        return {"trial": m.trial, "episode": m.episode, "robot": self.robot_id,
+                "decisions": m.decisions, "n_tables": 1}

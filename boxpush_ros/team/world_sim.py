@@ -3,11 +3,21 @@
 It owns the box, obstacles and goal, runs trials and episodes, says which robots act
 in each step, takes their actions and applies them with the same compiled functions
 as the headless engine.  The ``world_sim`` node only moves its outputs to topics.
+
+Driving it (the node, ``team.loopback`` and ``testing.team_bag`` all do exactly this):
+publish ``observation()``; ``submit`` each acting robot's action; once ``ready()``,
+call ``step(sink)``, which applies the move and, at an episode's end, crosses the
+episode boundary, telling ``sink`` (a :class:`WorldSink`) what to publish in order.
+
+A world's episode-start state is fully determined by (trial, episode) and the tick at
+which the episode began (``episode_start_tick``): ``_start_trial``/``_start_episode``
+rebuild it, so returning to an episode's start needs no saved pose.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -26,6 +36,19 @@ class Observation:
     pose: tuple                # x, y, qz, qw
     phi: float
     ranges: np.ndarray         # (n_robots, 8) sector ranges, +inf where empty
+
+
+class WorldSink(Protocol):
+    """Where :meth:`WorldSim.step` sends what the world publishes, in this order."""
+
+    def publish_observation(self, obs: Observation) -> None:
+        """Every observation (the step record and the tools' topics)."""
+
+    def publish_episode(self, summary: dict) -> None:
+        """An episode's summary (EPISODE_FIELDS), after its episode_over observation."""
+
+    def publish_scene(self) -> None:
+        """A new trial's layout, before its first observation."""
 
 
 @dataclass
@@ -49,6 +72,7 @@ class WorldSim:
         self.trial = self.first_trial
         self.done = False
         self._start_trial()
+        self.episode_start_tick = self.tick   # the tick of the episode's first observation
 
     # --- lifecycle ---------------------------------------------------------------
     def _start_trial(self):
@@ -128,18 +152,49 @@ class WorldSim:
     def missing(self) -> list:
         return [r for r in self.acting_robots() if r not in self.actions]
 
+    def step(self, sink: WorldSink, skip_missing: bool = False):
+        """The team driver's one call per step, once ``ready()`` (or to skip missing
+        robots): apply the move and publish the next observation; if that ended the
+        episode, publish its summary, cross the boundary (:meth:`end_episode`), publish
+        a new trial's scene and the next episode's first observation (or 'done').
+        Returns the summary of the episode that ended, else None."""
+        summary = self.move(skip_missing)
+        sink.publish_observation(self.observation())
+        if summary is not None:
+            sink.publish_episode(summary)
+            if self.end_episode():
+                sink.publish_scene()
+            sink.publish_observation(self.observation())
+        return summary
+
     def advance(self, skip_missing: bool = False):
         """Apply the step's actions (or, with an episode over, start the next one).
 
         Returns an episode summary dict when an episode ended, else None.
         """
-        summary = None
         if self.over:
-            self._next_episode()
-        else:
-            summary = self._move(skip_missing)
+            self.end_episode()
+            return None
+        return self.move(skip_missing)
+
+    def move(self, skip_missing: bool = False):
+        """Apply the acting robots' actions: one tick.  Returns the episode's summary
+        when this move ended it (``over``), else None."""
+        summary = self._move(skip_missing)
         self.tick += 1
         return summary
+
+    def end_episode(self) -> bool:
+        """The episode boundary (after the episode_over observation): one tick to the
+        next episode, the next trial, or done.  True when a new trial (a new layout)
+        began."""
+        if not self.over:
+            raise RuntimeError(f"end_episode at tick {self.tick}: the episode is not over")
+        trial = self.trial
+        self._next_episode()
+        self.tick += 1
+        self.episode_start_tick = self.tick
+        return self.trial != trial and not self.done
 
     def _move(self, skip_missing):
         n = self.spec.n_robots
