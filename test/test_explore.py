@@ -209,3 +209,41 @@ def test_unread_parameters_change_nothing():
     assert "combine" not in X.unread_parameters("separate", base)
     assert "omega" not in X.unread_parameters("cooperative", base)
     assert "step_length" not in X.unread_parameters("single", base)
+
+
+def test_claims_table_readings_and_where_each_claim_holds():
+    """report.md's per-reading verdicts: ablation levels, explore's one-at-a-time slice
+    (with the design's counts), and the reading named under which each claim holds."""
+    from boxpush_ros.analysis.report import reading_cell, reading_verdicts, where_claims_hold
+
+    def row(param, level, default, v):
+        return {"parameter": param, "level": level, "default": default,
+                "claims": [{"id": i + 1, "verdict": x} for i, x in enumerate(v)]}
+    ablations = [row("combine", "mean", True, [FAILS] * 6),
+                 row("combine", "sum", False, [HOLDS] + [FAILS] * 5)]
+    design = {"iteration_unit": ["move", "round"], "combine": ["mean", "sum"]}
+    vs = []
+    for cfg in X.configurations(design):
+        v4 = HOLDS if cfg == {"iteration_unit": "round", "combine": "sum"} else \
+            PARTLY if cfg["iteration_unit"] == "round" else FAILS
+        vs.append([FAILS, FAILS, FAILS, v4, FAILS, HOLDS])
+    ex = fake(design, vs)
+    ex.base = ModelParams()          # iteration_unit may not exist yet: default = first level
+    readings = reading_verdicts(ablations, ex)
+    assert [n for n, _lv, _c in readings[1]] == ["combine"]        # from the ablation
+    assert readings[1][0][1] == [("mean", FAILS, True), ("sum", HOLDS, False)]
+    # combine is ablated, so claim 4 lists only iteration_unit (from explore, with counts)
+    assert [n for n, _lv, _c in readings[4]] == ["iteration_unit"]
+    name, lv, counts = readings[4][0]
+    assert lv == [("move", FAILS, True), ("round", PARTLY, False)]
+    assert counts == {"move": (0, 2), "round": (1, 2)}
+    assert readings[2] == [] and readings[6] == []
+    cell = reading_cell(readings[4])
+    assert "`iteration_unit` move (default): does not hold" in cell and \
+        "round: partly, holds in 1/2 configurations" in cell
+    assert reading_cell([]) == "no reading tried changes it"
+    claims = [{"id": i, "verdict": HOLDS if i == 6 else FAILS} for i in range(1, 7)]
+    where = where_claims_hold(claims, readings, ex)
+    assert where[1] == "under combine=sum (one reading changed at a time)"
+    assert where[4] == "under iteration_unit=round, combine=sum (1 of 4 explored configurations)"
+    assert where[6] == "under our defaults" and where[2] == "under no reading tried"

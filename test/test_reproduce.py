@@ -165,6 +165,12 @@ def test_quick_reproduce_writes_the_report(quick_run):
                  "rotation_step_deg", "sensing_radius", "epsilon_schedule", "eval_learn"):
         assert re.search(rf"^\| `{name}` \| ", text, re.M), name
     assert "## Exactly what was run" in text and "Versions:" in text and "Seeds:" in text
+    # the claims under every reading, the paper's figures, the explore map
+    assert "| verdict under each reading | verdict |" in text and "the paper's numbers" in text
+    assert "**Where each claim holds**: claim 1 under " in text
+    assert "### The closest reading beside the paper's figures" in text
+    assert "## The claims over the space of readings (`explore`)" in text
+    assert "explore/explore.png" in text and (out / "explore" / "explore.csv").is_file()
     # every referenced figure exists
     figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
     assert len(figs) >= 10

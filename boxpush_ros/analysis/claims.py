@@ -184,6 +184,23 @@ CLAIMS = (
 )
 
 
+# The paper's own figure-level numbers of each claim (quoted; the paper reports one run).
+PAPER_FIGURES = {
+    1: "early on 'up to 700' iterations at one point; 'finds the shortest path (in this case, "
+       "after 20 episodes)' (Sec. 3.2, Fig. 3b)",
+    2: "'does not converge to a line even after 80 episodes although the number of iterations "
+       "is certainly decreasing'; iterations 'noticeably high' (Sec. 3.3, Fig. 4b)",
+    3: "'a convergence ... after about 20 episodes'; 'significantly better performance than "
+       "using separate Q-tables' (Sec. 3.4, Fig. 5b)",
+    4: "'converges to the best path after only 20 episodes'; iterations 'less than half of the "
+       "same in the multi-agent Q-learning algorithms' (Sec. 3.5, Figs. 6b, 7)",
+    5: "the multi-agent algorithms 'did not perform as well as the single-agent Q-learning "
+       "algorithm' (Conclusion, Sec. 4; Fig. 7)",
+    6: "'the number of examined paths before selecting the final path is significantly less "
+       "than the multi-agent' (Sec. 3.6, Fig. 8)",
+}
+
+
 def rules_text(w: dict) -> list:
     """The verdict rules, as stated in the report (with this run's windows)."""
     n, f, l = w["n"], w["first"], w["last"]

@@ -499,6 +499,39 @@ def claim_readings(ex: Exploration) -> dict:
     return out
 
 
+def default_level(ex: Exploration, name: str) -> str:
+    """The level of design parameter ``name`` equal to the base value (else the first)."""
+    if not hasattr(ex.base, name):
+        return ex.design[name][0]
+    want = getattr(ex.base, name)
+    for level in ex.design[name]:
+        if getattr(ex.base.with_overrides({name: level}), name) == want:
+            return level
+    return ex.design[name][0]
+
+
+def one_factor(ex: Exploration, name: str) -> dict:
+    """{level: {claim id: verdict}} with every other design parameter at its default level."""
+    ver = ex.verdicts()
+    rest = {n: default_level(ex, n) for n in ex.design if n != name}
+    return {c[name]: ver[i] for i, c in enumerate(ex.configs)
+            if all(c[n] == v for n, v in rest.items())}
+
+
+def holding_configs(ex: Exploration, cid: int) -> list:
+    """Indices of the configurations where claim ``cid`` holds, fewest non-default levels
+    first (then design order)."""
+    defaults = {n: default_level(ex, n) for n in ex.design}
+    ver = ex.verdicts()
+    hits = [i for i in range(len(ex.configs)) if ver[i][cid] == HOLDS]
+    return sorted(hits, key=lambda i: (sum(ex.configs[i][n] != defaults[n] for n in defaults), i))
+
+
+def non_default(ex: Exploration, i: int) -> dict:
+    """The levels of configuration ``i`` that differ from the defaults."""
+    return {n: l for n, l in ex.configs[i].items() if l != default_level(ex, n)}
+
+
 # -- outputs ---------------------------------------------------------------------------------
 
 def csv_columns(design: dict) -> list:

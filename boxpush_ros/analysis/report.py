@@ -18,7 +18,8 @@ import numpy as np
 
 from ..core.params import ALGORITHMS as ALGS
 from ..core.params import ModelParams
-from .claims import move_stats, path_cells, point_values, rules_text, trial_metrics
+from .claims import (CLAIMS, PAPER_FIGURES, evaluate_claims, move_stats, path_cells,
+                     point_values, rules_text, trial_metrics)
 from .stats import format_ci, mean_ci
 from .summary import SETTLING_DEFINITION
 
@@ -59,6 +60,9 @@ class Reproduction:
     figures: list                   # study figures [(path relative to OUT, what)]
     walls: dict                     # step -> seconds ("study", "ablations", "total", ...)
     ros: RosResult | None = None
+    exploration: object = None      # analysis.explore.Exploration of the explore step
+    explore_dir: str = "explore"    # its outputs, relative to OUT
+    explore_design: str = ""        # its design file
 
 
 def ros_metrics(table: dict, runs: dict, params: ModelParams) -> dict:
@@ -207,6 +211,116 @@ def survival(rows) -> list:
     return out
 
 
+# -- the claims under every reading -------------------------------------------------------
+
+CLAIM_IDS = tuple(c[0] for c in CLAIMS)
+
+
+def reading_verdicts(ablations: list, exploration=None) -> dict:
+    """{claim id: [(parameter, [(level, verdict, is default)], counts)]}: every reading whose
+    levels give the claim different verdicts, one reading changed at a time (everything
+    else at its default): the ablation's levels, and the explore design's parameters not
+    ablated (``counts``: {level: (configurations where it holds, configurations)} over
+    the whole design, None for ablations)."""
+    out = {cid: [] for cid in CLAIM_IDS}
+    by_param = {}
+    for r in ablations:
+        by_param.setdefault(r["parameter"], []).append(r)
+    for name, rows in by_param.items():
+        for cid in CLAIM_IDS:
+            lv = [(r["level"], next(c["verdict"] for c in r["claims"] if c["id"] == cid),
+                   r["default"]) for r in rows]
+            if len({v for _l, v, _d in lv}) > 1:
+                out[cid].append((name, lv, None))
+    if exploration is not None:
+        from . import explore as X
+        ex = exploration
+        flips = {r["parameter"]: r["per_claim"] for r in X.main_effects(ex)}
+        ver = ex.verdicts()
+        for name in ex.design:
+            if name in by_param:
+                continue
+            slice_ = X.one_factor(ex, name)
+            d = X.default_level(ex, name)
+            for cid in CLAIM_IDS:
+                if not flips[name][cid]:
+                    continue
+                lv = [(level, slice_[level][cid], level == d) for level in ex.design[name]]
+                counts = {}
+                for level in ex.design[name]:
+                    idx = [i for i, c in enumerate(ex.configs) if c[name] == level]
+                    counts[level] = (sum(ver[i][cid] == "holds" for i in idx), len(idx))
+                out[cid].append((name, lv, counts))
+    return out
+
+
+def reading_cell(readings: list) -> str:
+    """One claims-table cell: the verdict under each level of each flipping reading."""
+    if not readings:
+        return "no reading tried changes it"
+    parts = []
+    for name, lv, counts in readings:
+        levels = []
+        for level, v, d in lv:
+            extra = f", holds in {counts[level][0]}/{counts[level][1]} configurations" \
+                if counts else ""
+            levels.append(f"{level}{' (default)' if d else ''}: {v}{extra}")
+        parts.append(f"`{name}` " + "; ".join(levels))
+    return " / ".join(parts)
+
+
+def where_claims_hold(claims: list, readings: dict, exploration=None) -> dict:
+    """{claim id: 'under ...'}: the reading(s) under which each claim holds."""
+    out = {}
+    for c in claims:
+        cid = c["id"]
+        if c["verdict"] == "holds":
+            out[cid] = "under our defaults"
+            continue
+        one = [f"{name}={level}" for name, lv, _c in readings.get(cid, [])
+               for level, v, _d in lv if v == "holds"]
+        if one:
+            out[cid] = "under " + ", ".join(one) + " (one reading changed at a time)"
+            continue
+        if exploration is not None:
+            from . import explore as X
+            hits = X.holding_configs(exploration, cid)
+            if hits:
+                levels = X.non_default(exploration, hits[0])
+                out[cid] = ("under " + (X.config_label(levels) or "the explored defaults")
+                            + f" ({len(hits)} of {len(exploration.configs)} explored "
+                              f"configurations)")
+                continue
+        out[cid] = "under no reading tried"
+    return out
+
+
+def closest_reading_lines(exploration) -> list:
+    """The closest reading (most claims hold) beside the paper's figure-level numbers."""
+    from . import explore as X
+    ex = exploration
+    i = X.closest(ex)[0]
+    rows = evaluate_claims(ex.metrics[i])
+    levels = X.non_default(ex, i)
+    L = [f"The closest reading explored (the configuration under which the most claims hold; "
+         f"{ex.n_trials} trials): **{X.config_label(levels) or 'the defaults'}**"
+         f"{' (everything else at its default)' if levels else ''}. The paper reports one run "
+         f"per algorithm; measured = mean [95% CI] over the trials.", "",
+         "| # | the paper's figure-level numbers | measured under the closest reading | "
+         "verdict there |", "|---|---|---|---|"]
+    for c in rows:
+        L.append(f"| {c['id']} | {PAPER_FIGURES[c['id']]} | {c['measured']} | "
+                 f"{c['verdict']} |")
+    return L
+
+
+def explore_lines(exploration, explore_dir: str) -> list:
+    """explore.md as a section of report.md (headings one level down, figure path)."""
+    from . import explore as X
+    md = X.markdown(exploration, figure=f"{explore_dir}/explore.png")
+    return [("#" + line if line.startswith("## ") else line) for line in md[1:]]
+
+
 def equivalence_text(ros_table: dict, study_table: dict) -> str:
     """Does the ROS 2 run equal the headless study's trial 0, episode by episode?"""
     bad = []
@@ -246,6 +360,10 @@ def report_markdown(rep: Reproduction) -> str:
           ", ".join(f"{k} {v}" for k, v in counts.items() if v) + ". "
           "Nothing was tuned: the paper's parameters and our documented defaults "
           "(docs/MODEL.md), with the numbers as they came out.", ""]
+    readings = reading_verdicts(rep.ablations, rep.exploration)
+    where = where_claims_hold(claims, readings, rep.exploration)
+    L += ["**Where each claim holds**: " + "; ".join(f"claim {cid} {where[cid]}"
+                                                   for cid in CLAIM_IDS) + ".", ""]
     if rep.mode == "quick":
         L += ["> This is a `--quick` smoke run (few episodes, trials and ablation levels); its "
               "verdicts say nothing about the paper. The reference run is "
@@ -253,13 +371,22 @@ def report_markdown(rep: Reproduction) -> str:
     L += ["## The paper's claims", "",
           f"Measured = the headless study, mean [95% CI] over {n} trials (per-trial values; "
           f"differences paired by trial). ROS 2 run = the one recorded trial (seed "
-          f"{rep.seed}, trial 0), point values. Iterations are box moves.", "",
-          "| # | claim (paper) | measured (study) | ROS 2 run, trial 0 | conditions | verdict |",
-          "|---|---|---|---|---|---|"]
+          f"{rep.seed}, trial 0), point values. Iterations are box moves. Under each reading = "
+          f"the claim's verdict at each level of every reading that changes it, one reading "
+          f"changed at a time ({rep.ablation_trials}-trial studies: the ablation below, and "
+          f"the explore design's other parameters with the whole design's counts); the last "
+          f"column is the verdict under our defaults.", "",
+          "| # | claim (paper) | the paper's numbers | measured (study) | ROS 2 run, trial 0 | "
+          "conditions | verdict under each reading | verdict |",
+          "|---|---|---|---|---|---|---|---|"]
     for c in claims:
         rv = ros.points.get(c["id"], "") if ros else "not run"
-        L.append(f"| {c['id']} | {c['claim']} ({c['source']}) | {c['measured']} | {rv} | "
-                 f"{_cond_text(c['conditions'])} | {MARK[c['verdict']]} |")
+        L.append(f"| {c['id']} | {c['claim']} ({c['source']}) | {PAPER_FIGURES[c['id']]} | "
+                 f"{c['measured']} | {rv} | {_cond_text(c['conditions'])} | "
+                 f"{reading_cell(readings[c['id']])} | {MARK[c['verdict']]} |")
+    if rep.exploration is not None:
+        L += ["", "### The closest reading beside the paper's figures", ""] + \
+            closest_reading_lines(rep.exploration)
     L += ["", "### Verdict rules", ""] + [f"* {r}" for r in rules_text(w)] + \
          [f"* {SETTLING_DEFINITION}", ""]
     L += ["### Why: what the data shows", "",
@@ -279,6 +406,10 @@ def report_markdown(rep: Reproduction) -> str:
           f"`eval_learn` changes only the greedy evaluation episode, so its training verdicts "
           f"equal the default's.", ""] + ablation_table(rep.ablations) + [""] + \
         survival(rep.ablations) + [""]
+    if rep.exploration is not None:
+        L += ["## The claims over the space of readings (`explore`)", "",
+              f"The files are in `{rep.explore_dir}/` (explore.csv, explore.md, explore.png, "
+              f"explore_run.json).", ""] + explore_lines(rep.exploration, rep.explore_dir) + [""]
     # what was run
     defaults = ModelParams()
     changed = {k: val for k, val in params.to_dict().items() if getattr(defaults, k) != val}
@@ -298,6 +429,16 @@ def report_markdown(rep: Reproduction) -> str:
           f"* Study: {n} trials x 4 algorithms, {study.env_steps} box moves, "
           f"{walls['study']:.1f} s; ablations: {len(rep.ablations)} levels x "
           f"{rep.ablation_trials} trials, {walls['ablations']:.1f} s."]
+    if rep.exploration is not None:
+        ex = rep.exploration
+        L += [f"* Explore: {len(ex.configs)} configurations x {ex.n_trials} trials "
+              f"(design: {', '.join(f'{k} {len(v)}' for k, v in ex.design.items())} levels), "
+              f"{ex.record.get('engine', '?')}, {ex.record.get('units_run', '?')} "
+              f"algorithm-studies computed, {walls.get('explore', math.nan):.1f} s; "
+              f"`python -m boxpush_ros explore --design {rep.explore_design} --seeds "
+              f"{ex.n_trials} --seed {rep.seed} --episodes {params.episodes} --max-iterations "
+              f"{params.max_iterations} --out {rep.out}/{rep.explore_dir}` reruns it (from its "
+              f"cache)."]
     if ros:
         per = ros.run.get("wall_time_per_algorithm_s", {})
         moves = {a: int(ros.table["iterations"][ros.table["algorithm"] == a].sum())
@@ -322,6 +463,9 @@ def report_markdown(rep: Reproduction) -> str:
           "## Files", "",
           "* `study/episodes.csv`, `study/run.json`, `study/claims.json` -- the study;",
           "* `ablations.json` -- every ablation level's verdicts and numbers;"]
+    if rep.exploration is not None:
+        L += [f"* `{rep.explore_dir}/` -- the explore map (explore.csv, explore.md, explore.png, "
+              f"explore_run.json, cache/);"]
     if ros:
         L += ["* `ros/bags/<algorithm>/` (MCAP), `ros/episodes.csv`, `ros/run.json`, `ros/logs/` "
               "-- the ROS 2 run; `ros_analysis/` -- its figures, summary.md and summary.csv."]

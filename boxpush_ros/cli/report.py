@@ -12,6 +12,9 @@ runs it.
    trial's layout and learning seed shared by all four algorithms).
 3. Ablations: every *our choice* that could change a conclusion, each level a
    ``--ablation-trials`` study (:data:`analysis.ablation.ABLATIONS`).
+   Explore: the claims over a factorial design of readings (``--ablation-trials`` trials
+   per configuration; the reduced design config/explore_reduced.yaml, or
+   ``--explore-full``: config/explore.yaml), in OUT/explore/ (:mod:`analysis.explore`).
 4. Figures (paper Figs. 3-8 from the bags; mean + 95% CI from the study), claims
    (:mod:`analysis.claims`), and OUT/report.md.
 """
@@ -55,6 +58,12 @@ def build_parser() -> Parser:
     p.add_argument("--ros-dir", metavar="DIR",
                    help="use an earlier `experiment --record --out DIR` run instead of running "
                         "ROS 2 again (its episodes/cap must match)")
+    p.add_argument("--explore-full", action="store_true",
+                   help="explore the full default design (config/explore.yaml) instead of the "
+                        "reduced one (config/explore_reduced.yaml)")
+    p.add_argument("--explore-design", metavar="FILE", help="explore this design instead")
+    p.add_argument("--explore-workers", type=int, metavar="N",
+                   help="explore's LocalCluster workers (default: one per core; 0 = no Dask)")
     p.add_argument("--ros-timeout", type=float, default=3600.0,
                    help="seconds allowed per algorithm in the ROS 2 run (default 3600)")
     return p
@@ -167,6 +176,15 @@ def report(argv=None) -> int:
 
     params = ModelParams().with_overrides({"episodes": str(episodes),
                                            "max_iterations": str(cap)})
+    from ..analysis import explore as X
+    design_path = args.explore_design or X.shipped_design(
+        "explore.yaml" if args.explore_full else "explore_reduced.yaml")
+    try:
+        design = X.load_design(design_path, params)
+    except X.DesignError as e:
+        raise CliError(str(e)) from None
+    if args.explore_workers is not None and args.explore_workers < 0:
+        raise CliError(f"--explore-workers must be >= 0, got {args.explore_workers}")
     walls = {}
     ros = None
     ros_dir = args.ros_dir or os.path.join(out, "ros")
@@ -196,6 +214,30 @@ def report(argv=None) -> int:
                        all_levels=levels == "all", log=lambda s: log("  " + s))
     walls["ablations"] = time.monotonic() - t0
 
+    n_cfg = len(X.configurations(design))
+    log(f"step 3/4: explore {os.path.relpath(design_path)}, {n_cfg} configurations x "
+        f"{ab_trials} trials")
+    t0 = time.monotonic()
+    client, engine, threads = None, "in this process (no Dask)", None
+    if args.explore_workers != 0:
+        client, engine, threads = X.make_client(workers=args.explore_workers)
+    try:
+        with Progress("[reproduce]   explore", unit="configurations", delay=0.0) as progress:
+            exploration = X.run_design(design, params, ab_trials, args.seed,
+                                       cache_dir=os.path.join(out, "explore", "cache"),
+                                       client=client, engine=engine, numba_threads=threads,
+                                       progress=progress)
+    finally:
+        if client is not None:
+            cluster = client.cluster
+            client.close()
+            cluster.close()
+    walls["explore"] = time.monotonic() - t0
+    X.write_outputs(exploration, os.path.join(out, "explore"),
+                    {"command": [PROG, *argv], "wall_time_total_s": walls["explore"]})
+    log(f"  explore done: {exploration.record['units_run']} algorithm-studies in "
+        f"{walls['explore']:.1f} s")
+
     log("step 4/4: analysis, figures, report")
     m = study.metrics()
     claims = evaluate_claims(m)
@@ -222,7 +264,8 @@ def report(argv=None) -> int:
             os.path.abspath(__file__))))),
         command=cmd, machine=f"{platform.platform()}, {os.cpu_count()} CPU(s), {cpu_model()}",
         versions=versions(), params=params, study=study, ablations=ab, metrics=m,
-        claims=claims, figures=study_figs, walls=walls, ros=ros)
+        claims=claims, figures=study_figs, walls=walls, ros=ros, exploration=exploration,
+        explore_design=os.path.relpath(design_path))
     write_text(os.path.join(out, "study", "claims.json"),
                json.dumps(claims_records(claims), indent=2))
     write_text(os.path.join(out, "ablations.json"), json.dumps(ablation_records(ab), indent=2))
