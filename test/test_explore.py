@@ -247,3 +247,27 @@ def test_claims_table_readings_and_where_each_claim_holds():
     assert where[1] == "under combine=sum (one reading changed at a time)"
     assert where[4] == "under iteration_unit=round, combine=sum (1 of 4 explored configurations)"
     assert where[6] == "under our defaults" and where[2] == "under no reading tried"
+
+
+def test_compact_paths_give_identical_statistics():
+    """run_study's compacted poses give path_cells/move_stats bit for bit (capped episodes,
+    which fill every row, included)."""
+    import numpy as np
+
+    from boxpush_ros.analysis.claims import compact_paths, move_stats, path_cells
+    from boxpush_ros.core.trials import run_comparison
+    p = ModelParams().with_overrides({"episodes": "5", "max_iterations": "60"})
+    res = run_comparison(p, ["single", "cooperative"], 2, 0, record_paths=True)
+    full_rows = 0
+    for r in range(len(res.algorithms)):
+        paths = res.paths[r, :res.train_episodes]
+        full_rows += int(np.isfinite(paths[:, -1, 0]).sum())
+        c = compact_paths(paths)
+        assert isinstance(c, list) and len(c) == 1
+        assert path_cells(c) == path_cells(paths)
+        a, b = move_stats(c), move_stats(paths)
+        assert a[0] == b[0] and a[1] == b[1]
+    assert full_rows > 0          # some episodes hit the cap: no padding row at all
+    odd = res.paths[0, :2].copy()
+    odd[0, 3] = np.nan            # a hole inside an episode: returned as it is
+    assert compact_paths(odd) is not None and compact_paths(odd).shape == odd.shape

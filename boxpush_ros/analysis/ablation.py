@@ -24,7 +24,8 @@ from ..core.engine import run_batch
 from ..core.params import ALGORITHMS, ModelParams
 from ..core.trials import trial_seeds
 from ..results import table_from_batch
-from .claims import CELL_SIZE, evaluate_claims, move_stats, path_cells, trial_metrics
+from .claims import CELL_SIZE, compact_paths, evaluate_claims, move_stats, path_cells, \
+    trial_metrics
 
 CHUNK_TRIALS = 30
 
@@ -94,7 +95,7 @@ def run_study(params: ModelParams, n_trials: int, base_seed: int = 0, algorithms
         tables.append(table_from_batch(res, trials))
         n_train = res.train_episodes
         for r, (alg, k) in enumerate(zip(names, trials)):
-            train_paths = res.paths[r, :n_train]
+            train_paths = compact_paths(res.paths[r, :n_train])
             per["cells"][alg][k] = path_cells(train_paths, cell)
             d, s = move_stats(train_paths)
             per["disp"][alg][k], per["still"][alg][k] = d, s

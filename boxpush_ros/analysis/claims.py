@@ -368,6 +368,20 @@ def path_cells(paths, cell: float = CELL_SIZE) -> int:
     return int(np.unique(ij[:, 0] * 1_000_003 + ij[:, 1]).size)
 
 
+def compact_paths(paths: np.ndarray):
+    """A NaN-padded (episodes, steps, 3) array as [one (n, 3) array]: each episode's poses
+    followed by one NaN row.  :func:`path_cells` and :func:`move_stats` give the same
+    values (bit for bit: the same finite rows and moves, in the same order) on it, and
+    scan only the poses, not the padding."""
+    p = np.asarray(paths, dtype=np.float64)
+    valid = np.isfinite(p[..., 0])
+    n = valid.sum(axis=1)
+    if not np.array_equal(valid, np.arange(p.shape[1])[None, :] < n[:, None]):
+        return p                               # poses not a prefix of each episode: as is
+    sep = np.full((1, p.shape[-1]), np.nan)
+    return [np.concatenate([x for e in range(p.shape[0]) for x in (p[e, :n[e]], sep)])]
+
+
 def move_stats(paths) -> tuple[float, float]:
     """(mean centre displacement per move, share of moves that left the pose unchanged)
     over ``paths`` (as :func:`path_cells`, poses x, y, phi)."""
