@@ -92,18 +92,58 @@ def _json_safe(v):
     return v
 
 
+def ament_package_version(package: str) -> str | None:
+    """``<version>`` of ``package``'s package.xml in the ament index (AMENT_PREFIX_PATH),
+    as ``ros2 pkg xml`` reads it; None when the package is not in the index."""
+    import xml.etree.ElementTree as ET
+    for prefix in filter(None, os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)):
+        marker = os.path.join(prefix, "share", "ament_index", "resource_index", "packages",
+                              package)
+        xml = os.path.join(prefix, "share", package, "package.xml")
+        if os.path.exists(marker) and os.path.isfile(xml):
+            try:
+                v = ET.parse(xml).getroot().findtext("version")
+            except (OSError, ET.ParseError):
+                return None
+            return v.strip() if v else None
+    return None
+
+
+def _distribution_version(*names) -> tuple[str, str] | None:
+    """(name, version) of the first installed Python distribution of ``names``."""
+    from importlib import metadata
+    for name in names:
+        try:
+            return name, metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return None
+
+
+def rclpy_version() -> str | None:
+    """rclpy's version: its package.xml in the ament index (every install mode has one) and,
+    when it came from PyPI, the wheel's version if that differs (the ros-jazzy-rclpy wheels
+    carry their own release numbers)."""
+    xml = ament_package_version("rclpy")
+    wheel = _distribution_version("ros-jazzy-rclpy", "ros-rclpy")
+    if wheel and xml and wheel[1] != xml:
+        return f"{xml} (package.xml; wheel {wheel[0]} {wheel[1]})"
+    return xml or (wheel[1] if wheel else None)
+
+
 def versions() -> dict:
+    """Versions of Python, the numeric libraries, rclpy, mcap, matplotlib and boxpush_ros
+    (installed ones; read from the package metadata, nothing is imported)."""
     out = {"python": sys.version.split()[0], "platform": platform.platform(),
            "machine": platform.machine(), "cpu_count": os.cpu_count()}
     for mod in ("numpy", "numba", "rclpy", "mcap", "matplotlib"):
-        m = sys.modules.get(mod)
-        if m is None and mod in ("numpy", "numba"):
-            try:
-                m = __import__(mod)
-            except ImportError:
-                m = None
-        if m is not None:
-            out[mod] = getattr(m, "__version__", "unknown")
+        if mod == "rclpy":
+            found = rclpy_version()
+        else:
+            dist = _distribution_version(mod)
+            found = dist[1] if dist else None
+        if found:
+            out[mod] = found
     from . import __version__
     out["boxpush_ros"] = __version__
     return out

@@ -177,6 +177,21 @@ def test_cli_on_bags_writes_pngs_and_summaries(bags, tmp_path, capsys):
     assert analyze_main(args + ["--force", "--quiet"]) == 0
 
 
+def test_run_analysis_returns_what_it_wrote(bags, tmp_path):
+    """The report takes the figure list and bag data as values (no summary.md parsing)."""
+    from boxpush_ros.cli.analyze import run_analysis
+    out = tmp_path / "values"
+    res = run_analysis([os.path.dirname(bags["single"][0])], str(out))
+    md = (out / "summary.md").read_text()
+    assert res.figures
+    assert {n for n, _ in res.figures} == {n for n in os.listdir(out) if n.endswith(".png")}
+    for name, what in res.figures:
+        assert (out / name).is_file() and f"* [{name}]({name}) — {what}" in md
+    assert set(res.bag_runs) == {"single", "cooperative"}
+    assert res.bag_runs["single"].paths and res.caps == {"single": 200, "cooperative": 200}
+    assert [r["algorithm"] for r in res.rows] == ["single", "cooperative"]
+
+
 # -- bad input ------------------------------------------------------------------------
 
 def _snapshot(d):

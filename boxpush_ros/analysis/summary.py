@@ -70,6 +70,18 @@ def summarize(table: dict, max_iterations: int) -> list:
     return out
 
 
+def window_note(n_episodes: list) -> str | None:
+    """For runs shorter than the two windows together, which episodes 'first 10' and
+    'last 20' cover (they overlap); None when every run is long enough."""
+    ns = sorted({int(n) for n in n_episodes if 0 < int(n) < FIRST_WINDOW + LAST_WINDOW})
+    if not ns:
+        return None
+    return "Short run, the windows overlap: " + "; ".join(
+        f"with {n} training episodes 'first {FIRST_WINDOW}' = episodes "
+        f"1-{min(FIRST_WINDOW, n)} and 'last {LAST_WINDOW}' = episodes "
+        f"{max(1, n - LAST_WINDOW + 1)}-{n}" for n in ns) + "."
+
+
 def format_summary(rows: list) -> str:
     """Plain-text table for the terminal."""
     head = (f"{'algorithm':<12} {'trials':>6}  {'iterations, first 10 (95% CI)':<30} "
@@ -81,7 +93,8 @@ def format_summary(rows: list) -> str:
         lines.append(f"{r['algorithm']:<12} {r['trials']:>6}  {format_ci(*r['first10']):<30} "
                      f"{format_ci(*r['last20']):<30} {cap:>7.1%}  "
                      f"{'n/a' if np.isnan(reach) else f'{reach:.0%}':>19}")
-    return "\n".join(lines)
+    note = window_note([r["episodes"] for r in rows])
+    return "\n".join(lines + ([note] if note else []))
 
 
 # -- analyze's summary.csv / summary.md -------------------------------------------
@@ -178,6 +191,9 @@ def summary_markdown(rows: list, sources: list, figures: list, notes: list) -> s
                    f"{format_ci(*r['collisions_per_episode'], digits=2)} | "
                    f"{format_ci(*r['eval_iterations'])} | {_pct(r['eval_reached'])} |")
     caps = sorted({str(r['max_iterations']) for r in rows})
+    note = window_note([r["episodes"] for r in rows])
+    if note:
+        out += ["", f"> {note}"]
     out += ["", "## Definitions", "",
             f"* Each trial contributes one value per metric; intervals are 95% Student-t "
             f"intervals over trials (none with a single trial).",
