@@ -36,7 +36,7 @@ def first_bad_action(actions, done, n_actions):
 def step_worlds(actions, poses, moves, done, obstacles, contact, effects, start, c, obs,
                 rewards, terminated, truncated):
     """One step of every world b (next-step autoreset), in one thread: a thread pool
-    costs more than it gains on a shared 2-core machine (bench/bench_envs.py).  Actions
+    costs more than it gains on a shared 2-core machine (BENCHMARKS.md).  Actions
     must be valid (``first_bad_action``)."""
     acting = np.ones(1, dtype=np.bool_)
     for b in range(actions.shape[0]):
