@@ -3,11 +3,9 @@
 Pure module: stdlib only, no imports at all, so that ``setup.py`` can load it
 without importing the ``boxpush_ros`` package (which may import numpy).
 
-Each issue adds its own entries here (planned: world_sim, learner, experiment,
-recorder, replay, analyze). Every entry maps an executable name to
-``"module.path:function"``; the function has the signature
-``main(argv=None) -> int | None`` (argv excludes the program name; the return
-value is the process exit code, None meaning 0).
+Every entry maps an executable name to ``"module.path:function"``; the function
+has the signature ``main(argv=None) -> int | None`` (argv excludes the program
+name; the return value is the process exit code, None meaning 0).
 """
 
 EXECUTABLES = {

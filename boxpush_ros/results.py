@@ -15,6 +15,8 @@ import sys
 
 import numpy as np
 
+from .util import atomic_open, write_text  # noqa: F401 - write_text: results' writers
+
 EPISODE_COLUMNS = ("algorithm", "trial", "layout_seed", "learning_seed", "episode", "phase",
                    "iterations", "rounds", "reached_goal", "return", "collisions")
 _INT_COLUMNS = ("trial", "layout_seed", "learning_seed", "episode", "iterations", "rounds",
@@ -41,15 +43,13 @@ def table_from_batch(result, trials) -> dict:
 
 def write_episodes_csv(path, table: dict) -> None:
     """Write atomically: a reader never sees half a file, a crash leaves the old one."""
-    tmp = f"{path}.partial"
     n = len(table["episode"])
-    with open(tmp, "w", newline="") as f:
+    with atomic_open(path, newline="") as f:
         w = csv.writer(f)
         w.writerow(EPISODE_COLUMNS)
         cols = [table[c] for c in EPISODE_COLUMNS]
         for k in range(n):
             w.writerow([_cell(col[k]) for col in cols])
-    os.replace(tmp, path)
 
 
 def _cell(v):
@@ -153,20 +153,10 @@ def write_run_json(path, params, **extra) -> dict:
     """Write ``run.json`` (parameters, versions, ``extra``) atomically; return its content."""
     doc = {"parameters": {k: _json_safe(v) for k, v in params.to_dict().items()},
            "versions": versions(), **extra}
-    tmp = f"{path}.partial"
-    with open(tmp, "w") as f:
+    with atomic_open(path) as f:
         json.dump(doc, f, indent=2, default=str)
         f.write("\n")
-    os.replace(tmp, path)
     return doc
-
-
-def write_text(path, text: str) -> None:
-    """Write a text file atomically (a reader never sees half of it)."""
-    tmp = f"{path}.partial"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def table_from_summaries(runs: dict, train_episodes: int) -> dict:

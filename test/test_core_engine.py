@@ -1,7 +1,7 @@
 """The engine: the four algorithms' update order on hand-worked transitions,
 cooperative Eq. 4, determinism, batched == unbatched, and the learning check.
 
-Spec items 9-11.  Hand-worked transitions call ``engine.run_episode`` with preset
+docs/MODEL.md "Q-learning" and "The four algorithms".  Hand-worked transitions call ``engine.run_episode`` with preset
 Q-tables so that the greedy actions are known without the random stream.
 """
 

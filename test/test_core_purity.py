@@ -12,7 +12,7 @@ PURE_DIRS = ("core", "analysis", "envs")
 
 def pure_files():
     files = sorted(f for d in PURE_DIRS for f in (PKG / d).rglob("*.py"))
-    assert len(files) >= 8, files   # core has ~10 modules, analysis 3
+    assert {f.relative_to(PKG).parts[0] for f in files} == set(PURE_DIRS), files
     return files
 
 
@@ -59,7 +59,7 @@ def test_relative_imports_stay_pure():
     # a relative import from core/analysis must not reach into a ROS-facing package:
     # nodes/ and cli/ are; results, bag and team are pure at import (the next test
     # imports everything and checks that no rclpy was loaded); envs is pure
-    allowed = {"core", "analysis", "results", "bag", "team", "envs"}
+    allowed = {"core", "analysis", "results", "bag", "team", "envs", "util"}
     offenders = []
     for f in pure_files():
         tree = ast.parse(f.read_text(), filename=str(f))

@@ -1,4 +1,4 @@
-"""Unit tests of the Q-learning rules (paper Eqs. 1-4; spec item 9, 10)."""
+"""Unit tests of the Q-learning rules (paper Eqs. 1-4; docs/MODEL.md "Q-learning")."""
 
 import math
 

@@ -1,6 +1,6 @@
-"""Unit tests of the 13-bit robot state (paper Section 2.2; spec item 7, 8).
+"""Unit tests of the 13-bit robot state (paper Section 2.2; docs/MODEL.md "State").
 
-Expectations are computed by hand from the spec: theta = goal bearing seen from the
+Expectations are computed by hand from docs/MODEL.md: theta = goal bearing seen from the
 box centre, CCW from the box x-axis, 32 bins of 11.25 deg; 8 obstacle sectors of 45
 deg around the robot's contact point, sector 0 the most significant bit.
 """

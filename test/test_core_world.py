@@ -1,6 +1,6 @@
 """Unit tests of the world: actions, movement (Eq. 6), collision, reward, goal.
 
-Spec items 1-6.  Expected numbers are worked out by hand in each test.
+docs/MODEL.md "World" to "Reward".  Expected numbers are worked out by hand in each test.
 """
 
 import math

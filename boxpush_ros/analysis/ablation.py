@@ -14,7 +14,6 @@ seeds and parameters give the numbers of ``train --seeds N``.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -140,8 +139,3 @@ def run_ablations(base: ModelParams, n_trials: int, base_seed: int, ablations=AB
 
 def _short(v: str) -> str:
     return {"holds": "yes", "partly": "part", "does not hold": "no"}.get(v, v)
-
-
-def finite_or_nan(x) -> float:
-    x = float(x)
-    return x if math.isfinite(x) else math.nan

@@ -31,6 +31,7 @@ from ..core.params import ALGORITHMS, ModelParams
 from ..core.schedule import rounds_of
 from ..team import protocol as P
 from ..team.cdr import float64_array_layout, float64_array_padding
+from ..util import one_line
 
 __all__ = ["BagRun", "load_bag", "decode_float64_arrays", "decode_float64_matrix", "is_bag_path"]
 
@@ -211,7 +212,7 @@ def _params_from_custom(cd: dict, warnings: list, path: str) -> Optional[ModelPa
             over[k] = v
         return ModelParams().with_overrides(over)
     except (ValueError, TypeError, AttributeError) as e:
-        warnings.append(f"{path}: custom_data params unusable ({' '.join(str(e).split())})")
+        warnings.append(f"{path}: custom_data params unusable ({one_line(e)})")
         return None
 
 
@@ -256,7 +257,7 @@ def load_bag(path) -> BagRun:
     except BagError:
         raise
     except (ValueError, KeyError, IndexError, TypeError, struct.error, OSError, MemoryError) as e:
-        raise BagError(f"{path}: cannot analyze bag: {' '.join(str(e).split()) or type(e).__name__}") \
+        raise BagError(f"{path}: cannot analyze bag: {one_line(e)}") \
             from None
 
 

@@ -16,7 +16,7 @@ conditions; its verdict is
 * **n/a** when a condition cannot be decided (fewer than 2 trials, or data missing).
 
 Nothing here knows which result the paper reports; the thresholds are fixed below and
-stated in the report (:data:`RULES_TEXT`).
+stated in the report (:func:`rules_text`).
 """
 
 from __future__ import annotations

@@ -37,6 +37,7 @@ from matplotlib.patches import Circle, Polygon, Wedge  # noqa: E402
 from ..core.algorithms import get_spec  # noqa: E402
 from ..core.params import ALGORITHMS  # noqa: E402
 from ..core.state import N_SECTORS, N_THETA_BINS  # noqa: E402
+from ..util import atomic_path  # noqa: E402
 from .stats import mean_ci, mean_ci_curve  # noqa: E402
 from .summary import algorithms_in, per_trial_matrix  # noqa: E402
 
@@ -61,9 +62,8 @@ def _label(alg: str) -> str:
 
 def save(fig: Figure, path: str, dpi: int = 110) -> str:
     """Write ``fig`` as a PNG (atomically) and return the path."""
-    tmp = f"{path}.partial.png"
-    fig.savefig(tmp, dpi=dpi)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=dpi)
     return path
 
 

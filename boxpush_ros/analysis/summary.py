@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 
 import numpy as np
 
 from ..core.params import ALGORITHMS
+from ..util import atomic_open
 from .stats import format_ci, mean_ci
 
 FIRST_WINDOW = 10
@@ -154,8 +154,7 @@ def summary_rows(table: dict, max_iterations) -> list:
 
 
 def write_summary_csv(path: str, rows: list) -> None:
-    tmp = f"{path}.partial"
-    with open(tmp, "w", newline="") as f:
+    with atomic_open(path, newline="") as f:
         w = csv.writer(f)
         w.writerow(CSV_COLUMNS)
         for r in rows:
@@ -164,7 +163,6 @@ def write_summary_csv(path: str, rows: list) -> None:
             for m, _ in METRICS:
                 cells += ["" if math.isnan(v) else repr(float(v)) for v in r[m]]
             w.writerow(cells)
-    os.replace(tmp, path)
 
 
 def _pct(ci) -> str:

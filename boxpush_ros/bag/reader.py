@@ -29,23 +29,16 @@ import struct
 import zlib
 from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Tuple
 
+from ..util import one_line
 from .errors import BagError
 
 __all__ = ["BagError", "BagMessage", "BagReader", "TopicInfo", "deserialize", "get_message_class"]
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_STATISTICS, OP_METADATA, OP_DATA_END = 0x07, 0x08, 0x0B, 0x0C, 0x0F
-_MAX_OPCODE = 0x0F
-
-_REC_HDR = struct.Struct("<BQ")
-_MSG_HDR = struct.Struct("<HIQQ")
-_U16 = struct.Struct("<H")
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
-_CHUNK_HDR = struct.Struct("<QQQI")
-_FOOTER = struct.Struct("<BQQQI")  # opcode, record length, summary_start, summary_offset_start, crc
+from .mcap_format import (CHUNK_HDR as _CHUNK_HDR, FOOTER as _FOOTER, MAX_OPCODE as _MAX_OPCODE,
+                          MCAP_MAGIC, MSG_HDR as _MSG_HDR, OP_CHANNEL, OP_CHUNK, OP_CHUNK_INDEX,
+                          OP_DATA_END, OP_FOOTER, OP_HEADER, OP_MESSAGE, OP_METADATA, OP_SCHEMA,
+                          OP_STATISTICS, REC_HDR as _REC_HDR, U16 as _U16, U32 as _U32,
+                          U64 as _U64)
 
 
 class TopicInfo(NamedTuple):
@@ -155,7 +148,7 @@ class _McapFile:
         except (_Corrupt, struct.error, UnicodeDecodeError, ValueError, OSError, EOFError,
                 MemoryError, KeyError, RuntimeError) as exc:
             self.close()
-            raise BagError(f"{path}: corrupt MCAP file: {_one_line(exc)}") from None
+            raise BagError(f"{path}: corrupt MCAP file: {one_line(exc)}") from None
 
     def close(self) -> None:
         f = getattr(self, "_f", None)
@@ -357,7 +350,7 @@ class _McapFile:
         except _Corrupt:
             raise
         except Exception as exc:
-            raise _Corrupt(f"chunk at offset {off} does not decompress ({_one_line(exc)})") from None
+            raise _Corrupt(f"chunk at offset {off} does not decompress ({one_line(exc)})") from None
         if len(data) != usize:
             raise _Corrupt(f"chunk at offset {off} has wrong uncompressed size")
         if self.validate_crc and crc and zlib.crc32(data) != crc:
@@ -473,12 +466,7 @@ class _McapFile:
             else:
                 yield from self._iter_chunks(wanted)
         except (_Corrupt, struct.error, UnicodeDecodeError, OSError, ValueError, EOFError) as exc:
-            raise BagError(f"{self.path}: corrupt MCAP data: {_one_line(exc)}") from None
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc) or type(exc).__name__
-    return " ".join(text.split())
+            raise BagError(f"{self.path}: corrupt MCAP data: {one_line(exc)}") from None
 
 
 _IDX_RE = re.compile(r"_(\d+)\.mcap$")
@@ -542,9 +530,9 @@ class BagReader:
                     raise TypeError("rosbag2_bagfile_information is not a mapping")
             except Exception as exc:  # unreadable metadata: fall back to the .mcap files
                 if not mcaps:
-                    raise BagError(f"{meta_path}: invalid rosbag2 metadata ({_one_line(exc)}) "
+                    raise BagError(f"{meta_path}: invalid rosbag2 metadata ({one_line(exc)}) "
                                    "and no .mcap file in the directory") from None
-                self.warnings.append(f"{meta_path}: ignored invalid metadata ({_one_line(exc)})")
+                self.warnings.append(f"{meta_path}: ignored invalid metadata ({one_line(exc)})")
             else:
                 self.metadata = info
                 storage = info.get("storage_identifier", "mcap")
@@ -635,13 +623,6 @@ class BagReader:
                     return enc, data.decode("utf-8", "replace")
         raise KeyError(topic)
 
-    def channel_metadata(self, topic: str) -> Dict[str, str]:
-        for f in self._files:
-            for _cid, (t, _sid, _e, meta) in f.channels.items():
-                if t == topic:
-                    return dict(meta)
-        raise KeyError(topic)
-
     # -- messages -----------------------------------------------------------------
     def messages(self, topics: Optional[Iterable[str]] = None, *,
                  start_ns: Optional[int] = None,
@@ -670,8 +651,6 @@ class BagReader:
                 # message on a channel never declared: unusable, skip it
                 continue
             yield BagMessage(info[0], info[1], data, log_time)
-
-    read_messages = messages
 
     def __iter__(self) -> Iterator[BagMessage]:
         return self.messages()

@@ -26,6 +26,7 @@ import os
 import time
 from typing import Any, Dict, Optional
 
+from ..util import write_text
 from .errors import BagError, BagExistsError
 from .metadata import build_bag_metadata, dump_metadata_yaml, qos_profiles_yaml as _qos_yaml
 from .schema import full_message_definition, normalize_type_name, type_description_hash
@@ -231,11 +232,7 @@ class BagWriter:
             self._writer.finish()
         finally:
             self._sink.close()
-        meta_path = os.path.join(self.path, "metadata.yaml")
-        tmp = meta_path + ".tmp"
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(dump_metadata_yaml(info))
-        os.replace(tmp, meta_path)
+        write_text(os.path.join(self.path, "metadata.yaml"), dump_metadata_yaml(info))
 
     def _check_open(self) -> None:
         if self._closed:

@@ -11,7 +11,6 @@ late subscribers such as Foxglove).
 
 from __future__ import annotations
 
-import importlib
 import sys
 import time
 
@@ -55,11 +54,11 @@ def topic_qos(name: str):
 
 
 def message_class(type_name: str):
-    pkg, _, name = type_name.split("/")
+    from ..bag import get_message_class
     try:
-        return getattr(importlib.import_module(f"{pkg}.msg"), name)
-    except (ImportError, AttributeError):
-        raise CliError(f"message type '{type_name}' is not installed") from None
+        return get_message_class(type_name)
+    except ValueError as e:
+        raise CliError(str(e)) from None
 
 
 def replay(argv=None) -> int:

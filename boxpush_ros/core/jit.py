@@ -19,8 +19,6 @@ try:
 except ImportError:  # pragma: no cover - exercised with BOXPUSH_NO_JIT=1
     numba = None
 
-ENABLED = numba is not None
-
 
 def njit(fn=None, **options):
     """``numba.njit(cache=True)`` or, without numba, the function unchanged."""

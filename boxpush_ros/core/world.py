@@ -38,8 +38,6 @@ PUSH_Y_NEG = 3   # action 4: -l along the box y-axis
 ROTATE_CCW = 4   # action 5: +dAlpha about the centre
 ROTATE_CW = 5    # action 6: -dAlpha about the centre
 N_ACTIONS = 6
-ACTION_NAMES = ("push_x_pos", "push_x_neg", "push_y_pos", "push_y_neg", "rotate_ccw",
-                "rotate_cw")
 
 
 def generate_obstacles(params: ModelParams, layout_seed: int) -> np.ndarray:

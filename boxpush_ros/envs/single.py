@@ -27,7 +27,7 @@ class BoxPushEnv(gym.Env):
     docs/MODEL.md is the exact model, every number a parameter.
 
     ## Action Space
-    ``Discrete(6)``, the paper's actions 1-6 (``core.world.ACTION_NAMES``):
+    ``Discrete(6)``, the paper's actions 1-6 (``core.world.PUSH_X_POS`` .. ``ROTATE_CW``):
 
     - 0: push +l along the box's x-axis
     - 1: push -l along the box's x-axis

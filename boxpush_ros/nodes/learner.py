@@ -26,6 +26,7 @@ from ..core.world import N_ACTIONS
 from ..team import cdr
 from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
+from ..util import atomic_path
 from . import qos
 from .ros_params import declare_team_parameters, descriptor, model_params_from_node
 from .runner import spin_node
@@ -47,9 +48,8 @@ def snapshot_message(header: dict, tables: np.ndarray) -> Float64MultiArray:
 
 def save_checkpoint(path: str, header: dict, table: np.ndarray) -> None:
     """Atomically: a crash while saving leaves the previous checkpoint intact."""
-    tmp = f"{path}.partial.npz"
-    np.savez(tmp, table=table, **{k: np.float64(v) for k, v in header.items()})
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, table=table, **{k: np.float64(v) for k, v in header.items()})
 
 
 def load_checkpoint(path: str):

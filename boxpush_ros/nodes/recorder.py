@@ -15,14 +15,13 @@ after a SIGKILL every chunk written before it still reads back (boxpush_ros.bag)
 
 from __future__ import annotations
 
-import importlib
 import json
 import time
 
 from rclpy.node import Node
 from rclpy.task import Future
 
-from ..bag import BagError, BagWriter
+from ..bag import BagError, BagWriter, get_message_class
 from ..team import cdr
 from ..team import protocol as P
 from . import qos
@@ -30,11 +29,6 @@ from .ros_params import descriptor
 from .runner import spin_node
 
 DESCRIPTION = "Record the boxpush topics of a team run into a rosbag2-compatible MCAP bag."
-
-
-def message_class(type_name: str):
-    pkg, _, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
 
 
 class RecorderNode(Node):
@@ -93,7 +87,7 @@ class RecorderNode(Node):
     def _subscribe(self, topic, type_name, profile):
         record = self.on_step if topic == P.STEP_TOPIC else self.record(topic)
         self.subs.append((topic, self.create_subscription(
-            message_class(type_name), topic, record, profile, raw=True)))
+            get_message_class(type_name), topic, record, profile, raw=True)))
 
     def subscribe_deferred(self):
         """Take the episode topic once every world/learner topic has its publisher."""

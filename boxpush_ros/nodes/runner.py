@@ -14,13 +14,11 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
     ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
+from ..util import one_line
+
 # Raised while a node reads its parameters: a bad value stops it with one line.
 PARAMETER_ERRORS = (ValueError, ParameterException, InvalidParameterTypeException,
                     InvalidParameterValueException)
-
-
-def one_line(error: Exception) -> str:
-    return " ".join(str(error).split())
 
 
 def make_executor(kind: str = "events", context=None):
