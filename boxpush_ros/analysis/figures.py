@@ -249,11 +249,6 @@ def all_paths_figure(runs, obstacle_radius=10.0, arena=(1000.0, 700.0)) -> Figur
     return fig
 
 
-def q_coverage(q_tables: dict) -> dict:
-    """robot -> share of states whose Q row is not all zero (visited at least once)."""
-    return {r: float(np.any(np.asarray(q) != 0, axis=1).mean()) for r, q in sorted(q_tables.items())}
-
-
 def q_coverage_figure(q_tables: dict, title=None, table_of_robot=None) -> Figure:
     """Share of the states with a nonzero Q row (updated at least once) per Q-table (bars)
     and, as a heat map over theta bits (goal bearing, 32 bins) x obstacle sector code
