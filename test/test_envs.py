@@ -43,6 +43,16 @@ def test_gymnasium_check_env(observation):
     checked(lambda: check_env(env.unwrapped))
 
 
+def test_docstring_has_the_toy_text_sections():
+    doc = E.BoxPushEnv.__doc__
+    heads = ["Description", "Action Space", "Observation Space", "Rewards", "Starting State",
+             "Episode End", "Arguments"]
+    at = [doc.find(f"## {h}\n") for h in heads]
+    assert -1 not in at and at == sorted(at), dict(zip(heads, at))
+    spec = gym.spec(E.ENV_ID)
+    assert spec.max_episode_steps is None  # the env truncates itself at max_iterations
+
+
 def test_make_vec_gives_the_compiled_vector_env():
     envs = gym.make_vec(E.ENV_ID, num_envs=3, vectorization_mode="vector_entry_point")
     assert isinstance(envs, E.BoxPushVectorEnv) and envs.num_envs == 3
@@ -156,30 +166,23 @@ def test_episode_end_at_the_goal_in_every_env():
     assert capped.step(0)[3] is False and capped.step(0)[3] is True  # truncated at the cap
 
 
-def test_vector_env_equals_single_envs_with_next_step_autoreset():
+def test_vector_env_equals_gymnasiums_sync_vector_env():
+    """Gymnasium's own SyncVectorEnv of BoxPushEnv (next-step autoreset, sub-env b seeded
+    with seed + b) is the reference: the compiled vector env must equal it step for step."""
     B, steps = 5, 200
-    p = ModelParams(max_iterations=37)
-    v = E.BoxPushVectorEnv(num_envs=B, params=p)
-    obs, _ = v.reset(seed=20)
-    singles = [E.BoxPushEnv(params=p) for _ in range(B)]
-    expect = [e.reset(seed=20 + b)[0] for b, e in enumerate(singles)]
-    assert obs.tolist() == expect
+    sync = gym.make_vec(E.ENV_ID, num_envs=B, vectorization_mode="sync", max_iterations=37)
+    v = E.BoxPushVectorEnv(num_envs=B, max_iterations=37)
+    assert sync.metadata["autoreset_mode"] == v.metadata["autoreset_mode"]
+    assert np.array_equal(sync.reset(seed=20)[0], v.reset(seed=20)[0])
     actions = np.random.default_rng(1).integers(0, 6, size=(steps, B))
-    prev_done = [False] * B
-    n_resets = 0
+    ended = 0
     for k in range(steps):
-        obs, rew, term, trunc, info = v.step(actions[k])
-        assert info == {}
-        for b, e in enumerate(singles):
-            if prev_done[b]:  # next-step autoreset: the action is ignored
-                want = (e.reset()[0], 0.0, False, False)
-                n_resets += 1
-            else:
-                want = e.step(actions[k, b])[:4]
-            assert (obs[b], rew[b], term[b], trunc[b]) == want, (k, b)
-            assert tuple(v.poses[b]) == e.arena.pose
-            prev_done[b] = bool(term[b] or trunc[b])
-    assert n_resets >= B * 4
+        want, got = sync.step(actions[k]), v.step(actions[k])
+        for w, g in zip(want[:4], got[:4]):
+            assert w.dtype == g.dtype and np.array_equal(w, g), k
+        assert [e.unwrapped.arena.pose for e in sync.envs] == [tuple(p) for p in v.poses]
+        ended += int(got[3].sum())
+    assert ended >= B * 4  # several autoresets per world
 
 
 def test_vector_env_autoreset_after_the_goal():
