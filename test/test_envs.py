@@ -246,28 +246,40 @@ def test_parallel_env_equals_the_engine(algorithm):
 
 
 def test_aec_env_equals_the_engine_cooperative():
+    """Same actions (epsilon = 1): same poses, rewards, ends; and each agent's own state
+    and reward, fed to the engine's TD step and Eq. 4 pooling, give the engine's tables."""
     p = ModelParams(episodes=2, max_iterations=150, epsilon=1.0, greedy_eval=False)
     layout, learning = trial_seeds(0, 2)
     r = engine_run("cooperative", p, layout, learning)
     keys = [rng.stream_key(np.uint64(learning), np.uint64(i)) for i in range(3)]
     decisions = [0, 0, 0]
+    q = np.zeros((3, 8192, 6))
     env = E.aec_env(params=p, observation="raw")
     for ep in range(p.episodes):
         env.reset(seed=layout)
+        latest_s, latest_a = [0, 0, 0], [-1, -1, -1]  # coop_reset_each_episode
         poses, ret, coll, reached = [tuple(env.observe("robot_0")["pose"])], 0.0, 0, False
         for agent in env.agent_iter():
             if env.terminations[agent] or env.truncations[agent]:
                 env.step(None)
                 continue
             i = E.AGENTS.index(agent)
-            env.step(random_action(keys[i], decisions[i]))
+            s, a = env.observe(agent)["state"], random_action(keys[i], decisions[i])
+            env.step(a)
             decisions[i] += 1
-            ret += env.rewards[agent]  # the move's reward, credited to the acting robot
-            assert all(env.rewards[a] == 0.0 for a in E.AGENTS if a != agent)
-            coll += env.infos[agent]["collided"]
+            reward, s2 = env.rewards[agent], env.observe(agent)["state"]
+            assert all(env.rewards[x] == 0.0 for x in E.AGENTS if x != agent)
+            qlearning.td_learn(q, i, s, a, reward, s2,
+                               env.terminations[agent] and p.terminal_at_goal, p.alpha, p.gamma)
+            latest_s[i], latest_a[i] = s, a
+            have = np.array([j != i and latest_a[j] >= 0 for j in range(3)])
+            values = np.array([q[j, latest_s[j], latest_a[j]] for j in range(3)])
+            qlearning.pooled_update(q, i, s, a, values, have, p.omega, p.coop_normalize)
+            ret, coll = ret + reward, coll + env.infos[agent]["collided"]
             reached = env.infos[agent]["reached_goal"]
             poses.append(tuple(env.observe(agent)["pose"]))
         assert_episode_equal(r, ep, poses, ret, coll, reached)
+    assert np.array_equal(q, r.q_tables[0, :3]) and np.count_nonzero(q) > 20
 
 
 def test_q_learning_example_reproduces_train_single():
