@@ -75,8 +75,10 @@ def main() -> int:
                     cluster.close()
             wall = time.monotonic() - t0
             steps = ex.record["env_steps"]
-            print(f"{engine}: {n} configurations in {wall:.1f} s = {60 * n / wall:.1f} "
-                  f"configurations/min, {steps} box moves, {steps / wall:,.0f} moves/s "
+            print(f"{engine}: {n} configurations ({ex.record['units_run']} algorithm-studies: "
+                  f"units an algorithm does not read are shared) in {wall:.1f} s = "
+                  f"{60 * n / wall:.1f} configurations/min, {steps} box moves, "
+                  f"{steps / wall:,.0f} moves/s "
                   f"(load average after: {load()})", flush=True)
     return 0
 

@@ -271,3 +271,27 @@ def test_compact_paths_give_identical_statistics():
     odd = res.paths[0, :2].copy()
     odd[0, 3] = np.nan            # a hole inside an episode: returned as it is
     assert compact_paths(odd) is not None and compact_paths(odd).shape == odd.shape
+
+
+@pytest.mark.slow
+def test_scheduler_address_of_a_running_cluster(tmp_path):
+    """--scheduler tcp://HOST:PORT uses a cluster started elsewhere (here: a LocalCluster
+    of this test), with the same results as the in-process run."""
+    import logging
+
+    from distributed import LocalCluster
+    design = write(tmp_path, "d.yaml", "combine: [mean, sum]\n")
+    args = ["--design", design, "--seeds", "2", "--episodes", "3", "--max-iterations", "100",
+            "--quiet"]
+    assert explore_main([*args, "--out", str(tmp_path / "a"), "--workers", "0"]) == 0
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=":0",
+                      silence_logs=logging.ERROR) as cluster:
+        assert explore_main([*args, "--out", str(tmp_path / "b"), "--scheduler",
+                             cluster.scheduler_address]) == 0
+        assert explore_main([*args, "--out", str(tmp_path / "c"), "--scheduler",
+                             cluster.scheduler_address, "--workers", "2"]) == 2
+    a = (tmp_path / "a" / "explore.csv").read_bytes()
+    assert a == (tmp_path / "b" / "explore.csv").read_bytes()
+    import json
+    run = json.loads((tmp_path / "b" / "explore_run.json").read_text())
+    assert run["engine"].startswith("Dask scheduler tcp://")

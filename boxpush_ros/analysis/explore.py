@@ -320,7 +320,7 @@ def make_client(scheduler: str | None = None, workers: int | None = None):
     n = max(1, int(workers or cores))
     threads = max(1, cores // n)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.ERROR,
+                           dashboard_address=":0", silence_logs=logging.ERROR,
                            env={"NUMBA_NUM_THREADS": str(threads)})
     client = Client(cluster)
     return client, f"Dask LocalCluster, {n} worker processes x {threads} numba threads", threads
