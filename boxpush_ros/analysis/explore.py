@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.params import ALGORITHMS, ModelParams
+from ..util import atomic_open, write_text
 from .claims import CLAIMS, FAILS, HOLDS, NA, PARTLY, evaluate_claims, windows
 from .stats import mean_ci
 
@@ -217,10 +218,8 @@ class Cache:
         return doc if isinstance(doc, dict) and doc.get("key") == key else None
 
     def put(self, key: str, doc: dict) -> None:
-        tmp = f"{self.path(key)}.{os.getpid()}.partial"
-        with open(tmp, "w") as f:
+        with atomic_open(self.path(key)) as f:
             json.dump(dict(doc, key=key), f)
-        os.replace(tmp, self.path(key))
 
 
 # -- computing ---------------------------------------------------------------------------
@@ -559,12 +558,10 @@ def csv_rows(ex: Exploration) -> list:
 
 def write_csv(ex: Exploration, path: str) -> None:
     import csv
-    tmp = f"{path}.partial"
-    with open(tmp, "w", newline="") as f:
+    with atomic_open(path, newline="") as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(csv_columns(ex.design))
         w.writerows(csv_rows(ex))
-    os.replace(tmp, path)
 
 
 def figure_order(ex: Exploration) -> list:
@@ -694,17 +691,10 @@ def write_outputs(ex: Exploration, out: str, record: dict | None = None) -> dict
              "md": os.path.join(out, "explore.md"), "run": os.path.join(out, "explore_run.json")}
     write_csv(ex, paths["csv"])
     save(explore_figure(ex), paths["figure"])
-    tmp = paths["md"] + ".partial"
-    with open(tmp, "w") as f:
-        f.write("\n".join(markdown(ex, os.path.basename(paths["figure"]))))
-    os.replace(tmp, paths["md"])
+    write_text(paths["md"], "\n".join(markdown(ex, os.path.basename(paths["figure"]))))
     doc = {"design": ex.design, "trials": ex.n_trials, "base_seed": ex.base_seed,
            "code_version": ex.code,
            "base_parameters": {k: _json_value(v) for k, v in ex.base.to_dict().items()},
            "versions": versions(), **ex.record, **(record or {})}
-    tmp = paths["run"] + ".partial"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=2, default=str)
-        f.write("\n")
-    os.replace(tmp, paths["run"])
+    write_text(paths["run"], json.dumps(doc, indent=2, default=str) + "\n")
     return paths
