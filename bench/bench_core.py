@@ -12,7 +12,7 @@ Figures:
      shares, trial seeds as in ``train``, 80 episodes + greedy evaluation), spread over
      the cores by numba ``prange``.  Memory: a run holds up to 3 Q-tables of
      8192 x 6 doubles (1.2 MB), so a batch of 2048 needs about 2.4 GB.
-  3. wall time of ``python -m boxpush_ros train --algorithm all --seeds 30`` as a
+  3. wall time of ``python -m boxpush_ros train --algorithm all --trials 30`` as a
      subprocess, process start included, run twice with the default numba cache (the
      first pays for compilation when the cache is cold), then once with an empty
      NUMBA_CACHE_DIR (a guaranteed cold start).
@@ -91,7 +91,7 @@ def bench_batches(sizes, repeat):
 
 
 def bench_train(runs):
-    cmd = [sys.executable, "-m", "boxpush_ros", "train", "--algorithm", "all", "--seeds", "30",
+    cmd = [sys.executable, "-m", "boxpush_ros", "train", "--algorithm", "all", "--trials", "30",
            "--quiet"]
     print(f"\n[3] wall time of: {' '.join(cmd[1:])}  (subprocess, process start included)")
 

@@ -9,7 +9,7 @@ A study is :func:`core.trials.run_comparison` (trial k of base seed B gets
 ``trial_seeds(B, k)``, shared by all four algorithms) run in chunks of trials with the
 poses recorded, so that exploration (distinct cells) and movement (mean displacement per
 move) can be measured without keeping every pose of every run in memory.  Identical
-seeds and parameters give the numbers of ``train --seeds N``.
+seeds and parameters give the numbers of ``train --trials N``.
 """
 
 from __future__ import annotations

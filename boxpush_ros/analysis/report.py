@@ -435,7 +435,7 @@ def report_markdown(rep: Reproduction) -> str:
               f"(design: {', '.join(f'{k} {len(v)}' for k, v in ex.design.items())} levels), "
               f"{ex.record.get('engine', '?')}, {ex.record.get('units_run', '?')} "
               f"algorithm-studies computed, {walls.get('explore', math.nan):.1f} s; "
-              f"`python -m boxpush_ros explore --design {rep.explore_design} --seeds "
+              f"`python -m boxpush_ros explore --design {rep.explore_design} --trials "
               f"{ex.n_trials} --seed {rep.seed} --episodes {params.episodes} --max-iterations "
               f"{params.max_iterations} --out {rep.out}/{rep.explore_dir}` reruns it (from its "
               f"cache)."]
@@ -455,7 +455,7 @@ def report_markdown(rep: Reproduction) -> str:
              if walls.get("reproduce") else ""), "",
           "Rerun:", "", "```",
           f"scripts/reproduce{' --quick' if rep.mode == 'quick' else ''}",
-          f"python -m boxpush_ros train --algorithm all --seeds {n} --seed {rep.seed} "
+          f"python -m boxpush_ros train --algorithm all --trials {n} --seed {rep.seed} "
           f"--episodes {params.episodes} --max-iterations {params.max_iterations}"
           f"   # the study's episode table",
           f"python -m boxpush_ros analyze {rep.out}/ros --out {rep.out}/ros_analysis"

@@ -22,13 +22,20 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def add_trials_argument(parser: argparse.ArgumentParser, default, help_text: str) -> None:
+    """``--trials N`` (``args.trials``), the number of trials of every front-end; ``--seeds``
+    is its deprecated alias (the name ``train``/``experiment``/``explore`` had first)."""
+    parser.add_argument("--trials", type=int, default=default, metavar="N", help=help_text)
+    parser.add_argument("--seeds", type=int, dest="trials", default=argparse.SUPPRESS,
+                        metavar="N", help="deprecated alias of --trials")
+
+
 def add_model_arguments(parser: argparse.ArgumentParser, default_algorithm="all") -> None:
     parser.add_argument("--algorithm", default=default_algorithm,
                         help=f"{' | '.join(ALGORITHMS)} | all, or a comma list "
                              f"(default: {default_algorithm})")
-    parser.add_argument("--seeds", type=int, default=1, metavar="N",
-                        help="number of trials; trial k gets layout and learning seeds derived "
-                             "from --seed and k (default: 1)")
+    add_trials_argument(parser, 1, "number of trials; trial k gets layout and learning seeds "
+                                   "derived from --seed and k (default: 1)")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
     parser.add_argument("--episodes", type=int, help="training episodes (paper: 80)")
     parser.add_argument("--max-iterations", type=int, help="iteration cap per episode (paper: 2000)")
@@ -58,8 +65,8 @@ def params_from_args(args, base: ModelParams | None = None) -> ModelParams:
         overrides["episodes"] = str(args.episodes)
     if args.max_iterations is not None:
         overrides["max_iterations"] = str(args.max_iterations)
-    if args.seeds < 1:
-        raise CliError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.trials < 1:
+        raise CliError(f"--trials must be >= 1, got {args.trials}")
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0, got {args.seed}")
     try:

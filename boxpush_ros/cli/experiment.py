@@ -126,7 +126,7 @@ def experiment(argv=None) -> int:
     out = prepare_out_dir(args.out, args.force)
     log = None if args.quiet else (lambda line: print(f"{PROG}: {line}", file=sys.stderr,
                                                       flush=True))
-    result = run_experiment(params, algorithms, args.seeds, args.seed, out=out,
+    result = run_experiment(params, algorithms, args.trials, args.seed, out=out,
                             record=args.record, in_process=args.in_process,
                             executor=args.executor, timeout=args.timeout,
                             step_timeout=args.step_timeout,

@@ -1,8 +1,8 @@
 """``explore``: the paper's claims over a factorial design of readings, on Dask.
 
-    python -m boxpush_ros explore --seeds 30 --out runs/explore            # shipped design
-    python -m boxpush_ros explore --design my.yaml --seeds 30 --out DIR --workers 1
-    python -m boxpush_ros explore --seeds 30 --out DIR --scheduler tcp://HOST:8786
+    python -m boxpush_ros explore --trials 30 --out runs/explore            # shipped design
+    python -m boxpush_ros explore --design my.yaml --trials 30 --out DIR --workers 1
+    python -m boxpush_ros explore --trials 30 --out DIR --scheduler tcp://HOST:8786
 
 Writes DIR/explore.csv, DIR/explore.png, DIR/explore.md and DIR/explore_run.json; the
 per-configuration results are cached in DIR/cache (or --cache), so a rerun computes only
@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import sys
 
-from .common import CliError, Parser, params_from_args, run_cli
+from .common import CliError, Parser, add_trials_argument, params_from_args, run_cli
 from .progress import Progress
 
 PROG = "explore"
@@ -26,8 +26,7 @@ def build_parser() -> Parser:
     p.add_argument("--design", metavar="FILE",
                    help="YAML mapping parameter -> list of levels (default: the shipped "
                         "config/explore.yaml)")
-    p.add_argument("--seeds", type=int, default=30, metavar="N",
-                   help="trials per configuration (default: 30)")
+    add_trials_argument(p, 30, "trials per configuration (default: 30)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
     p.add_argument("--out", metavar="DIR", required=True, help="output directory")
     p.add_argument("--cache", metavar="DIR", help="result cache (default: DIR/cache)")
@@ -71,11 +70,11 @@ def explore(argv=None) -> int:
             raise CliError(str(e)) from None
     n = len(X.configurations(design))
     if not args.quiet:
-        print(f"{PROG}: {n} configurations x {args.seeds} trials x 4 algorithms; {engine}",
+        print(f"{PROG}: {n} configurations x {args.trials} trials x 4 algorithms; {engine}",
               file=sys.stderr, flush=True)
     progress = Progress(PROG, unit="configurations", mode="off" if args.quiet else "auto")
     try:
-        ex = X.run_design(design, base, args.seeds, args.seed, cache_dir=cache, client=client,
+        ex = X.run_design(design, base, args.trials, args.seed, cache_dir=cache, client=client,
                           engine=engine, numba_threads=threads, progress=progress)
     finally:
         progress.close()

@@ -32,7 +32,7 @@ import time
 from datetime import datetime, timezone
 
 from ..core.params import ALGORITHMS
-from .common import CliError, Parser, run_cli
+from .common import CliError, Parser, add_trials_argument, run_cli
 from .progress import Progress
 
 PROG = "report"
@@ -47,7 +47,7 @@ def build_parser() -> Parser:
                    help="smoke run: 10 episodes, cap 500, 5 trials, one level per ablation")
     p.add_argument("--episodes", type=int, help="training episodes (default 80; quick 10)")
     p.add_argument("--max-iterations", type=int, help="iteration cap (default 2000; quick 500)")
-    p.add_argument("--trials", type=int, help="trials of the study (default 30; quick 5)")
+    add_trials_argument(p, None, "trials of the study (default 30; quick 5)")
     p.add_argument("--ablation-trials", type=int, help="trials per ablation level (default 30; "
                    "quick 5)")
     p.add_argument("--ablation-levels", choices=("all", "first"),
@@ -82,7 +82,7 @@ def run_ros(out: str, params, seed: int, timeout: float):
     from .train import prepare_out_dir
 
     argv = ["--algorithm", "all", "--episodes", str(params.episodes), "--max-iterations",
-            str(params.max_iterations), "--seeds", "1", "--seed", str(seed), "--record",
+            str(params.max_iterations), "--trials", "1", "--seed", str(seed), "--record",
             "--timeout", str(timeout), "--out", out]
     log(f"step 1/4: the paper's protocol through ROS 2 ({params.episodes} episodes, cap "
         f"{params.max_iterations}, seed {seed}, all four algorithms one after another, recorded)")

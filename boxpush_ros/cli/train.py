@@ -1,6 +1,6 @@
 """``train``: the headless comparison (no ROS), the reference every other result checks.
 
-    ros2 run boxpush_ros train --algorithm all --seeds 30 --out runs/study
+    ros2 run boxpush_ros train --algorithm all --trials 30 --out runs/study
     python -m boxpush_ros train --algorithm cooperative --set omega=0.5
 """
 
@@ -51,7 +51,7 @@ def train(argv=None) -> int:
     t0 = time.monotonic()
     try:
         with progress:
-            result = run_comparison(params, algorithms, args.seeds, args.seed, progress=progress)
+            result = run_comparison(params, algorithms, args.trials, args.seed, progress=progress)
     except ValueError as e:
         raise CliError(str(e)) from None
     wall = time.monotonic() - t0
@@ -59,7 +59,7 @@ def train(argv=None) -> int:
     if out:
         write_episodes_csv(os.path.join(out, "episodes.csv"), table)
         write_run_json(os.path.join(out, "run.json"), params, command=[PROG, *(argv or sys.argv[1:])],
-                       mode="headless", algorithms=algorithms, trials=args.seeds,
+                       mode="headless", algorithms=algorithms, trials=args.trials,
                        base_seed=args.seed, env_steps=result.env_steps, wall_time_s=wall)
     if not args.quiet:
         print(format_summary(summarize(table, params.max_iterations)))

@@ -72,7 +72,7 @@ class LearnerNode(Node):
                                                          integer=True))
         self.declare_parameter("checkpoint", "", descriptor(
             "file for the Q-table (.npz): loaded at start if it exists, saved at each episode end"))
-        self.declare_parameter("exit_on_done", True, descriptor("exit when the world is done"))
+        self.declare_parameter("exit_when_done", True, descriptor("exit when the world is done"))
         self.declare_parameter("observers", 0, descriptor(
             "subscribers of this robot's q_table (monitors, recorders) to wait for before ready",
             0, 1000, integer=True))
@@ -84,7 +84,7 @@ class LearnerNode(Node):
         self.core = LearnerCore(model_params_from_node(self), algorithm, self.robot_id,
                                 self.get_parameter("seed").value)
         self.checkpoint = self.get_parameter("checkpoint").value
-        self.exit_on_done = self.get_parameter("exit_on_done").value
+        self.exit_when_done = self.get_parameter("exit_when_done").value
         if self.checkpoint and os.path.exists(self.checkpoint):
             self.core.restore(*load_checkpoint(self.checkpoint))
             self.get_logger().info(f"restored Q-table from {self.checkpoint} (trial "
@@ -199,7 +199,7 @@ class LearnerNode(Node):
         if self.core.done and not self.finished.done():
             if self.core.dropped:
                 self.get_logger().warn(f"robot {self.robot_id} dropped {dict(self.core.dropped)}")
-            if self.exit_on_done:
+            if self.exit_when_done:
                 self.table_pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
 

@@ -45,7 +45,7 @@ class RecorderNode(Node):
             1024, 64 * 1024 * 1024, integer=True))
         self.declare_parameter("metadata", "{}", descriptor(
             "JSON object stored in the bag's custom_data (e.g. algorithm, parameters)"))
-        self.declare_parameter("stop_when_done", True, descriptor(
+        self.declare_parameter("exit_when_done", True, descriptor(
             "close the bag and exit after the world's 'done' record"))
         output = self.get_parameter("output").value
         if not output:
@@ -68,7 +68,7 @@ class RecorderNode(Node):
                                               for k, v in custom.items()})
         except (BagError, OSError) as e:
             raise ValueError(f"parameter 'output': {e}") from None
-        self.stop_when_done = self.get_parameter("stop_when_done").value
+        self.exit_when_done = self.get_parameter("exit_when_done").value
         self.finished = Future()
         self.count = 0
         self.subs = []
@@ -113,7 +113,7 @@ class RecorderNode(Node):
         self.bag.write(P.STEP_TOPIC, data, now, now)
         self.count += 1
         # 'done' is field 12 of the step record; peek without deserializing the message
-        if self.stop_when_done and _step_done(data) and not self.finished.done():
+        if self.exit_when_done and _step_done(data) and not self.finished.done():
             # the learners' last snapshots may still be in flight: take them in first
             self.create_timer(1.0, lambda: self.finished.done() or self.finished.set_result(0))
 
