@@ -66,6 +66,12 @@ _ROS_NAME = r"[a-zA-Z][a-zA-Z0-9_]*"
 _TYPE_NAME_RE = re.compile(rf"^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$")
 _MAX_DEPTH = 50
 
+# .msg texts of types whose package the ROS wheels do not ship (used only when the
+# package is not in the ament index): tf2_msgs/msg/TFMessage.msg of ROS 2 Jazzy.
+BUNDLED_MSGS = {
+    "tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transforms\n",
+}
+
 
 class _NotFound(Exception):
     pass
@@ -136,7 +142,12 @@ def _build(root: str, fmt: str) -> str:
 
     def load(name: str) -> Tuple[str, list]:
         if name not in cache:
-            text = _read_text(_interface_path(name, ext), name)
+            try:
+                text = _read_text(_interface_path(name, ext), name)
+            except _NotFound:
+                text = BUNDLED_MSGS.get(normalize_type_name(name)) if fmt == "MSG" else None
+                if text is None:
+                    raise
             pkg = split_type_name(name)[0]
             deps = msg_dependencies(text, pkg) if fmt == "MSG" else _idl_dependencies(text)
             cache[name] = (text, deps)

@@ -175,3 +175,37 @@ class LaserScanEncoder:
 
     def encode(self, sec: int, nanosec: int, ranges) -> bytes:
         return _HEADER + _STAMP.pack(sec, nanosec) + self._middle + self._ranges(*ranges, 0)
+
+
+class TFMessageEncoder:
+    """Serialized ``tf2_msgs/msg/TFMessage`` of fixed (parent, child) frame pairs, all
+    with one stamp: ``encode(sec, nanosec, transforms)`` with ``transforms`` a list of
+    ((x, y, z), (qx, qy, qz, qw)), one per pair.  tf2_msgs cannot be installed from the
+    ROS wheels, so its bytes are built here (geometry_msgs/TransformStamped[]: Header,
+    child_frame_id, Transform)."""
+
+    def __init__(self, pairs):
+        fmt, pos = ["<I"], 8                      # the array length
+        self._n = len(pairs)
+        self._literals = []
+        for parent, child in pairs:
+            # stamp (sec, nanosec), then the strings and the 7 doubles at fixed offsets
+            fmt.append("iI")
+            pos += 8
+            for text in (parent, child):
+                pad = _align(pos, 4) - pos
+                raw = text.encode() + b"\x00"
+                fmt.append(f"{pad}xI{len(raw)}s")
+                self._literals.append((len(raw), raw))
+                pos += pad + 4 + len(raw)
+            pad = _align(pos, 8) - pos
+            fmt.append(f"{pad}x7d")
+            pos += pad + 56
+        self._struct = struct.Struct("".join(fmt))
+
+    def encode(self, sec: int, nanosec: int, transforms) -> bytes:
+        values = [self._n]
+        strings = iter(self._literals)
+        for translation, rotation in transforms:
+            values += (sec, nanosec, *next(strings), *next(strings), *translation, *rotation)
+        return _HEADER + self._struct.pack(*values)
