@@ -4,6 +4,7 @@ The same executables are installed as console scripts (``ros2 run
 boxpush_ros <executable>``); see :mod:`boxpush_ros.executables`.
 """
 import importlib
+import os
 import sys
 
 from boxpush_ros.executables import EXECUTABLES
@@ -17,7 +18,20 @@ def usage():
     lines += ["  %-12s %s" % (name, target)
               for name, target in sorted(EXECUTABLES.items())]
     lines += ["", "Run '%s <executable> --help' for its options." % PROG]
+    share = share_directory()
+    if share:
+        lines += ["", "share directory: %s" % share,
+                  "parameters file: %s" % os.path.join(share, "config", "paper.yaml")]
     return "\n".join(lines)
+
+
+def share_directory():
+    """share/boxpush_ros of the installed package (as ament_index finds it), or None."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        return get_package_share_directory("boxpush_ros")
+    except Exception:  # noqa: BLE001 (not installed as a ROS package: nothing to show)
+        return None
 
 
 def resolve(name):

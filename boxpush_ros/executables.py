@@ -18,4 +18,5 @@ EXECUTABLES = {
     "recorder": "boxpush_ros.nodes.recorder:main",
     "replay": "boxpush_ros.cli.replay:main",
     "explore": "boxpush_ros.cli.explore:main",
+    "foxglove_bridge": "boxpush_ros.nodes.foxglove_bridge:main",
 }

@@ -239,3 +239,47 @@ def test_data_dirs_installed(subdir, colcon_install):
     for f in files:
         assert os.path.isfile(os.path.join(
             colcon_install, "share", PKG, subdir, f)), f
+
+
+# --- (e) what a ROS 2 user finds in the default (editable) install -------------
+
+def test_editable_install_shares_config_and_msg_docs():
+    """share/boxpush_ros/config/paper.yaml is where ament_index says, in the venv too."""
+    from ament_index_python.packages import get_package_share_directory
+    share = get_package_share_directory(PKG)
+    for rel in ("package.xml", os.path.join("config", "paper.yaml"),
+                os.path.join("msg_docs", "README.md")):
+        path = os.path.join(share, rel)
+        assert os.path.isfile(path), path
+    with open(os.path.join(share, "config", "paper.yaml")) as f, \
+            open(os.path.join(REPO, "config", "paper.yaml")) as g:
+        assert f.read() == g.read()
+
+
+def test_module_usage_names_the_parameters_file(ros_env):
+    out = _run_module([], ros_env)
+    m = re.search(r"^parameters file: (\S+)$", out.stdout, re.M)
+    assert m, out.stdout
+    assert m.group(1).endswith(os.path.join("share", PKG, "config", "paper.yaml"))
+    assert os.path.isfile(m.group(1))
+
+
+MACHINE_PATH = re.compile(r"(?<![\w.~-])/(?:work|root|tmp|home)(?:/|\b)")
+
+
+@pytest.mark.parametrize("doc_dir", ["msg_docs", "docs", "."])
+def test_docs_name_no_paths_of_the_writing_machine(doc_dir):
+    """The hand-written docs (msg_docs/, docs/*.md, README.md, BENCHMARKS.md) tell the
+    reader nothing about the machine they were written on (generated docs/reference/
+    outputs are not checked)."""
+    base = os.path.join(REPO, doc_dir)
+    bad = []
+    for name in sorted(os.listdir(base)):
+        path = os.path.join(base, name)
+        if not (os.path.isfile(path) and name.endswith((".md", ".yaml", ".json"))):
+            continue
+        with open(path, encoding="utf-8") as f:
+            for k, line in enumerate(f, 1):
+                if MACHINE_PATH.search(line):
+                    bad.append(f"{os.path.relpath(path, REPO)}:{k}: {line.strip()}")
+    assert not bad, "\n".join(bad)

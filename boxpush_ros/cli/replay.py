@@ -4,7 +4,9 @@
     ros2 run boxpush_ros replay BAG --fast --topics /boxpush/box_pose /boxpush/scene
 
 Original timing by default (log-time gaps, scaled by ``--rate``), or as fast as
-possible with ``--fast``.  Serialized bytes are published as they were recorded,
+possible with ``--fast``.  A bag world_sim recorded has simulated time as its log time
+(``tick_period``, 0.1 s, per tick: ``--rate 1`` plays 10 ticks/s); a recorder bag has
+the receipt time.  Serialized bytes are published as they were recorded,
 with each boxpush topic's contract QoS (transient-local topics stay latched for
 late subscribers such as Foxglove).
 """
@@ -53,11 +55,14 @@ def topic_qos(name: str):
     return profile
 
 
-def message_class(type_name: str):
+def message_class(type_name: str, required: bool = True):
+    """The rclpy class of ``type_name``; not installed: CliError, or None if not required."""
     from ..bag import get_message_class
     try:
         return get_message_class(type_name)
     except ValueError as e:
+        if not required:
+            return None
         raise CliError(str(e)) from None
 
 
@@ -81,7 +86,15 @@ def replay(argv=None) -> int:
     node = rclpy.create_node("replay")
     count = 0
     try:
-        pubs = {t: node.create_publisher(message_class(types[t]), t, topic_qos(t)) for t in wanted}
+        # Without --topics, topics whose type is not installed (e.g. /tf: tf2_msgs is not
+        # in the ROS wheels; foxglove_bridge derives it from /boxpush/step) are skipped.
+        classes = {t: message_class(types[t], required=bool(args.topics)) for t in wanted}
+        skipped = [t for t, c in classes.items() if c is None]
+        if skipped and not args.quiet:
+            print(f"{PROG}: skipping {', '.join(skipped)} (message type not installed)",
+                  file=sys.stderr)
+        wanted = [t for t in wanted if classes[t] is not None]
+        pubs = {t: node.create_publisher(classes[t], t, topic_qos(t)) for t in wanted}
         if args.wait_subscribers:
             end = time.monotonic() + args.wait_timeout
             while time.monotonic() < end and any(

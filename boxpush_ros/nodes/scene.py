@@ -21,7 +21,8 @@ def _marker(mid, kind, stamp, rgba):
 
 
 def scene_markers(world, stamp) -> MarkerArray:
-    """Markers of a ``WorldSim``: id 0 arena outline, 1 goal, 2 start box, 10+k obstacle k."""
+    """Markers of a ``WorldSim``: id 0 arena outline, 1 goal, 2 start box, 3 the box (frame
+    ``box``), 4+i robot i (frame ``robot_<i>``), 10+k obstacle k."""
     p = world.params
     arena = _marker(0, Marker.LINE_STRIP, stamp, (0.6, 0.6, 0.6, 1.0))
     arena.scale.x = 2.0
@@ -36,6 +37,17 @@ def scene_markers(world, stamp) -> MarkerArray:
     box.pose.position.x, box.pose.position.y = float(p.start_x), float(p.start_y)
     box.scale.x, box.scale.y, box.scale.z = float(p.box_length), float(p.box_width), 1.0
     markers = [arena, goal, box]
+    # placed by the transforms (team/frames.py): the box and each robot's contact point,
+    # frame-locked so that they move with /tf (bags, foxglove_bridge)
+    moving = _marker(3, Marker.CUBE, stamp, (0.2, 0.4, 0.9, 0.7))
+    moving.header.frame_id, moving.frame_locked = P.BOX_FRAME, True
+    moving.scale.x, moving.scale.y, moving.scale.z = float(p.box_length), float(p.box_width), 2.0
+    markers.append(moving)
+    for i in range(world.spec.n_robots):
+        robot = _marker(4 + i, Marker.SPHERE, stamp, (0.1, 0.7, 0.2, 1.0))
+        robot.header.frame_id, robot.frame_locked = P.robot_frame(i), True
+        robot.scale.x = robot.scale.y = robot.scale.z = 12.0
+        markers.append(robot)
     for k, (ox, oy) in enumerate(world.obstacles):
         obs = _marker(10 + k, Marker.CYLINDER, stamp, (0.9, 0.1, 0.1, 1.0))
         obs.pose.position.x, obs.pose.position.y = float(ox), float(oy)

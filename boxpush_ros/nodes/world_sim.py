@@ -30,7 +30,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ..bag import BagError, BagWriter
 from ..core.state import N_SECTORS
-from ..team import cdr
+from ..team import cdr, frames
 from ..team import protocol as P
 from ..team.world_sim import WorldSim
 from . import qos, scene
@@ -213,6 +213,7 @@ class WorldSimNode(Node):
             for i in range(self.n_robots)]
         self.step_encoder = cdr.Float64ArrayEncoder(P.step_layout(self.n_robots),
                                                     P.step_length(self.n_robots))
+        self.tf_encoder = cdr.TFMessageEncoder(frames.frame_pairs(self.n_robots))
 
     def _finish_recording(self):
         """Exit once the learners' last snapshots are in the bag (or after 5 s)."""
@@ -245,6 +246,9 @@ class WorldSimNode(Node):
         for i, pub in enumerate(self.scan_pubs):
             self._send_to_tools(pub, P.robot_topic(i, "scan"), self.scan_encoders[i].encode,
                                 sec, nsec, o.ranges[i].tolist())
+        if self.bag is not None:   # /tf has no live publisher (no tf2_msgs): bags only
+            self._record(P.TF_TOPIC, self.tf_encoder.encode(
+                sec, nsec, frames.frame_transforms(o.pose, self.world.contacts)))
 
     def publish_scene(self):
         self._send(self.scene_pub, P.SCENE_TOPIC,
@@ -265,6 +269,7 @@ class WorldSimNode(Node):
             raise ValueError(f"parameter 'record': {e}") from None
         for topic, (type_name, qos_name) in P.team_topics(self.n_robots).items():
             self.bag.add_topic(topic, type_name, getattr(qos, qos_name))
+        self.bag.add_topic(P.TF_TOPIC, "tf2_msgs/msg/TFMessage", qos.STEP_QOS)
         self.tables_recorded = {}
         for i in range(self.n_robots):
             for leaf, kind, profile in (("q_delta", Float64MultiArray, qos.STEP_QOS),
@@ -280,9 +285,11 @@ class WorldSimNode(Node):
         return write
 
     def _record(self, topic, data):
-        """Serialized bytes (received or sent) into the bag, stamped with the time now."""
+        """Serialized bytes (received or sent) into the bag.  One time base: log and
+        publish time are the simulated time of the current tick (the stamp of its
+        /clock), for the world's own messages and for those it receives."""
         if self.bag is not None:
-            now = time.time_ns()
+            now = self.world.tick * self.world.tick_ns
             self.bag.write(topic, data if isinstance(data, bytes) else serialize_message(data),
                            now, now)
 
