@@ -73,6 +73,8 @@ def world_bag(tmp_path_factory):
     return bag, run
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_world_bag_has_tf_world_box_robots(world_bag):
     """rosbags reads /tf (tf2_msgs/msg/TFMessage, written without tf2_msgs installed):
     world -> box at the box pose of the tick, box -> robot_i at contact point i."""
@@ -107,6 +109,8 @@ def test_world_bag_has_tf_world_box_robots(world_bag):
                     t.transform.rotation.w) == (cx, cy, 1.0)
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_world_bag_has_one_time_base(world_bag):
     """Every message's log time is simulated time: per-tick messages at their stamp
     (that of the tick's /clock), the others at the tick during which they were written."""
@@ -130,6 +134,8 @@ def test_world_bag_has_one_time_base(world_bag):
     assert max(clocks) == run.ticks * 10**8
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_mcap_ros2_decodes_tf_from_the_bag_schema(world_bag):
     """A decoder that knows no ROS types (mcap-ros2-support) decodes /tf from the
     definition stored in the bag: the bundled TFMessage.msg and its dependencies."""
@@ -150,6 +156,8 @@ def test_mcap_ros2_decodes_tf_from_the_bag_schema(world_bag):
             pytest.fail("no /tf message")
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_world_bag_scene_places_box_and_robots_by_tf(world_bag):
     """The scene's box and robot markers are frame-locked in frames that /tf provides;
     analysis still finds each trial's obstacles (its own trial, by log time)."""
@@ -171,6 +179,8 @@ def test_world_bag_scene_places_box_and_robots_by_tf(world_bag):
         assert np.array_equal(data.obstacles[trial], np.array([(x, y) for _i, x, y in obs]))
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_layout_matches_the_bag(world_bag):
     from boxpush_ros.bag import BagReader
     from rosbags.rosbag2 import Reader
@@ -273,7 +283,7 @@ async def _watch(port, wanted, done: threading.Event, timeout=90.0):
     """Connect, subscribe to ``wanted`` once advertised, collect messages per topic
     until ``done`` is set (the run is over) and every wanted topic delivered."""
     import websockets
-    channels, got = {}, {}
+    channels, got, gone = {}, {}, {}
     async with websockets.connect(f"ws://127.0.0.1:{port}",
                                   subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
                                   max_size=None) as ws:
@@ -288,7 +298,23 @@ async def _watch(port, wanted, done: threading.Event, timeout=90.0):
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "advertise":
-                    channels.update({c["id"]: c for c in msg["channels"]})
+                    new = {c["id"]: c for c in msg["channels"]}
+                    channels.update(new)
+                    again = [c for c in new.values() if subscribed and c["topic"] in wanted]
+                    if again:       # re-advertised (a topic that had vanished): follow it
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": c["id"], "channelId": c["id"]} for c in again]}))
+                elif msg["op"] == "status" and "Unknown channel ID" in msg.get("message", ""):
+                    # foxglove-sdk 0.30 can send a channel's advertisement before its
+                    # server accepts subscriptions to it: subscribe again a moment later
+                    cid = int(msg["message"].rsplit(":", 1)[1])
+                    await asyncio.sleep(0.2)
+                    if cid in channels:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": cid, "channelId": cid}]}))
+                elif msg["op"] == "unadvertise":
+                    for cid in msg["channelIds"]:
+                        gone.update({cid: channels.pop(cid)} if cid in channels else {})
             elif isinstance(frame, bytes) and frame[0] == 1:     # message data
                 sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
                 got.setdefault(sub_id, []).append((log_time, frame[13:]))
@@ -300,9 +326,14 @@ async def _watch(port, wanted, done: threading.Event, timeout=90.0):
             if done.is_set() and subscribed and all(topics[t]["id"] in got for t in wanted):
                 break
         by_topic = {c["topic"]: c for c in channels.values()}
-        return by_topic, {c["topic"]: got.get(c["id"], []) for c in channels.values()}
+        received = {}
+        for cid, c in [*gone.items(), *channels.items()]:
+            received.setdefault(c["topic"], []).extend(got.get(cid, []))
+        return by_topic, received
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_bridge_serves_a_live_run(ros_env):
     """A WebSocket client (subprotocol foxglove.sdk.v1) sees the team's channels
     advertised with their ros2msg schemas and receives scene, box pose, step and /tf
@@ -399,6 +430,7 @@ async def _stop_while_connected(bridge):
         return await stopping, closed
 
 
+@pytest.mark.ros
 def test_bridge_bad_port_is_one_line_exit_2(ros_env):
     proc = subprocess.run([sys.executable, "-m", "boxpush_ros", "foxglove_bridge", "--ros-args",
                            "-p", "port:=70000"], env=ros_env, capture_output=True, text=True,

@@ -6,6 +6,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 from boxpush_ros.cli.progress import Progress, progress_line, resolve_mode
 
 
@@ -66,6 +68,7 @@ def test_bar_on_a_terminal(monkeypatch):
     assert "\r" in text and "8/8" in text and "train" in text    # tqdm redraws in place
 
 
+@pytest.mark.slow
 def test_train_prints_plain_progress_lines_in_a_log(tmp_path):
     env = {"BOXPUSH_PROGRESS": "plain", "BOXPUSH_PROGRESS_INTERVAL": "0",
            "BOXPUSH_PROGRESS_DELAY": "0"}

@@ -40,6 +40,7 @@ SUBPROTOCOL = "foxglove.sdk.v1"
 STAMPED_PER_TICK = {"rosgraph_msgs/msg/Clock", "geometry_msgs/msg/PoseStamped",
                     "sensor_msgs/msg/LaserScan", "geometry_msgs/msg/TwistStamped"}
 _STAMP = struct.Struct("<iI")
+UNADVERTISE_AFTER = 5
 _STEP_POSE = slice(P.STEP_FIELDS.index("x"), P.STEP_FIELDS.index("qw") + 1)
 
 
@@ -96,6 +97,7 @@ class FoxgloveBridgeNode(Node):
                              f"{e}") from None
         self.finished = Future()
         self.channels = {}          # ROS topic -> (foxglove.Channel, type name)
+        self.missing = {}           # ROS topic -> discovery passes it was not in the graph
         self.subscribers = {}       # channel topic -> Foxglove client subscriptions
         self.ros_subs = {}     # ROS topic -> rclpy subscription
         self.sim_ns = 0             # the current tick's stamp (from /boxpush/step)
@@ -111,17 +113,26 @@ class FoxgloveBridgeNode(Node):
 
     # --- the ROS graph -> channels -----------------------------------------------------
     def discover(self):
-        """Advertise new topics (with an installed type), unadvertise vanished ones."""
+        """Advertise new topics (with an installed type), unadvertise vanished ones
+        (missing from the graph for UNADVERTISE_AFTER looks in a row: discovery is not
+        instantaneous, and a node restarting keeps its channels)."""
         seen = set()
         for topic, types in self.get_topic_names_and_types():
             if topic == P.TF_TOPIC or len(types) != 1:
                 continue    # the bridge serves /tf itself; a topic of two types is ambiguous
             seen.add(topic)
+            self.missing.pop(topic, None)
             if topic not in self.channels:
                 self._advertise(topic, types[0])
         for topic in [t for t in self.channels if t not in seen]:
-            self._unsubscribe_ros(topic)
-            self.channels.pop(topic)[0].close()
+            self.missing[topic] = self.missing.get(topic, 0) + 1
+            if self.missing[topic] >= UNADVERTISE_AFTER:
+                del self.missing[topic]
+                self._unsubscribe_ros(topic)
+                channel = self.channels.pop(topic)[0]
+                if channel is not None:
+                    channel.close()
+                    self.get_logger().info(f"{topic}: no longer in the graph, unadvertised")
 
     def _advertise(self, topic, type_name):
         try:
