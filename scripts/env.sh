@@ -4,7 +4,11 @@
 # - activates .venv (created by scripts/setup)
 # - puts the venv prefix on AMENT_PREFIX_PATH (the ROS wheels install an
 #   ament index into .venv/share, like a ROS install prefix)
-# - keeps DDS discovery on this host and picks a ROS_DOMAIN_ID if unset.
+# - keeps DDS discovery on this host unless you chose otherwise: an
+#   ROS_AUTOMATIC_DISCOVERY_RANGE (and ROS_STATIC_PEERS) already set are kept, as
+#   the launcher and the nodes do (boxpush_ros/nodes/discovery.py; docs/ROS.md,
+#   "Across machines"). ROS_DOMAIN_ID is yours to set (default 0); `experiment`
+#   leases a free one per team when it is unset.
 _boxpush_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)"
 export BOXPUSH_ROOT="$_boxpush_root"
 export BOXPUSH_VENV="$_boxpush_root/.venv"
@@ -21,9 +25,7 @@ case ":${AMENT_PREFIX_PATH:-}:" in
   *) export AMENT_PREFIX_PATH="$BOXPUSH_VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}" ;;
 esac
 
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-if [[ -z "${ROS_DOMAIN_ID:-}" ]]; then
-  # 1..100, varies per shell so concurrent runs rarely share a domain
-  export ROS_DOMAIN_ID=$(( ($$ % 100) + 1 ))
+if [[ -z "${ROS_AUTOMATIC_DISCOVERY_RANGE:-}" ]]; then
+  export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 fi
 unset _boxpush_root

@@ -181,7 +181,8 @@ def test_signals_stop_nodes_cleanly(sig, ros_env):
         p.send_signal(sig)
     for p in procs:
         _, err = p.communicate(timeout=20)
-        assert p.returncode == 0, err
+        # a finite run stopped before its end: 128 + the signal, after the clean close
+        assert p.returncode == 128 + sig, err
         assert "Traceback" not in err
 
 
@@ -192,8 +193,8 @@ def test_domain_leases_are_exclusive():
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_experiment_cli_writes_the_same_csv_as_train(tmp_path):
-    env = dict(os.environ)
+def test_experiment_cli_writes_the_same_csv_as_train(tmp_path, ros_env):
+    env = dict(ros_env)
     base = ["--algorithm", "single,cooperative", "--episodes", "2", "--max-iterations", "120",
             "--seeds", "2", "--quiet"]
     exp = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", *base, "--in-process",

@@ -103,7 +103,7 @@ def _decode_groups(blobs: List[bytes]):
         same = (raw[:, :prefix][:, significant] == raw[0, :prefix][significant]).all(axis=1)
         vals = np.ascontiguousarray(raw[same, start:start + 8 * count]).view("<f8")
         idx_a = np.asarray(idx, dtype=np.int64)
-        fast.append((idx_a[same], vals.reshape(-1, count)))
+        fast.append((idx_a[same], vals.reshape(int(same.sum()), count)))  # count may be 0
         slow_idx.extend(idx_a[~same].tolist())
     slow = {}
     for i in slow_idx:

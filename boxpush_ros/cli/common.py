@@ -6,9 +6,12 @@ Progress bars and lines: :mod:`boxpush_ros.cli.progress`.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 
 from ..core.params import ALGORITHMS, ModelParams
+from ..core.trials import check_seed
 
 
 class CliError(Exception):
@@ -67,21 +70,84 @@ def params_from_args(args, base: ModelParams | None = None) -> ModelParams:
         overrides["max_iterations"] = str(args.max_iterations)
     if args.trials < 1:
         raise CliError(f"--trials must be >= 1, got {args.trials}")
-    if args.seed < 0:
-        raise CliError(f"--seed must be >= 0, got {args.seed}")
+    seed_argument(args.seed)
     try:
         return (base or ModelParams()).with_overrides(overrides)
     except ValueError as e:
         raise CliError(str(e)) from None
 
 
+def seed_argument(seed: int) -> int:
+    """``--seed``, checked against the one seed range (core.trials.check_seed)."""
+    try:
+        return check_seed(seed, "--seed")
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
+def positive_argument(value, name: str, default):
+    """``value`` of an optional count argument (``default`` when not given, None), >= 1."""
+    if value is None:
+        return default
+    if value < 1:
+        raise CliError(f"{name} must be >= 1, got {value}")
+    return value
+
+
+def writable_dir(path: str, name: str = "--out", create: bool = True) -> str:
+    """``path`` as an output directory: created (with its parents) when ``create``;
+    CliError naming ``name`` when it is a file, lies under a file, or cannot be written.
+    Nothing is created when the check fails."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CliError(f"{name} '{path}' exists and is not a directory")
+    parent = path
+    while not os.path.exists(parent):      # the nearest existing ancestor
+        parent = os.path.dirname(os.path.abspath(parent))
+    if not os.path.isdir(parent):
+        raise CliError(f"{name} '{path}': '{parent}' is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CliError(f"{name} '{path}': '{parent}' is not writable")
+    if create:
+        try:
+            os.makedirs(path, exist_ok=True)
+        except OSError as e:
+            raise CliError(f"{name} '{path}': cannot create it ({e.strerror})") from None
+    return path
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM: the run stops, cleans up, and exits 128 + the signal number."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+def _raise_interrupted(signum, _frame):
+    raise Interrupted(signum)
+
+
 def run_cli(main_fn, argv, prog):
-    """Run ``main_fn(argv)`` turning user errors into one line on stderr and exit code 2."""
+    """Run ``main_fn(argv)`` turning user errors into one line on stderr and exit code 2.
+
+    Ctrl-C and SIGTERM raise :class:`Interrupted` (a KeyboardInterrupt) wherever the run
+    is, so its ``finally`` clean-up runs; the exit code is then 130 or 143."""
+    previous = signal.signal(signal.SIGTERM, _raise_interrupted) \
+        if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL else None
     try:
         return main_fn(argv)
     except CliError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        code = e.exit_code if isinstance(e, Interrupted) else 130
+        print(f"{prog}: interrupted ({signal.Signals(code - 128).name}), exit {code}",
+              file=sys.stderr)
+        return code
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)

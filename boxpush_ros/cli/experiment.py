@@ -41,9 +41,30 @@ def build_parser() -> Parser:
                    help="world_sim's step_timeout in seconds (default: 5)")
     p.add_argument("--record", action="store_true",
                    help="record each algorithm's run to its own bag, OUT/bags/<algorithm>")
+    p.add_argument("--domain", type=int, metavar="ID",
+                   help="ROS domain of the teams (default: ROS_DOMAIN_ID when set, else a "
+                        "free one leased per team); printed for each team")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress, no summary")
     return p
+
+
+def chosen_domain(args) -> int | None:
+    """--domain, else ROS_DOMAIN_ID, else None (lease a free one); CliError when bad."""
+    from ..nodes.launch import DOMAIN_IDS
+    if args.domain is not None:
+        value, name = args.domain, "--domain"
+    elif os.environ.get("ROS_DOMAIN_ID", "").strip():
+        text, name = os.environ["ROS_DOMAIN_ID"].strip(), "ROS_DOMAIN_ID"
+        try:
+            value = int(text)
+        except ValueError:
+            raise CliError(f"ROS_DOMAIN_ID must be an integer, got '{text}'") from None
+    else:
+        return None
+    if value not in DOMAIN_IDS:
+        raise CliError(f"{name} must be in 0..{DOMAIN_IDS[-1]}, got {value}")
+    return value
 
 
 @dataclass
@@ -58,27 +79,56 @@ class ExperimentResult:
 def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | None = None,
                    record: bool = False, in_process: bool = False, executor: str = "events",
                    timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
-                   log=None, progress=None) -> ExperimentResult:
+                   log=None, progress=None, domain: int | None = None) -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, one team after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``.
 
     ``log(line)`` receives status lines; ``progress(algorithm)`` makes the algorithm's
     :class:`.progress.Progress`, called with the episode summaries the team monitor has
-    received (progress from the episode topic, not from log lines)."""
+    received (progress from the episode topic, not from log lines).  ``domain``: the ROS
+    domain of every team (default: a free one leased per team); each team's domain is
+    printed on stderr in any case, so a user can watch the live run.
+
+    When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the
+    episodes completed so far still go to episodes.csv, and run.json says ``status``
+    (``failed`` / ``interrupted``, else ``ok``) and ``reason``."""
+    from ..nodes.discovery import apply_discovery_defaults, describe
     from ..nodes.launch import run_team_in_process, run_team_processes
 
     say = log or (lambda _line: None)
+    apply_discovery_defaults(os.environ)
     if record:
         taken = [a for a in algorithms if os.path.exists(os.path.join(out, "bags", a))]
         if taken:
             raise CliError(f"bag '{os.path.join(out, 'bags', taken[0])}' exists; choose another --out")
         os.makedirs(os.path.join(out, "bags"), exist_ok=True)
     mode = "ros2-in-process" if in_process else "ros2-processes"
-    runs = {}
+    runs, partial = {}, {}
     t0 = time.monotonic()
+
+    def finish(status: str, reason: str = "") -> ExperimentResult:
+        """episodes.csv (every episode completed) and run.json (with the status)."""
+        episodes = {a: r.episodes for a, r in runs.items()} | partial
+        table = table_from_summaries(episodes, params.episodes)
+        result = ExperimentResult(table, runs, time.monotonic() - t0, mode)
+        if out:
+            write_episodes_csv(os.path.join(out, "episodes.csv"), table)
+            result.run_json = write_run_json(
+                os.path.join(out, "run.json"), params, command=list(command or [PROG]),
+                mode=mode, algorithms=list(algorithms), trials=trials, base_seed=seed,
+                status=status, reason=reason, episodes_completed=len(table["episode"]),
+                wall_time_s=result.wall_time_s,
+                wall_time_per_algorithm_s={a: r.wall_time for a, r in runs.items()})
+        return result
+
     for alg in algorithms:
         say(f"{alg}: {trials} trial(s) through ROS 2 "
             f"({'one process' if in_process else 'separate processes'})")
+
+        def announce(domain_id, alg=alg):
+            # always printed (--quiet too): a user can watch the live run in that domain
+            print(f"{PROG}: {alg}: ROS domain {domain_id} ({describe(os.environ)})",
+                  file=sys.stderr, flush=True)
         # world_sim records the run itself: its own topics as it publishes them and the
         # learners' through its subscriptions (a fraction of a recorder process's cost).
         extra = {"record": os.path.join(out, "bags", alg),
@@ -89,40 +139,49 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 if in_process:
                     run = run_team_in_process(
                         params, alg, trials, seed, timeout, executor=executor,
-                        step_timeout=step_timeout, world_extra=extra, progress=bar)
+                        step_timeout=step_timeout, world_extra=extra, progress=bar,
+                        domain_id=domain, on_domain=announce)
                 else:
                     log_dir = os.path.join(out, "logs", alg) if out else None
                     if log_dir:
                         os.makedirs(log_dir, exist_ok=True)
                     run = run_team_processes(
                         params, alg, trials, seed, timeout, log_dir=log_dir,
-                        step_timeout=step_timeout, world_extra=extra, progress=bar)
-        except (RuntimeError, TimeoutError, ValueError) as e:
-            raise CliError(f"{alg}: {e}") from None
+                        step_timeout=step_timeout, world_extra=extra, progress=bar,
+                        domain_id=domain, on_domain=announce)
+        except BaseException as e:
+            got = getattr(e, "team_run", None)
+            if got is not None and got.episodes:
+                partial[alg] = got.episodes
+            if isinstance(e, KeyboardInterrupt):
+                finish("interrupted", f"{alg}: stopped by {signal_name(e)}")
+                raise
+            if not isinstance(e, (RuntimeError, TimeoutError, ValueError)):
+                raise
+            done = finish("failed", f"{alg}: {e}")
+            kept = (f"; {len(done.table['episode'])} completed episode(s) kept in "
+                    f"{out}/episodes.csv") if out else ""
+            raise CliError(f"{alg}: {e}{kept}") from None
         runs[alg] = run
         moves = sum(int(e["iterations"]) for e in run.episodes)
         say(f"{alg}: {len(run.episodes)} episodes, {moves} box moves in {run.wall_time:.1f} s "
             f"with start-up; {run.steady_rate:.0f} moves/s once running")
-    table = table_from_summaries({a: r.episodes for a, r in runs.items()}, params.episodes)
-    result = ExperimentResult(table, runs, time.monotonic() - t0, mode)
-    if out:
-        write_episodes_csv(os.path.join(out, "episodes.csv"), table)
-        result.run_json = write_run_json(
-            os.path.join(out, "run.json"), params, command=list(command or [PROG]), mode=mode,
-            algorithms=list(algorithms), trials=trials, base_seed=seed,
-            wall_time_s=result.wall_time_s,
-            wall_time_per_algorithm_s={a: r.wall_time for a, r in runs.items()})
-    return result
+    return finish("ok")
+
+
+def signal_name(error: KeyboardInterrupt) -> str:
+    return "SIGTERM" if getattr(error, "exit_code", 130) == 143 else "SIGINT (Ctrl-C)"
 
 
 def experiment(argv=None) -> int:
     args = build_parser().parse_args(argv)
     algorithms = parse_algorithms(args.algorithm)
     params = params_from_args(args)
-    if args.timeout <= 0 or args.step_timeout <= 0:
+    if not (args.timeout > 0 and args.step_timeout > 0):    # NaN fails too
         raise CliError("--timeout and --step-timeout must be > 0")
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
+    domain = chosen_domain(args)
     out = prepare_out_dir(args.out, args.force)
     log = None if args.quiet else (lambda line: print(f"{PROG}: {line}", file=sys.stderr,
                                                       flush=True))
@@ -132,7 +191,8 @@ def experiment(argv=None) -> int:
                             step_timeout=args.step_timeout,
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
-                                                          mode="off" if args.quiet else "auto"))
+                                                          mode="off" if args.quiet else "auto"),
+                            domain=domain)
     if not args.quiet:
         print(format_summary(summarize(result.table, params.max_iterations)))
         if out:

@@ -13,6 +13,8 @@ late subscribers such as Foxglove).
 
 from __future__ import annotations
 
+import math
+import os
 import sys
 import time
 
@@ -68,8 +70,12 @@ def message_class(type_name: str, required: bool = True):
 
 def replay(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.rate <= 0:
-        raise CliError(f"--rate must be > 0, got {args.rate}")
+    if not (math.isfinite(args.rate) and args.rate > 0):
+        raise CliError(f"--rate must be a finite number > 0, got {args.rate}")
+    if args.wait_subscribers < 0:
+        raise CliError(f"--wait-subscribers must be >= 0, got {args.wait_subscribers}")
+    if not (math.isfinite(args.wait_timeout) and args.wait_timeout >= 0):
+        raise CliError(f"--wait-timeout must be a finite number >= 0, got {args.wait_timeout}")
     from ..bag import BagError, BagReader
     try:
         reader = BagReader(args.bag)
@@ -82,6 +88,9 @@ def replay(argv=None) -> int:
         raise CliError(f"{args.bag}: no topic {', '.join(missing)} (has: {', '.join(types)})")
     import rclpy
     from rclpy.executors import ExternalShutdownException
+
+    from ..nodes.discovery import apply_discovery_defaults
+    apply_discovery_defaults(os.environ)
     rclpy.init()
     node = rclpy.create_node("replay")
     count = 0

@@ -32,7 +32,8 @@ import time
 from datetime import datetime, timezone
 
 from ..core.params import ALGORITHMS
-from .common import CliError, Parser, add_trials_argument, run_cli
+from .common import CliError, Parser, add_trials_argument, positive_argument, run_cli, \
+    seed_argument, writable_dir
 from .progress import Progress
 
 PROG = "report"
@@ -151,31 +152,40 @@ def report(argv=None) -> int:
     args = build_parser().parse_args(argv)
     argv = argv if argv is not None else sys.argv[1:]
     q = args.quick
-    episodes = args.episodes or (10 if q else 80)
-    cap = args.max_iterations or (500 if q else 2000)
-    trials = args.trials or (5 if q else 30)
-    ab_trials = args.ablation_trials or (5 if q else 30)
+    # an explicit 0 is an error, not "the default" (positive_argument)
+    episodes = positive_argument(args.episodes, "--episodes", 10 if q else 80)
+    cap = positive_argument(args.max_iterations, "--max-iterations", 500 if q else 2000)
+    trials = positive_argument(args.trials, "--trials", 5 if q else 30)
+    ab_trials = positive_argument(args.ablation_trials, "--ablation-trials", 5 if q else 30)
     levels = args.ablation_levels or ("first" if q else "all")
-    if min(episodes, cap, trials, ab_trials) < 1 or args.seed < 0:
-        raise CliError("--episodes, --max-iterations, --trials, --ablation-trials must be >= 1 "
-                       "and --seed >= 0")
+    seed_argument(args.seed)
+    if not (args.ros_timeout > 0):
+        raise CliError(f"--ros-timeout must be > 0, got {args.ros_timeout}")
+    if args.ros_dir:
+        run_json = os.path.join(args.ros_dir, "run.json")
+        if not os.path.isfile(run_json):
+            raise CliError(f"--ros-dir '{args.ros_dir}': no run.json there (an `experiment "
+                           f"--record --out DIR` run)")
     t_start = time.monotonic()
     started = datetime.now(timezone.utc)
     out = args.out or os.path.join("runs", started.strftime("%Y%m%dT%H%M%SZ"))
+    writable_dir(out, create=False)
     if os.path.exists(os.path.join(out, "report.md")):
         raise CliError(f"'{out}/report.md' exists; choose another --out")
-    os.makedirs(out, exist_ok=True)
+    from ..core.params import ModelParams
+    params = ModelParams().with_overrides({"episodes": str(episodes),
+                                           "max_iterations": str(cap)})
+    # an unusable --ros-dir stops the run before the output folder exists
+    ros = reuse_ros(args.ros_dir, params) if args.ros_dir else None
+    writable_dir(out)
 
     from ..analysis import figures as F
     from ..analysis.ablation import ABLATIONS, run_ablations, run_study
     from ..analysis.claims import evaluate_claims
     from ..analysis.report import (Reproduction, ablation_records, claims_records,
                                    equivalence_text, report_markdown, ros_points)
-    from ..core.params import ModelParams
     from ..results import versions, write_episodes_csv, write_run_json, write_text
 
-    params = ModelParams().with_overrides({"episodes": str(episodes),
-                                           "max_iterations": str(cap)})
     from ..analysis import explore as X
     design_path = args.explore_design or X.shipped_design(
         "explore.yaml" if args.explore_full else "explore_reduced.yaml")
@@ -186,11 +196,8 @@ def report(argv=None) -> int:
     if args.explore_workers is not None and args.explore_workers < 0:
         raise CliError(f"--explore-workers must be >= 0, got {args.explore_workers}")
     walls = {}
-    ros = None
     ros_dir = args.ros_dir or os.path.join(out, "ros")
-    if args.ros_dir:
-        ros = reuse_ros(ros_dir, params)
-    elif not args.skip_ros:
+    if not args.ros_dir and not args.skip_ros:
         ros = run_ros(ros_dir, params, args.seed, args.ros_timeout)
         walls["ros"] = ros.wall_time_s
 

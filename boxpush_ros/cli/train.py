@@ -14,7 +14,7 @@ from ..analysis.summary import format_summary, summarize
 from ..core.trials import run_comparison, trial_of_run
 from ..results import table_from_batch, write_episodes_csv, write_run_json
 from .common import CliError, Parser, add_model_arguments, params_from_args, parse_algorithms, \
-    run_cli
+    run_cli, writable_dir
 from .progress import Progress
 
 PROG = "train"
@@ -33,13 +33,11 @@ def prepare_out_dir(out: str | None, force: bool) -> str | None:
     """Create ``out``; refuse to overwrite earlier results unless ``force``."""
     if out is None:
         return None
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise CliError(f"--out '{out}' exists and is not a directory")
+    writable_dir(out, create=False)
     for name in ("episodes.csv", "run.json"):
         if os.path.exists(os.path.join(out, name)) and not force:
             raise CliError(f"'{os.path.join(out, name)}' exists; choose another --out or add --force")
-    os.makedirs(out, exist_ok=True)
-    return out
+    return writable_dir(out)
 
 
 def train(argv=None) -> int:

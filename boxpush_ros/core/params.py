@@ -151,10 +151,13 @@ def replace_parameter_table(markdown: str) -> str:
 def parse_value(name, current, raw):
     """Parse ``raw`` (usually a string from --set or a ROS parameter) to ``current``'s type."""
     if not isinstance(raw, str):
-        if isinstance(current, tuple):
-            raw = _tuple_to_str(raw)
-        else:
+        if not isinstance(current, tuple):
             return raw
+        try:
+            raw = _tuple_to_str(raw)
+        except TypeError:   # not a sequence (of sequences) of numbers
+            raise ValueError(f"parameter '{name}': cannot parse {raw!r} as "
+                             f"{type(current).__name__}") from None
     text = raw.strip()
     try:
         if isinstance(current, bool):

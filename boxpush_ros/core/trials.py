@@ -7,6 +7,19 @@ import numpy as np
 from .engine import BatchResult, run_batch
 from .params import ModelParams, check_algorithm
 
+# The one range of a base seed, for every front end (train, experiment, report, the
+# nodes' ``seed`` parameter): ROS 2 integer parameters are int64, but a C++ peer would
+# read the seed as an int, so it stays within 31 bits.
+SEED_MAX = 2**31 - 1
+
+
+def check_seed(seed: int, name: str = "seed") -> int:
+    """``seed`` if it is a base seed in 0..SEED_MAX; ValueError naming ``name`` otherwise."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) \
+            or not 0 <= seed <= SEED_MAX:
+        raise ValueError(f"{name} must be an integer in 0..{SEED_MAX}, got {seed!r}")
+    return int(seed)
+
 
 def trial_seeds(base_seed: int, trial: int) -> tuple[int, int]:
     """(layout_seed, learning_seed) of trial ``trial``: independent 32-bit seeds.
@@ -14,8 +27,9 @@ def trial_seeds(base_seed: int, trial: int) -> tuple[int, int]:
     Every algorithm of a trial gets the same pair, so they all see the same layout;
     the learning seed is shared too, which pairs the runs (less variance between them).
     """
-    if base_seed < 0 or trial < 0:
-        raise ValueError("seeds and trial indices must be >= 0")
+    check_seed(base_seed)
+    if trial < 0:
+        raise ValueError("trial indices must be >= 0")
     layout, learning = np.random.SeedSequence(int(base_seed), spawn_key=(int(trial),)) \
         .generate_state(2, dtype=np.uint32)
     return int(layout), int(learning)

@@ -16,6 +16,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -23,28 +24,46 @@ from dataclasses import dataclass
 from ..core.algorithms import get_spec
 from ..core.params import ModelParams, _tuple_to_str
 from ..core.schedule import n_episodes
+from .discovery import apply_discovery_defaults, discovery_env
 
 DOMAIN_RANGE = range(1, 102)
+# ROS domain ids a user may choose (Fast DDS derives its UDP ports from them)
+DOMAIN_IDS = range(0, 233)
 _LOCK_DIR = os.path.join(tempfile.gettempdir(), "boxpush_ros_domains")
 
 
-class DomainLease:
-    """An exclusive ROS domain id for one run; released on close or process exit."""
+def _try_lock(domain: int):
+    f = open(os.path.join(_LOCK_DIR, f"{domain}.lock"), "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        return None
+    return f
 
-    def __init__(self, preferred: int | None = None):
+
+class DomainLease:
+    """An exclusive ROS domain id for one run; released on close or process exit.
+
+    ``exact``: the domain the user chose; it is used whether or not its lock is free
+    (``exclusive`` says which), and holding it keeps other leases off it."""
+
+    def __init__(self, preferred: int | None = None, exact: int | None = None):
         os.makedirs(_LOCK_DIR, exist_ok=True)
+        if exact is not None:
+            if exact not in DOMAIN_IDS:
+                raise ValueError(f"ROS domain id must be in 0..{DOMAIN_IDS[-1]}, got {exact}")
+            self.domain_id, self._file = exact, _try_lock(exact)
+            self.exclusive = self._file is not None
+            return
         ids = list(DOMAIN_RANGE)
         start = (preferred if preferred is not None else os.getpid()) % len(ids)
         for k in range(len(ids)):
             domain = ids[(start + k) % len(ids)]
-            f = open(os.path.join(_LOCK_DIR, f"{domain}.lock"), "w")
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                f.close()
-                continue
-            self.domain_id, self._file = domain, f
-            return
+            f = _try_lock(domain)
+            if f is not None:
+                self.domain_id, self._file, self.exclusive = domain, f, True
+                return
         raise RuntimeError("no free ROS domain id in 1..101")
 
     def close(self):
@@ -105,12 +124,16 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
 def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                         timeout: float = 600.0, executor: str = "events", domain_id=None,
                         extra_nodes=(), step_timeout: float = 5.0, observers: int = 0,
-                        world_extra: dict | None = None, progress=None) -> TeamRun:
+                        world_extra: dict | None = None, progress=None,
+                        on_domain=None) -> TeamRun:
     """All nodes on one executor in this process; ``extra_nodes(context)`` adds more.
 
     ``observers``: extra subscribers of the episode topic (e.g. a recorder) that the
     world waits for, besides this function's monitor.  ``progress(done, total)`` is
-    called with the episode summaries received so far.
+    called with the episode summaries received so far.  ``domain_id``: the ROS domain
+    (default: a free one, leased); ``on_domain(id)`` is called once it is known.  An
+    exception leaving here carries ``team_run``: what had arrived by then
+    (:func:`_partial`), so a caller can keep the finished episodes.
     """
     import rclpy
     from rclpy.parameter import Parameter
@@ -124,10 +147,11 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     expected = trials * n_episodes(params)
     world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
                                          world_extra)
-    lease = DomainLease() if domain_id is None else None
+    lease = DomainLease(exact=domain_id) if domain_id is not None else DomainLease()
+    apply_discovery_defaults(os.environ)
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=lease.domain_id if lease else domain_id)
-    nodes = []
+    rclpy.init(context=context, domain_id=lease.domain_id)
+    nodes, monitor, t0 = [], None, time.monotonic()
     try:
         def overrides(d):
             return [Parameter(k, value=v) for k, v in d.items()]
@@ -144,6 +168,8 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         for n in nodes:
             ex.add_node(n)
         t0 = time.monotonic()
+        if on_domain:
+            on_domain(lease.domain_id)
         ex.spin_until_future_complete(world.finished, timeout_sec=timeout)
         if not world.finished.done():
             raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")
@@ -158,12 +184,22 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
                    **{f"learner_{l.robot_id}": dict(l.core.dropped) for l in learners}}
         return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, world.world.tick,
                        monitor.steady_rate(), dropped, dict(monitor.table_counts))
+    except BaseException as e:
+        e.team_run = _partial(monitor, t0)
+        raise
     finally:
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown(context=context)
-        if lease:
-            lease.close()
+        lease.close()
+
+
+def _partial(monitor, t0) -> TeamRun | None:
+    """What a monitor had received when a run stopped early (None before it existed)."""
+    if monitor is None:
+        return None
+    return TeamRun(list(monitor.episodes), dict(monitor.tables), time.monotonic() - t0, -1,
+                   monitor.steady_rate(), {}, dict(monitor.table_counts))
 
 
 def _collected(monitor, n_robots, expected) -> bool:
@@ -176,17 +212,25 @@ def _collected(monitor, n_robots, expected) -> bool:
 
 
 def executable_path(name: str) -> str:
-    """``<prefix>/lib/boxpush_ros/<name>``, found through the ament index as ros2run does."""
-    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    """``<prefix>/lib/boxpush_ros/<name>``, found through the ament index as ros2run does,
+    else in the package's own prefix (the venv or install tree this Python runs from), so
+    that the launcher works without ``source scripts/env.sh``."""
+    prefixes = []
     try:
-        prefix = get_package_prefix("boxpush_ros")
-    except PackageNotFoundError:
-        raise RuntimeError("package 'boxpush_ros' is not in the ament index: run scripts/setup "
-                           "or source the workspace (AMENT_PREFIX_PATH)") from None
-    path = os.path.join(prefix, "lib", "boxpush_ros", name)
-    if not os.access(path, os.X_OK):
-        raise RuntimeError(f"executable '{name}' not found at {path}")
-    return path
+        from ament_index_python.packages import get_package_prefix
+        prefixes.append(get_package_prefix("boxpush_ros"))
+    except (LookupError, OSError):  # PackageNotFoundError; AMENT_PREFIX_PATH unset
+        pass
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # .../boxpush_ros
+    # sys.prefix: a venv with the editable install; else <prefix>/lib/pythonX.Y/site-packages
+    prefixes += [sys.prefix, os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(
+        here))))]
+    for prefix in prefixes:
+        path = os.path.join(prefix, "lib", "boxpush_ros", name)
+        if os.access(path, os.X_OK):
+            return path
+    raise RuntimeError(f"executable '{name}' not found under {', '.join(prefixes)}: run "
+                       f"scripts/setup, or source the workspace's setup (AMENT_PREFIX_PATH)")
 
 
 def ros_args(values: dict) -> list:
@@ -208,13 +252,20 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                        timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
                        step_timeout: float = 5.0, observers: int = 0,
                        extras_required: bool = True, world_extra: dict | None = None,
-                       progress=None) -> TeamRun:
+                       progress=None, domain_id: int | None = None, on_domain=None,
+                       env=None, wrap=None) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
     extra episode-topic subscribers among them that the world waits for.  With
     ``extras_required`` the run fails as soon as one of them exits with an error.
     ``progress(done, total)`` is called with the episode summaries received so far.
+    ``domain_id``, ``on_domain`` and the ``team_run`` of an exception: as
+    :func:`run_team_in_process`.  The children get ``env`` (default os.environ) with
+    the domain and the discovery defaults (the user's ROS_AUTOMATIC_DISCOVERY_RANGE and
+    ROS_STATIC_PEERS are kept).  ``wrap(k, command)`` may return another command for
+    process k (learners 0..n-1, the extras, world_sim last), e.g. one that runs it in
+    another network namespace or on another host.
     """
     import rclpy
 
@@ -225,25 +276,31 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     expected = trials * n_episodes(params)
     world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
                                          world_extra)
-    with DomainLease() as lease:
-        env = dict(os.environ, ROS_DOMAIN_ID=str(lease.domain_id),
-                   ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    with (DomainLease(exact=domain_id) if domain_id is not None else DomainLease()) as lease:
+        env = dict(discovery_env(os.environ if env is None else env),
+                   ROS_DOMAIN_ID=str(lease.domain_id), PYTHONUNBUFFERED="1")
         commands = [[executable_path("learner"), *ros_args({**learner_p, "robot_id": i}),
                      "-r", f"__node:=learner_{i}"] for i in range(spec.n_robots)]
         commands += [list(c) for c in extra_commands]
         commands.append([executable_path("world_sim"),
                          *ros_args({**world_p, "observers": 1 + observers})])
+        names = [os.path.basename(c[0]) for c in commands]
+        if wrap is not None:
+            commands = [list(wrap(k, c)) for k, c in enumerate(commands)]
+        apply_discovery_defaults(os.environ)   # the monitor here, as the children
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=lease.domain_id)
         procs, logs = [], []
-        monitor = None
+        monitor, t0 = None, time.monotonic()
         try:
             monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
             ex = make_executor("events", context=context)
             ex.add_node(monitor)
             t0 = time.monotonic()
+            if on_domain:
+                on_domain(lease.domain_id)
             for k, cmd in enumerate(commands):
-                log = open(os.path.join(log_dir, f"{os.path.basename(cmd[0])}_{k}.log"), "w") \
+                log = open(os.path.join(log_dir, f"{names[k]}_{k}.log"), "w") \
                     if log_dir else subprocess.DEVNULL
                 logs.append(log)
                 procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT))
@@ -256,7 +313,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                            if extras_required or k < spec.n_robots]
                 dead = [(c, p) for c, p in watched if p.poll() not in (None, 0)]
                 if dead:
-                    name = os.path.basename(dead[0][0][0])
+                    name = names[commands.index(dead[0][0])]
                     raise RuntimeError(f"{name} exited with code {dead[0][1].returncode} "
                                        f"(logs: {log_dir or 'not kept'})")
             if world.poll() is None:
@@ -270,6 +327,9 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             wall = time.monotonic() - t0
             return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1,
                            monitor.steady_rate(), {}, dict(monitor.table_counts))
+        except BaseException as e:
+            e.team_run = _partial(monitor, t0)
+            raise
         finally:
             for p in procs:
                 if p.poll() is None:

@@ -28,7 +28,8 @@ from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from ..util import atomic_path
 from . import qos
-from .ros_params import declare_team_parameters, descriptor, model_params_from_node
+from .ros_params import declare_team_parameters, descriptor, model_params_from_node, \
+    output_file_parameter
 from .runner import spin_node
 
 DESCRIPTION = "One robot's Q-learning node (single, separate, shared or cooperative)."
@@ -83,7 +84,7 @@ class LearnerNode(Node):
         self.robot_id = self.get_parameter("robot_id").value
         self.core = LearnerCore(model_params_from_node(self), algorithm, self.robot_id,
                                 self.get_parameter("seed").value)
-        self.checkpoint = self.get_parameter("checkpoint").value
+        self.checkpoint = output_file_parameter(self, "checkpoint")
         self.exit_when_done = self.get_parameter("exit_when_done").value
         if self.checkpoint and os.path.exists(self.checkpoint):
             self.core.restore(*load_checkpoint(self.checkpoint))

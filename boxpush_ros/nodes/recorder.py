@@ -142,4 +142,5 @@ def _step_done(data: bytes) -> bool:
 
 
 def main(argv=None) -> int:
-    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION)
+    # Ctrl-C / SIGTERM is the recorder's normal stop (as ros2 bag record): exit 0
+    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION, finite=False)

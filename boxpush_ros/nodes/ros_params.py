@@ -12,6 +12,7 @@ import math
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from ..core.params import ModelParams, _tuple_to_str
+from ..core.trials import SEED_MAX
 
 
 def descriptor(doc: str, lo=None, hi=None, integer=False, read_only=True) -> ParameterDescriptor:
@@ -53,11 +54,29 @@ def choice_parameter(node, name: str, choices) -> str:
     return value
 
 
+def output_file_parameter(node, name: str) -> str:
+    """A declared string parameter naming a file this node writes ('' = none): its folder
+    must exist and be writable, and the path must not be a folder (checked at start,
+    not at the first save)."""
+    import os
+    path = node.get_parameter(name).value
+    if not path:
+        return path
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise ValueError(f"parameter '{name}' = '{path}' is a folder, not a file")
+    if not os.path.isdir(folder):
+        raise ValueError(f"parameter '{name}' = '{path}': folder '{folder}' does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"parameter '{name}' = '{path}': folder '{folder}' is not writable")
+    return path
+
+
 def declare_team_parameters(node, seed_doc: str) -> str:
     """``algorithm``, ``seed`` and every model parameter; returns the checked algorithm."""
     from ..core.params import ALGORITHMS
     node.declare_parameter("algorithm", "single", descriptor(
         f"algorithm of the team: {', '.join(ALGORITHMS)}"))
-    node.declare_parameter("seed", 0, descriptor(seed_doc, 0, 2**31 - 1, integer=True))
+    node.declare_parameter("seed", 0, descriptor(seed_doc, 0, SEED_MAX, integer=True))
     declare_model_parameters(node)
     return choice_parameter(node, "algorithm", ALGORITHMS)

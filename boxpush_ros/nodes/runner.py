@@ -7,6 +7,9 @@ Ctrl-C, SIGTERM or external shutdown destroy the node before the context.
 from __future__ import annotations
 
 import argparse
+import os
+import re
+import signal
 import sys
 
 import rclpy
@@ -19,6 +22,11 @@ from ..util import one_line
 # Raised while a node reads its parameters: a bad value stops it with one line.
 PARAMETER_ERRORS = (ValueError, ParameterException, InvalidParameterTypeException,
                     InvalidParameterValueException)
+
+
+def _in_main_thread() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()
 
 
 def make_executor(kind: str = "events", context=None):
@@ -44,12 +52,94 @@ def help_requested(argv, prog: str, description: str) -> bool:
     return False
 
 
-def spin_node(node_factory, argv, prog: str, description: str, executor_kind="events") -> int:
-    """Run one node until it reports finished (``node.finished`` future) or is stopped."""
+def params_file_error(argv) -> str | None:
+    """What is wrong with a ``--params-file`` argument (missing, unreadable, not YAML of
+    node parameters), or None; rcl's own message is a multi-line traceback."""
+    import yaml
+    user = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    for k, arg in enumerate(user):
+        if arg != "--params-file":
+            continue
+        if k + 1 >= len(user):
+            return "--params-file needs a file name"
+        path = user[k + 1]
+        try:
+            with open(path) as f:
+                doc = yaml.safe_load(f)
+        except OSError as e:
+            return f"--params-file '{path}': {e.strerror}"
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            where = f" (line {mark.line + 1})" if mark is not None else ""
+            return f"--params-file '{path}': not valid YAML{where}"
+        if not isinstance(doc, dict) or not all(
+                isinstance(v, dict) and isinstance(v.get("ros__parameters"), dict)
+                for v in _node_entries(doc)):
+            return (f"--params-file '{path}': expected 'node_name: {{ros__parameters: "
+                    f"{{name: value, ...}}}}' entries")
+    return None
+
+
+def _node_entries(doc: dict):
+    """The node entries of a parameter file (namespaces nest them: /ns: {node: {...}})."""
+    for key, value in doc.items():
+        if isinstance(value, dict) and "ros__parameters" not in value \
+                and all(isinstance(v, dict) for v in value.values()) and value:
+            yield from _node_entries(value)
+        else:
+            yield value
+
+
+def rcl_error_line(error: Exception) -> str:
+    """rcl's error text without its source locations (', at /project/src/...')."""
+    return re.sub(r",? at /\S+:\d+", "", one_line(error))
+
+
+class _Signals:
+    """Which of SIGINT/SIGTERM stopped the process (rclpy's handlers shut the context
+    down and then call these; before rclpy is up, they raise KeyboardInterrupt)."""
+
+    def __init__(self):
+        self.received = None
+        self.spinning = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, _frame):
+        self.received = self.received or signum
+        if not self.spinning:
+            raise KeyboardInterrupt
+
+    def exit_code(self, finite: bool) -> int:
+        """128 + the signal for a finite run stopped early; 0 for a node whose normal stop
+        is Ctrl-C (recorder, bridges) or when no signal was seen."""
+        return 128 + self.received if finite and self.received else 0
+
+
+def spin_node(node_factory, argv, prog: str, description: str, executor_kind="events",
+              finite: bool = True) -> int:
+    """Run one node until it reports finished (``node.finished`` future) or is stopped.
+
+    ``finite``: the node's run has an end (world_sim, learner), so Ctrl-C / SIGTERM
+    before it is an error, exit 130 / 143 after the clean close; otherwise (recorder)
+    a signal is the normal stop, exit 0."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if help_requested(argv, prog, description):
         return 0
-    rclpy.init(args=[prog, *argv])
+    problem = params_file_error(argv)
+    if problem:
+        print(f"{prog}: error: {problem}", file=sys.stderr)
+        return 2
+    from .discovery import apply_discovery_defaults
+    apply_discovery_defaults(os.environ)
+    signals = _Signals() if _in_main_thread() else None
+    try:
+        rclpy.init(args=[prog, *argv])
+    except KeyboardInterrupt:
+        return signals.exit_code(finite) if signals else 130
+    except Exception as e:  # noqa: BLE001 - rcl rejects the arguments: one line, exit 2
+        print(f"{prog}: error: {rcl_error_line(e)}", file=sys.stderr)
+        return 2
     node = None
     try:
         try:
@@ -57,15 +147,19 @@ def spin_node(node_factory, argv, prog: str, description: str, executor_kind="ev
         except PARAMETER_ERRORS as e:
             print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
             return 2
+        if signals:
+            signals.spinning = True
         executor = make_executor(executor_kind)
         executor.add_node(node)
         # EventsExecutor busy-waits without ever running callbacks when
         # spin_until_future_complete has no timeout: spin in bounded slices instead.
         while rclpy.ok() and not node.finished.done():
             executor.spin_until_future_complete(node.finished, timeout_sec=1.0)
-        return int(node.finished.result() or 0) if node.finished.done() else 0
+        if node.finished.done():
+            return int(node.finished.result() or 0)
+        return signals.exit_code(finite) if signals else 0
     except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
+        return signals.exit_code(finite) if signals else 0
     finally:
         if node is not None:
             node.destroy_node()

@@ -3,10 +3,11 @@
 A learner or the world handles several messages per tick; converting each one to an
 rclpy message object (and back) costs more than the logic it feeds.  So the nodes
 subscribe raw and read the few fields they need straight from the serialized bytes,
-and publish records as bytes built from a fixed prefix.  Little-endian CDR
-(encapsulation ``00 01``) as Fast DDS writes it; alignment is relative to the end of
-the 4-byte encapsulation header.  Anything that does not parse returns None, and the
-caller counts the message as malformed.
+and publish records as bytes built from a fixed prefix.  They write little-endian CDR
+(encapsulation ``00 01``) as Fast DDS does, and read both byte orders: a big-endian
+message (``00 00``, which e.g. rosbags can write) is decoded like any other.
+Alignment is relative to the end of the 4-byte encapsulation header.  Anything that
+does not parse returns None, and the caller counts the message as malformed.
 """
 
 from __future__ import annotations
@@ -18,16 +19,26 @@ _HEADER = b"\x00\x01\x00\x00"   # CDR little endian, no options
 _STAMP = struct.Struct("<iI")    # builtin_interfaces/Time: sec, nanosec
 
 
+_ENDIAN = {b"\x00\x01": "<", b"\x00\x00": ">"}   # CDR_LE, CDR_BE encapsulation ids
+
+
+def byte_order(buf: bytes) -> Optional[str]:
+    """'<' (little-endian CDR), '>' (big-endian CDR), or None (not plain CDR)."""
+    return _ENDIAN.get(bytes(buf[0:2]))
+
+
 def _align(pos: int, n: int) -> int:
     return 4 + (-(-(pos - 4) // n)) * n
 
 
 def _walk_float64_array(buf: bytes):
     """(end of the layout and length fields, offset of data[0], len(data), alignment
-    padding spans [(start, end), ...] inside the layout) or None."""
+    padding spans [(start, end), ...] inside the layout, byte order '<' or '>') or None."""
     try:
-        if len(buf) < 16 or buf[0:2] != b"\x00\x01":
+        order = byte_order(buf)
+        if len(buf) < 16 or order is None:
             return None
+        u32 = order + "I"
         pads = []
 
         def align(pos, n):
@@ -37,37 +48,41 @@ def _walk_float64_array(buf: bytes):
             return aligned
 
         pos = 4
-        (n_dims,) = struct.unpack_from("<I", buf, pos)
+        (n_dims,) = struct.unpack_from(u32, buf, pos)
         pos += 4
         if n_dims > 64:
             return None
         for _ in range(n_dims):
             pos = align(pos, 4)
-            (n,) = struct.unpack_from("<I", buf, pos)
+            (n,) = struct.unpack_from(u32, buf, pos)
             pos += 4 + n
             pos = align(pos, 4)
             pos += 8                  # size, stride
         pos = align(pos, 4)
         pos += 4                      # data_offset
         pos = align(pos, 4)
-        (count,) = struct.unpack_from("<I", buf, pos)
+        (count,) = struct.unpack_from(u32, buf, pos)
         pos += 4
         prefix = pos
+        if count == 0 and prefix == len(buf):   # no data: writers may omit the padding
+            return prefix, prefix, 0, pads, order
         pos = _align(pos, 8)
-        if pos + 8 * count != len(buf) and not (count == 0 and prefix == len(buf)):
+        if pos + 8 * count != len(buf):
             return None
-        return prefix, pos, count, pads
+        return prefix, pos, count, pads, order
     except struct.error:
         return None
 
 
 def float64_array_layout(buf: bytes) -> Optional[Tuple[int, int, int]]:
     """(end of the layout and length fields, byte offset of data[0], len(data)) of a
-    ``std_msgs/Float64MultiArray`` whose serialized size is exactly that; None when it
-    is not one.  The alignment padding between the two offsets is not initialised by
-    the serializer: it is never compared."""
+    little-endian ``std_msgs/Float64MultiArray`` whose serialized size is exactly that;
+    None when it is not one (a big-endian one included: the callers view the data as
+    '<f8', so those go through :func:`float64_array_values` or rclpy).  The alignment
+    padding between the two offsets is not initialised by the serializer: it is never
+    compared."""
     walked = _walk_float64_array(buf)
-    return None if walked is None else walked[:3]
+    return None if walked is None or walked[4] != "<" else walked[:3]
 
 
 def float64_array_padding(buf: bytes) -> Optional[list]:
@@ -80,11 +95,11 @@ def float64_array_padding(buf: bytes) -> Optional[list]:
 
 def float64_array_values(buf: bytes) -> Optional[tuple]:
     """``data`` of a serialized Float64MultiArray as a tuple of floats, or None."""
-    layout = float64_array_layout(buf)
-    if layout is None:
+    walked = _walk_float64_array(buf)
+    if walked is None:
         return None
-    _, start, count = layout
-    return struct.unpack_from(f"<{count}d", buf, start)
+    _, start, count, _, order = walked
+    return struct.unpack_from(f"{order}{count}d", buf, start)
 
 
 def float64_array_prefix(dims, count: int) -> bytes:
@@ -118,19 +133,20 @@ def twist_stamped_fields(buf: bytes) -> Optional[tuple]:
     """(stamp sec, stamp nanosec, frame_id, linear.x, linear.y, angular.z) of a
     serialized ``geometry_msgs/TwistStamped``, or None."""
     try:
-        if buf[0:2] != b"\x00\x01":
+        order = byte_order(buf)
+        if order is None:
             return None
-        sec, nanosec, n = struct.unpack_from("<iII", buf, 4)
+        sec, nanosec, n = struct.unpack_from(order + "iII", buf, 4)
         pos = 16 + n
-        if n < 1 or buf[pos - 1] != 0:
+        if n < 1 or pos > len(buf) or buf[pos - 1] != 0:
             return None
         frame = buf[16:pos - 1].decode()
         pos = _align(pos, 8)
         if pos + 48 != len(buf):
             return None
-        lx, ly, _lz, _ax, _ay, az = struct.unpack_from("<6d", buf, pos)
+        lx, ly, _lz, _ax, _ay, az = struct.unpack_from(order + "6d", buf, pos)
         return sec, nanosec, frame, lx, ly, az
-    except (struct.error, UnicodeDecodeError):
+    except (struct.error, UnicodeDecodeError, IndexError):
         return None
 
 
