@@ -70,6 +70,7 @@ def test_out_under_a_file_or_unwritable(exe, a_file, tmp_path, cli):
         assert_one_line_error(cli([exe, *TINY, "--out", str(ro / "x")]), "not writable")
 
 
+@pytest.mark.slow
 def test_reproduce_rejects_bad_out_and_ros_dir_without_leaving_folders(a_file, tmp_path):
     reproduce = os.path.join(ROOT, "scripts", "reproduce")
     r = subprocess.run([reproduce, "--out", str(a_file)], capture_output=True, text=True,
@@ -146,6 +147,7 @@ def test_learner_checkpoint_in_a_missing_folder(tmp_path, ros_env):
     assert not path.parent.exists()
 
 
+@pytest.mark.slow
 def test_executables_work_without_env_sh(tmp_path, ros_env):
     """No AMENT_PREFIX_PATH, no activated venv: experiment still finds its executables
     (the package's own prefix) and its result equals train's."""

@@ -160,6 +160,12 @@ def spin_node(node_factory, argv, prog: str, description: str, executor_kind="ev
         return signals.exit_code(finite) if signals else 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return signals.exit_code(finite) if signals else 0
+    except Exception:  # noqa: BLE001
+        # a callback that was publishing when Ctrl-C / SIGTERM shut the context down
+        # ("publisher's context is invalid"): that is the signal's stop, not a crash
+        if signals and signals.received and not rclpy.ok():
+            return signals.exit_code(finite)
+        raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -1,0 +1,75 @@
+"""A run that fails or is interrupted keeps what it finished and says so (issue 9 s2).
+
+``experiment`` writes episodes.csv (every episode completed) and run.json with
+``status``/``reason``, and exits non-zero: 2 on failure, 143 on SIGTERM.  The episodes
+it kept are exactly the headless engine's first episodes.
+"""
+import json
+import re
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from boxpush_ros.core.params import ModelParams
+from boxpush_ros.core.trials import run_comparison
+from boxpush_ros.results import read_episodes_csv
+
+pytestmark = [pytest.mark.slow]
+LONG = ["--algorithm", "single", "--episodes", "400", "--max-iterations", "400", "--quiet"]
+
+
+def assert_prefix_of_train(table, n):
+    ref = run_comparison(ModelParams().with_overrides(dict(episodes=400, max_iterations=400)),
+                         ["single"], 1, 0)
+    got = table["iterations"][np.argsort(table["episode"], kind="stable")]
+    assert np.array_equal(table["episode"][np.argsort(table["episode"])], np.arange(n))
+    assert np.array_equal(got, ref.episodes["iterations"][0, :n])
+
+
+def test_failed_experiment_keeps_completed_episodes(tmp_path, ros_env):
+    out = tmp_path / "ros"
+    r = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", *LONG,
+                        "--timeout", "40", "--out", str(out)], env=ros_env, capture_output=True,
+                       text=True, timeout=240)
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [l for l in r.stderr.splitlines() if "error" in l]
+    assert len(lines) == 1 and "did not finish" in lines[0] and "kept in" in lines[0]
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "failed" and "did not finish within 40" in run["reason"]
+    table = read_episodes_csv(out / "episodes.csv")
+    n = run["episodes_completed"]
+    assert 0 < n < 401 and len(table["episode"]) == n
+    assert_prefix_of_train(table, n)
+
+
+def test_sigterm_stops_experiment_with_143_and_keeps_episodes(tmp_path, ros_env):
+    out = tmp_path / "ros"
+    p = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", *LONG,
+                          "--out", str(out)], env=ros_env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    log_dir = out / "logs" / "single"
+    end = time.monotonic() + 180
+    # wait until world_sim has logged a finished episode, then stop the whole run
+    while time.monotonic() < end and p.poll() is None:
+        logs = list(log_dir.glob("world_sim_*.log")) if log_dir.exists() else []
+        if logs and re.search(r"episode [1-9]\d*:", logs[0].read_text(errors="replace")):
+            break
+        time.sleep(0.2)
+    assert p.poll() is None, p.communicate()[1][-2000:]
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err[-2000:]
+    assert "Traceback" not in err and "ROS domain" in err
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "interrupted" and "SIGTERM" in run["reason"]
+    table = read_episodes_csv(out / "episodes.csv")
+    assert len(table["episode"]) == run["episodes_completed"] >= 2
+    assert_prefix_of_train(table, run["episodes_completed"])
+    # the children were stopped too (SIGINT from the launcher) and reported it
+    for log in log_dir.glob("*.log"):
+        assert "Traceback" not in log.read_text(errors="replace"), log
