@@ -137,3 +137,32 @@ def test_padding_spans_and_fast_decoding_ignore_unset_padding(monkeypatch):
                                     P.step_length(3)).encode([1.0] * P.step_length(3))
     monkeypatch.setattr(bagdata, "deserialize", lambda *a: type("M", (), {"data": [9.0]})())
     assert bagdata.decode_float64_arrays(blobs[:10] + [other])[10][0] == 9.0
+
+
+@pytest.mark.parametrize("n_robots", [1, 3])
+def test_tf_message_bytes_are_what_a_cdr_serializer_writes(n_robots):
+    """tf2_msgs is not installed: the hand-built TFMessage equals rosbags' serialization
+    of the same message (its own CDR code and type store) byte for byte."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from boxpush_ros.team import frames
+    store = get_typestore(Stores.ROS2_JAZZY)
+    pairs = frames.frame_pairs(n_robots)
+    contacts = [(-60.0, 0.0), (0.0, -40.0), (0.0, 40.0)][:n_robots]
+    values = frames.frame_transforms((412.5, 133.25, -0.2588, 0.9659), contacts)
+    data = cdr.TFMessageEncoder(pairs).encode(123, 456000000, values)
+    T = store.types
+    msg = T["tf2_msgs/msg/TFMessage"](transforms=[
+        T["geometry_msgs/msg/TransformStamped"](
+            header=T["std_msgs/msg/Header"](
+                stamp=T["builtin_interfaces/msg/Time"](sec=123, nanosec=456000000),
+                frame_id=parent),
+            child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=r[0], y=r[1], z=r[2], w=r[3])))
+        for (parent, child), (t, r) in zip(pairs, values)])
+    assert bytes(store.serialize_cdr(msg, "tf2_msgs/msg/TFMessage")) == data
+    back = store.deserialize_cdr(data, "tf2_msgs/msg/TFMessage")
+    assert [t.child_frame_id for t in back.transforms] == ["box"] + [
+        f"robot_{i}" for i in range(n_robots)]

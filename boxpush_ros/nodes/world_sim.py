@@ -214,6 +214,7 @@ class WorldSimNode(Node):
         self.step_encoder = cdr.Float64ArrayEncoder(P.step_layout(self.n_robots),
                                                     P.step_length(self.n_robots))
         self.tf_encoder = cdr.TFMessageEncoder(frames.frame_pairs(self.n_robots))
+        self.contacts = self.world.contacts.tolist()
 
     def _finish_recording(self):
         """Exit once the learners' last snapshots are in the bag (or after 5 s)."""
@@ -248,7 +249,7 @@ class WorldSimNode(Node):
                                 sec, nsec, o.ranges[i].tolist())
         if self.bag is not None:   # /tf has no live publisher (no tf2_msgs): bags only
             self._record(P.TF_TOPIC, self.tf_encoder.encode(
-                sec, nsec, frames.frame_transforms(o.pose, self.world.contacts)))
+                sec, nsec, frames.frame_transforms(o.pose, self.contacts)))
 
     def publish_scene(self):
         self._send(self.scene_pub, P.SCENE_TOPIC,

@@ -198,30 +198,29 @@ class TFMessageEncoder:
     with one stamp: ``encode(sec, nanosec, transforms)`` with ``transforms`` a list of
     ((x, y, z), (qx, qy, qz, qw)), one per pair.  tf2_msgs cannot be installed from the
     ROS wheels, so its bytes are built here (geometry_msgs/TransformStamped[]: Header,
-    child_frame_id, Transform)."""
+    child_frame_id, Transform): a template with the frame ids, stamps and values
+    packed into their fixed offsets."""
 
     def __init__(self, pairs):
-        fmt, pos = ["<I"], 8                      # the array length
-        self._n = len(pairs)
-        self._literals = []
+        out = bytearray(_HEADER) + struct.pack("<I", len(pairs))
+        self._offsets = []                        # (stamp offset, values offset) per pair
         for parent, child in pairs:
-            # stamp (sec, nanosec), then the strings and the 7 doubles at fixed offsets
-            fmt.append("iI")
-            pos += 8
+            stamp = len(out)
+            out += b"\x00" * 8
             for text in (parent, child):
-                pad = _align(pos, 4) - pos
+                out += b"\x00" * (_align(len(out), 4) - len(out))
                 raw = text.encode() + b"\x00"
-                fmt.append(f"{pad}xI{len(raw)}s")
-                self._literals.append((len(raw), raw))
-                pos += pad + 4 + len(raw)
-            pad = _align(pos, 8) - pos
-            fmt.append(f"{pad}x7d")
-            pos += pad + 56
-        self._struct = struct.Struct("".join(fmt))
+                out += struct.pack("<I", len(raw)) + raw
+            out += b"\x00" * (_align(len(out), 8) - len(out))
+            self._offsets.append((stamp, len(out)))
+            out += b"\x00" * 56                  # translation (3 doubles), rotation (4)
+        self._template = bytes(out)
+        self._stamp = _STAMP.pack_into
+        self._values = struct.Struct("<7d").pack_into
 
     def encode(self, sec: int, nanosec: int, transforms) -> bytes:
-        values = [self._n]
-        strings = iter(self._literals)
-        for translation, rotation in transforms:
-            values += (sec, nanosec, *next(strings), *next(strings), *translation, *rotation)
-        return _HEADER + self._struct.pack(*values)
+        buf = bytearray(self._template)
+        for (at_stamp, at_values), (t, r) in zip(self._offsets, transforms):
+            self._stamp(buf, at_stamp, sec, nanosec)
+            self._values(buf, at_values, t[0], t[1], t[2], r[0], r[1], r[2], r[3])
+        return bytes(buf)

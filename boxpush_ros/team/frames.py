@@ -24,7 +24,8 @@ def frame_pairs(n_robots: int) -> list:
 def frame_transforms(pose, contacts) -> list:
     """[(translation (x, y, z), rotation (qx, qy, qz, qw)), ...] for :func:`frame_pairs`:
     world -> box at the box pose ``(x, y, qz, qw)``, box -> robot_i at contact point i
-    ``(cx, cy)`` (box frame) with no rotation."""
-    x, y, qz, qw = (float(v) for v in pose)
+    ``(cx, cy)`` (box frame) with no rotation.  Values are passed through as given
+    (floats; convert numpy arrays with ``.tolist()`` once)."""
+    x, y, qz, qw = pose
     return [((x, y, 0.0), (0.0, 0.0, qz, qw))] + [
-        ((float(cx), float(cy), 0.0), IDENTITY) for cx, cy in contacts]
+        ((cx, cy, 0.0), IDENTITY) for cx, cy in contacts]
