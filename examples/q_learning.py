@@ -53,6 +53,10 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=0, help="base seed, as train --seed")
     ap.add_argument("--episodes", type=int, default=80)
     args = ap.parse_args()
-    p = ModelParams().with_overrides({"episodes": args.episodes})
-    for k, e in enumerate(q_learning(p, args.seed, args.trial)[0]):
+    try:
+        p = ModelParams().with_overrides({"episodes": args.episodes})
+        episodes = q_learning(p, args.seed, args.trial)[0]
+    except ValueError as e:  # a bad value: one line, exit 2
+        ap.error(str(e))
+    for k, e in enumerate(episodes):
         print(k, e)
