@@ -247,4 +247,5 @@ class FoxgloveBridgeNode(Node):
 
 
 def main(argv=None) -> int:
-    return spin_node(FoxgloveBridgeNode, argv, "foxglove_bridge", DESCRIPTION, "events")
+    return spin_node(FoxgloveBridgeNode, argv, "foxglove_bridge", DESCRIPTION, "events",
+                     finite=False)      # Ctrl-C is its normal stop: exit 0
