@@ -6,6 +6,7 @@ ValueError, a count) -- never another exception, never a hang.  Each test runs a
 bounded number of examples with a per-example deadline, so the file takes seconds.
 Big-endian CDR (which rosbags can write) decodes like little-endian.
 """
+import json
 import math
 import os
 import struct
@@ -257,6 +258,20 @@ def test_bag_reader_takes_random_metadata(tmp_path_factory, mcap_bytes, text):
     (d / "x.mcap").write_bytes(mcap_bytes)
     (d / "metadata.yaml").write_text(text)
     _read_all(str(d))
+
+
+@FAST
+@given(st.one_of(st.text(max_size=120), st.dictionaries(
+    st.sampled_from(["node", "dropped", "final", "x"]),
+    st.one_of(st.text(max_size=8), st.integers(), st.booleans(), st.none(),
+              st.dictionaries(st.text(max_size=6), st.one_of(st.integers(), st.text(max_size=3)),
+                              max_size=3)), max_size=4).map(json.dumps)))
+def test_status_messages_parse_or_are_rejected(text):
+    from boxpush_ros.nodes.status import parse_status, status_json
+    got = parse_status(text)
+    assert got is None or status_json(*got) == status_json(got[0], got[1], got[2])
+    assert parse_status(status_json("learner_1", {"stale": 3}, True)) == \
+        ("learner_1", {"stale": 3}, True)
 
 
 # -- parameter parsing ----------------------------------------------------------------

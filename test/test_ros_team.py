@@ -67,6 +67,8 @@ def test_separate_processes_equal_headless(algorithm, tmp_path):
     assert_matches_engine(run, SHORT, algorithm, 1)
     # every episode's 384 KiB snapshot crossed the process boundary (default Fast DDS)
     assert run.snapshots == {i: len(run.episodes) for i in range(3)}
+    # every member's final dropped-message counts arrived on /boxpush/status: none dropped
+    assert run.dropped == {"world_sim": {}, "learner_0": {}, "learner_1": {}, "learner_2": {}}
 
 
 class Rogue(Node):
@@ -134,6 +136,7 @@ def run_exe(name, *args, env, timeout=60):
 @pytest.mark.parametrize("args, needle", [
     (["-p", "alpha:=2.0"], "alpha"), (["-p", "algorithm:=bogus"], "algorithm"),
     (["-p", "team_contacts:=1,2"], "team_contacts"), (["-p", "on_timeout:=never"], "on_timeout"),
+    (["-p", "on_timeout:=skip"], "was removed"),
     (["-p", "step_length:=abc"], "step_length"),
 ])
 def test_world_sim_rejects_bad_parameters(args, needle, ros_env):

@@ -41,6 +41,8 @@ def test_failed_experiment_keeps_completed_episodes(tmp_path, ros_env):
     assert len(lines) == 1 and "did not finish" in lines[0] and "kept in" in lines[0]
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "failed" and "did not finish within 40" in run["reason"]
+    # the members' dropped-message counts so far (/boxpush/status), none here
+    assert run["dropped"]["single"] == {"world_sim": {}, "learner_0": {}}
     table = read_episodes_csv(out / "episodes.csv")
     n = run["episodes_completed"]
     assert 0 < n < 401 and len(table["episode"]) == n

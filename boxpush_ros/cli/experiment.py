@@ -103,7 +103,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
             raise CliError(f"bag '{os.path.join(out, 'bags', taken[0])}' exists; choose another --out")
         os.makedirs(os.path.join(out, "bags"), exist_ok=True)
     mode = "ros2-in-process" if in_process else "ros2-processes"
-    runs, partial = {}, {}
+    runs, partial, partial_dropped = {}, {}, {}
     t0 = time.monotonic()
 
     def finish(status: str, reason: str = "") -> ExperimentResult:
@@ -117,6 +117,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 os.path.join(out, "run.json"), params, command=list(command or [PROG]),
                 mode=mode, algorithms=list(algorithms), trials=trials, base_seed=seed,
                 status=status, reason=reason, episodes_completed=len(table["episode"]),
+                dropped={a: r.dropped for a, r in runs.items()} | partial_dropped,
                 wall_time_s=result.wall_time_s,
                 wall_time_per_algorithm_s={a: r.wall_time for a, r in runs.items()})
         return result
@@ -153,6 +154,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
             got = getattr(e, "team_run", None)
             if got is not None and got.episodes:
                 partial[alg] = got.episodes
+            if got is not None:
+                partial_dropped[alg] = got.dropped
             if isinstance(e, KeyboardInterrupt):
                 finish("interrupted", f"{alg}: stopped by {signal_name(e)}")
                 raise
@@ -165,8 +168,16 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         runs[alg] = run
         moves = sum(int(e["iterations"]) for e in run.episodes)
         say(f"{alg}: {len(run.episodes)} episodes, {moves} box moves in {run.wall_time:.1f} s "
-            f"with start-up; {run.steady_rate:.0f} moves/s once running")
+            f"with start-up; {run.steady_rate:.0f} moves/s once running; dropped: "
+            f"{dropped_summary(run.dropped)}")
     return finish("ok")
+
+
+def dropped_summary(dropped: dict) -> str:
+    """'none', or 'learner_1: stale 3; world_sim: timeouts 1' (the nodes that dropped)."""
+    from ..nodes.status import dropped_text
+    parts = [f"{node}: {dropped_text(c)}" for node, c in sorted(dropped.items()) if any(c.values())]
+    return "; ".join(parts) or "none"
 
 
 def signal_name(error: KeyboardInterrupt) -> str:

@@ -101,7 +101,7 @@ class TeamRun:
     wall_time: float        # including start-up and discovery
     ticks: int              # observations published (box moves + episode boundaries), -1 if unknown
     steady_rate: float      # box moves/s between the first and the last episode end
-    dropped: dict = dataclasses.field(default_factory=dict)  # node -> dropped-message counts (in-process)
+    dropped: dict = dataclasses.field(default_factory=dict)  # node -> dropped-message counts
     snapshots: dict = dataclasses.field(default_factory=dict)  # robot -> Q-table snapshots received
 
 
@@ -199,7 +199,7 @@ def _partial(monitor, t0) -> TeamRun | None:
     if monitor is None:
         return None
     return TeamRun(list(monitor.episodes), dict(monitor.tables), time.monotonic() - t0, -1,
-                   monitor.steady_rate(), {}, dict(monitor.table_counts))
+                   monitor.steady_rate(), monitor.dropped_counts(), dict(monitor.table_counts))
 
 
 def _collected(monitor, n_robots, expected) -> bool:
@@ -324,9 +324,15 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             deadline = time.monotonic() + 15.0
             while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
+            # the members' final dropped-message counts (/boxpush/status) follow their
+            # last snapshots: a short wait for them
+            deadline = time.monotonic() + 3.0
+            while monitor.finals() < spec.n_robots + 1 and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
             wall = time.monotonic() - t0
             return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1,
-                           monitor.steady_rate(), {}, dict(monitor.table_counts))
+                           monitor.steady_rate(), monitor.dropped_counts(),
+                           dict(monitor.table_counts))
         except BaseException as e:
             e.team_run = _partial(monitor, t0)
             raise

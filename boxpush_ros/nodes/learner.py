@@ -31,6 +31,7 @@ from . import qos
 from .ros_params import declare_team_parameters, descriptor, model_params_from_node, \
     output_file_parameter
 from .runner import spin_node
+from .status import DropReport
 
 DESCRIPTION = "One robot's Q-learning node (single, separate, shared or cooperative)."
 
@@ -120,6 +121,7 @@ class LearnerNode(Node):
         self.cmd_msg.header.frame_id = P.robot_frame(me)
         self.delta_encoder = cdr.Float64ArrayEncoder(P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
+        self.drop_report = DropReport(self, self.core.dropped)
         self.get_logger().info(f"robot {me} ({algorithm}) waiting for the world and its peers")
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
@@ -197,9 +199,10 @@ class LearnerNode(Node):
                                       out.tables[0])
                 if self.checkpoint:
                     save_checkpoint(self.checkpoint, out.header, out.tables[0])
+        if self.core.done and not self.drop_report.closed:
+            self.get_logger().info(f"robot {self.robot_id} done; dropped: "
+                                   f"{self.drop_report.close()}")
         if self.core.done and not self.finished.done():
-            if self.core.dropped:
-                self.get_logger().warn(f"robot {self.robot_id} dropped {dict(self.core.dropped)}")
             if self.exit_when_done:
                 self.table_pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)

@@ -10,10 +10,11 @@ import time
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 
 from ..team import protocol as P
 from . import qos
+from .status import parse_status
 
 SNAPSHOT_READER_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.RELIABLE,
@@ -30,6 +31,8 @@ class TeamMonitor(Node):
         self.tables = {}
         self.table_counts = {i: 0 for i in range(n_robots)}   # snapshots received per robot
         self.dropped = 0
+        self.status = {}        # node name -> (dropped-message counts, final) from /boxpush/status
+        self.create_subscription(String, P.STATUS_TOPIC, self.on_status, SNAPSHOT_READER_QOS)
         self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
                                  qos.EPISODE_QOS)
         for i in range(n_robots):
@@ -55,6 +58,21 @@ class TeamMonitor(Node):
             return
         self.tables[robot] = (header, tables[0])
         self.table_counts[robot] += 1
+
+    def on_status(self, msg):
+        got = parse_status(msg.data)
+        if got is None:
+            self.dropped += 1
+            return
+        node, counts, final = got
+        self.status[node] = (counts, final)
+
+    def dropped_counts(self) -> dict:
+        """node -> its latest dropped-message counts."""
+        return {node: counts for node, (counts, _final) in sorted(self.status.items())}
+
+    def finals(self) -> int:
+        return sum(1 for _counts, final in self.status.values() if final)
 
     def steady_rate(self) -> float:
         """Box moves per second between the first and the last episode end."""

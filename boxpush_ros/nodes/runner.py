@@ -167,6 +167,9 @@ def spin_node(node_factory, argv, prog: str, description: str, executor_kind="ev
             return signals.exit_code(finite)
         raise
     finally:
+        report = getattr(node, "drop_report", None)
+        if report is not None and not report.closed:   # stopped before its end
+            print(f"{prog}: stopped; dropped: {report.close()}", file=sys.stderr, flush=True)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

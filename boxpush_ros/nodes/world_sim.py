@@ -37,9 +37,12 @@ from . import qos, scene
 from .ros_params import choice_parameter, declare_team_parameters, descriptor, \
     model_params_from_node
 from .runner import spin_node
+from .status import DropReport, dropped_text
 
 DESCRIPTION = "Simulation authority: box, obstacles, goal, lockstep episodes for the learners."
-TIMEOUT_RULES = ("wait", "skip")
+# on_timeout: only "wait". "skip" (apply a step without the missing robots) was removed:
+# its results silently differed from the reference results (issue 9 s2).
+TIMEOUT_RULES = ("wait",)
 
 
 def labelled_array(label: str, values) -> Float64MultiArray:
@@ -69,13 +72,17 @@ class WorldSimNode(Node):
         self.declare_parameter("step_timeout", 5.0, descriptor(
             "seconds to wait for a step's commands before the timeout rule", 0.001, 1e6))
         self.declare_parameter("on_timeout", "wait", descriptor(
-            "wait: keep waiting (and warn); skip: apply the step without the missing robots"))
+            "wait: keep waiting for a step's commands (and warn every step_timeout)"))
         self.declare_parameter("exit_when_done", True, descriptor("exit after the last trial"))
         self.declare_parameter("observers", 0, descriptor(
             "subscribers of the episode topic (monitors, recorders) to wait for before starting",
             0, 1000, integer=True))
         algorithm = declare_team_parameters(
             self, "base seed: trial k's layout and learning seeds derive from it")
+        if self.get_parameter("on_timeout").value == "skip":
+            raise ValueError("parameter 'on_timeout' = 'skip' was removed: a step without "
+                             "the missing robots' commands gives results that are not the "
+                             "reference results; use 'wait'")
         self.on_timeout = choice_parameter(self, "on_timeout", TIMEOUT_RULES)
         self.step_timeout = self.get_parameter("step_timeout").value
         self.declare_parameter("record", "", descriptor(
@@ -116,6 +123,7 @@ class WorldSimNode(Node):
             self._open_bag(self.get_parameter("record").value,
                            self.get_parameter("record_metadata").value)
         self._make_encoders()
+        self.drop_report = DropReport(self, self.dropped)
         self.timer = self.create_timer(min(0.05, self.step_timeout / 4), self.on_timer)
         self.publish_scene()
         self.get_logger().info(
@@ -177,21 +185,17 @@ class WorldSimNode(Node):
             return
         missing = self.world.missing()
         self.dropped["timeouts"] += 1
-        if self.on_timeout == "skip":
-            self.get_logger().warn(f"tick {self.world.tick}: no command from robot(s) {missing} "
-                                   f"after {waited:.1f} s: applying the step without them")
-            self.step_world(skip_missing=True)
-        else:
-            self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) {missing} "
-                                   f"({waited:.1f} s)", throttle_duration_sec=self.step_timeout)
-            self.last_publish = time.monotonic()
+        self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) {missing} "
+                               f"({waited:.1f} s); dropped so far: {dropped_text(self.dropped)}",
+                               throttle_duration_sec=self.step_timeout)
+        self.last_publish = time.monotonic()
 
     # --- stepping -----------------------------------------------------------------
-    def step_world(self, skip_missing=False):
-        self.world.step(self, skip_missing)   # publishes through the WorldSink methods
+    def step_world(self):
+        self.world.step(self)   # publishes through the WorldSink methods
         if self.world.done:
-            self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes"
-                                   + (f"; dropped {dict(self.dropped)}" if self.dropped else ""))
+            self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes; dropped: "
+                                   f"{self.drop_report.close()}")
             if self.exit_when_done and self.bag is not None:
                 self.create_timer(0.05, self._finish_recording)
                 self._finish_deadline = time.monotonic() + 5.0

@@ -23,6 +23,7 @@ SCENE_TOPIC = f"{NAMESPACE}/scene"              # visualization_msgs/MarkerArray
 BOX_POSE_TOPIC = f"{NAMESPACE}/box_pose"        # geometry_msgs/PoseStamped
 STEP_TOPIC = f"{NAMESPACE}/step"                # std_msgs/Float64MultiArray (STEP_FIELDS)
 EPISODE_TOPIC = f"{NAMESPACE}/episode"          # std_msgs/Float64MultiArray (EPISODE_FIELDS)
+STATUS_TOPIC = f"{NAMESPACE}/status"            # std_msgs/String: JSON, dropped-message counts
 WORLD_FRAME = "world"
 BOX_FRAME = "box"                               # the box, at its pose in world
 TF_TOPIC = "/tf"    # tf2_msgs/msg/TFMessage in bags, foxglove.FrameTransforms live (team/frames.py)
