@@ -31,6 +31,20 @@ from boxpush_ros.core.params import ModelParams  # noqa: E402
 from boxpush_ros.team import protocol as P  # noqa: E402
 
 
+def bench_bag(bag, algorithm, params, **record_kwargs):
+    """(bag directory, temporary directory or None): ``bag`` if it exists, else a team run
+    recorded there (or in a new temporary directory when ``bag`` is None)."""
+    tmp = None
+    if bag is None:
+        tmp = tempfile.mkdtemp(prefix="bench_bag_")
+        bag = os.path.join(tmp, algorithm)
+    if not os.path.exists(bag):
+        t0 = time.perf_counter()
+        record_team_bag(bag, params, algorithm, **record_kwargs)
+        print(f"built {bag} in {time.perf_counter() - t0:.1f} s")
+    return bag, tmp
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=100_000)
@@ -40,16 +54,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
 
-    tmp = None
-    bag = args.bag
-    if bag is None:
-        tmp = tempfile.mkdtemp(prefix="bench_bag_")
-        bag = os.path.join(tmp, args.algorithm)
-    if not os.path.exists(bag):
-        params = ModelParams(episodes=1000, max_iterations=2000)
-        t0 = time.perf_counter()
-        record_team_bag(bag, params, args.algorithm, trials=1000, max_ticks=args.steps)
-        print(f"built {bag} in {time.perf_counter() - t0:.1f} s")
+    bag, tmp = bench_bag(args.bag, args.algorithm, ModelParams(episodes=1000, max_iterations=2000),
+                         trials=1000, max_ticks=args.steps)
     size = sum(os.path.getsize(os.path.join(bag, f)) for f in os.listdir(bag))
     with BagReader(bag) as r:
         counts = {t.name: t.count for t in r.topics}

@@ -312,6 +312,72 @@ def _chunk_layout(mcap_file):
     return chunks, per_chunk
 
 
+# -- why a reader of our own (boxpush_ros/bag/reader.py's docstring) ---------------------
+
+def test_reason_recovery_a_killed_recorders_bag_reads_only_here(tmp_path):
+    """A writer killed mid-chunk, before its summary and metadata.yaml: rosbags refuses
+    the directory, mcap's reader stops at the cut record; BagReader returns every
+    complete chunk."""
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    path, f = _write_2000(tmp_path, "killed")
+    chunks, per_chunk = _chunk_layout(f)
+    k = len(chunks) // 2
+    with open(f, "r+b") as fh:
+        fh.truncate(chunks[k].chunk_start_offset + chunks[k].chunk_length // 2)
+    (path / "metadata.yaml").unlink()
+    with pytest.raises(Exception):
+        with Reader(path) as r:
+            list(r.messages())
+    try:
+        with open(f, "rb") as fh:
+            by_mcap = sum(1 for _ in make_reader(fh).iter_messages())
+    except Exception:  # noqa: BLE001 - the record cut off by the kill
+        by_mcap = None
+    with BagReader(path) as r:
+        got = list(r.messages())
+        assert r.recovered and r.truncated
+    assert len(got) == sum(per_chunk[:k])
+    assert by_mcap is None or by_mcap < len(got)
+
+
+def test_reason_speed_compares_like_for_like(bag, tmp_path):
+    """bench/bench_bag_readers.py times the same work: BagReader yields exactly what
+    mcap's reader does (topic, log time, bytes, in log-time order), here on two bags."""
+    from mcap.reader import make_reader
+
+    many_chunks, _ = _write_2000(tmp_path, "many")
+    for b in (bag, many_chunks):
+        f = next(b.glob("*.mcap"))
+        with open(f, "rb") as fh:
+            ref = [(c.topic, m.log_time, bytes(m.data))
+                   for _s, c, m in make_reader(fh).iter_messages(log_time_order=True)]
+        with BagReader(b) as r:
+            assert [(m.topic, m.log_time_ns, bytes(m.data)) for m in r.messages()] == ref
+        assert len(ref) >= 15
+
+
+def test_metadata_records_and_bag_info_of_a_bare_mcap(tmp_path):
+    """Public metadata access: the rosbag2 record the writer embeds, and the bag info a
+    bare .mcap carries without its metadata.yaml."""
+    import shutil
+
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    with BagWriter(tmp_path / "b", custom_data={"algorithm": "shared"}) as w:
+        w.add_topic("/n", "std_msgs/msg/String")
+        w.write("/n", serialize_message(String(data="x")), 10)
+    alone = tmp_path / "alone.mcap"
+    shutil.copy(next((tmp_path / "b").glob("*.mcap")), alone)
+    with BagReader(tmp_path / "b") as d, BagReader(alone) as r:
+        assert r.metadata is None and d.metadata is not None
+        assert [name for name, _v in r.iter_metadata()] == ["rosbag2"]
+        assert r.bag_info["relative_file_paths"] == d.metadata["relative_file_paths"]
+        assert r.custom_data == d.custom_data == {"algorithm": "shared"}
+
+
 @pytest.mark.parametrize("where", ["last_chunk", "middle_chunk", "summary"])
 def test_truncated_file_recovers_complete_chunks(tmp_path, where):
     path, f = _write_2000(tmp_path, f"cut_{where}")

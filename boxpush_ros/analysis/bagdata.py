@@ -162,35 +162,6 @@ def is_bag_path(path: str) -> bool:
     return False
 
 
-def _custom_data(reader: BagReader, path: str) -> dict:
-    info = reader.metadata
-    if info is None and os.path.isfile(path):
-        # a bare .mcap: its own rosbag2 metadata record, else the bag dir's metadata.yaml
-        for f in getattr(reader, "_files", []):
-            text = getattr(f, "metadata_records", {}).get("rosbag2", {}).get("serialized_metadata")
-            if text:
-                try:
-                    import yaml
-
-                    info = yaml.safe_load(text)["rosbag2_bagfile_information"]
-                except Exception:  # noqa: BLE001
-                    info = None
-        meta = os.path.join(os.path.dirname(os.path.abspath(path)), "metadata.yaml")
-        if info is None and os.path.isfile(meta):
-            try:
-                import yaml
-
-                with open(meta, encoding="utf-8") as fh:
-                    info = yaml.safe_load(fh)["rosbag2_bagfile_information"]
-                names = [os.path.basename(str(r)) for r in info.get("relative_file_paths") or []]
-                if os.path.basename(path) not in names:
-                    info = None
-            except Exception:  # noqa: BLE001
-                info = None
-    cd = (info or {}).get("custom_data") if isinstance(info, dict) else None
-    return {str(k): v for k, v in cd.items()} if isinstance(cd, dict) else {}
-
-
 def _params_from_custom(cd: dict, warnings: list, path: str) -> Optional[ModelParams]:
     raw = cd.get("params", cd.get("parameters"))
     if raw is None:
@@ -275,7 +246,7 @@ def _load(path: str) -> BagRun:
         for name in (P.STEP_TOPIC, P.EPISODE_TOPIC, *table_topics):
             if types.get(name) not in ("", FLOAT64_ARRAY):
                 raise BagError(f"{path}: topic {name} has type {types[name]}, expected {FLOAT64_ARRAY}")
-        custom = _custom_data(reader, path)
+        custom = reader.custom_data
         params = _params_from_custom(custom, warnings, path)
 
         step_blobs, step_times = [], []

@@ -10,8 +10,14 @@ No rclpy import at module level: rclpy is imported lazily, only by
         bag.write("/pose", cdr_bytes, log_time_ns)
 
     with BagReader("/tmp/run1") as bag:          # or a bare .mcap file
+        bag.topics, bag.message_count, bag.custom_data
         for topic, type_name, data, t_ns in bag.messages(["/pose"]):
             msg = deserialize(type_name, data)
+
+Writing: writer.py (bag directory, metadata.yaml) over mcap_writer.py (chunked MCAP).
+Reading: reader.py (``BagReader``; why a reader of our own is in its docstring) over
+bag_dir.py, mcap_file.py, mcap_index.py, mcap_recovery.py, mcap_format.py;
+messages.py deserialises.
 """
 
 from .errors import BagError, BagExistsError
@@ -24,7 +30,8 @@ from .metadata import (
     qos_profiles_from_yaml,
     qos_profiles_yaml,
 )
-from .reader import BagMessage, BagReader, TopicInfo, deserialize, get_message_class
+from .messages import deserialize, get_message_class
+from .reader import BagMessage, BagReader, TopicInfo
 from .schema import (
     MSG_SEPARATOR,
     full_message_definition,
