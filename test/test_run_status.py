@@ -75,3 +75,43 @@ def test_sigterm_stops_experiment_with_143_and_keeps_episodes(tmp_path, ros_env)
     # the children were stopped too (SIGINT from the launcher) and reported it
     for log in log_dir.glob("*.log"):
         assert "Traceback" not in log.read_text(errors="replace"), log
+
+
+def _stop_after(cmd, env, sig, wait_for=None, delay=0.0):
+    """Start ``cmd``, wait for ``wait_for`` on stderr (or ``delay`` s), send ``sig``."""
+    p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+    if wait_for:
+        line, end = "", time.monotonic() + 120
+        while wait_for not in line and time.monotonic() < end and p.poll() is None:
+            line = p.stderr.readline()
+        assert wait_for in line
+    time.sleep(delay)
+    assert p.poll() is None
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    return p.returncode, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_train_interrupted_exits_128_plus_signal(sig, tmp_path, ros_env):
+    rc, err = _stop_after([sys.executable, "-m", "boxpush_ros", "train", "--algorithm", "all",
+                           "--trials", "60", "--out", str(tmp_path / "t")], ros_env, sig,
+                          wait_for="episodes")   # its first progress line
+    assert rc == 128 + sig and "interrupted" in err and "Traceback" not in err, err[-1500:]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_replay_stopped_by_a_signal_exits_0(sig, tmp_path, ros_env):
+    """Ctrl-C is replay's normal stop (as for the recorder and the bridge)."""
+    from boxpush_ros.bag import BagWriter
+    from boxpush_ros.nodes import qos
+    from boxpush_ros.team import cdr
+    from boxpush_ros.team import protocol as P
+    enc = cdr.Float64ArrayEncoder(P.step_layout(1), P.step_length(1))
+    with BagWriter(str(tmp_path / "bag")) as bag:
+        bag.add_topic(P.STEP_TOPIC, "std_msgs/msg/Float64MultiArray", qos.STEP_QOS)
+        for k in range(60):       # one message a second: a minute of replay
+            bag.write(P.STEP_TOPIC, enc.encode([0.0] * P.step_length(1)), k * 10**9, k * 10**9)
+    rc, err = _stop_after([sys.executable, "-m", "boxpush_ros", "replay", str(tmp_path / "bag")],
+                          ros_env, sig, delay=8.0)
+    assert rc == 0 and "Traceback" not in err, err[-1500:]

@@ -91,7 +91,10 @@ def replay(argv=None) -> int:
 
     from ..nodes.discovery import apply_discovery_defaults
     apply_discovery_defaults(os.environ)
-    rclpy.init()
+    # no rclpy signal handlers: Ctrl-C / SIGTERM raise KeyboardInterrupt here (run_cli),
+    # between two publishes, and the replay closes cleanly with exit 0 (its normal stop)
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("replay")
     count = 0
     try:
