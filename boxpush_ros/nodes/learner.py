@@ -13,6 +13,7 @@ this node only moves messages.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 from geometry_msgs.msg import TwistStamped
@@ -21,6 +22,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
+from ..core.params import ModelParams
 from ..core.state import N_STATES
 from ..core.world import N_ACTIONS
 from ..team import cdr
@@ -28,8 +30,7 @@ from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from ..util import atomic_path
 from . import qos
-from .ros_params import declare_team_parameters, descriptor, model_params_from_node, \
-    output_file_parameter
+from .ros_params import NodeParam, output_file_parameter, read_config, team_parameters
 from .runner import spin_node
 from .status import DropReport
 
@@ -67,29 +68,41 @@ def load_checkpoint(path: str):
     return header, table
 
 
+PARAMETERS = (
+    NodeParam("robot_id", 0, "this robot's index (0-based)", 0, 2),
+    NodeParam("checkpoint", "", "file for the Q-table (.npz): loaded at start if it exists, "
+              "saved at each episode end"),
+    NodeParam("exit_when_done", True, "exit when the world is done"),
+    NodeParam("observers", 0, "subscribers of this robot's q_table (monitors, recorders) to "
+              "wait for before ready", 0, 1000),
+    NodeParam("delta_observers", 0, "subscribers of this robot's q_delta besides its peers "
+              "(recorders) to wait for before ready", 0, 1000),
+) + team_parameters("base seed, as given to world_sim")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The learner's parameters, read once (``PARAMETERS`` documents each)."""
+    robot_id: int
+    checkpoint: str
+    exit_when_done: bool
+    observers: int
+    delta_observers: int
+    algorithm: str
+    seed: int
+    params: ModelParams
+
+
 class LearnerNode(Node):
     def __init__(self, name: str = "learner", **node_kwargs):
         super().__init__(name, **node_kwargs)
-        self.declare_parameter("robot_id", 0, descriptor("this robot's index (0-based)", 0, 2,
-                                                         integer=True))
-        self.declare_parameter("checkpoint", "", descriptor(
-            "file for the Q-table (.npz): loaded at start if it exists, saved at each episode end"))
-        self.declare_parameter("exit_when_done", True, descriptor("exit when the world is done"))
-        self.declare_parameter("observers", 0, descriptor(
-            "subscribers of this robot's q_table (monitors, recorders) to wait for before ready",
-            0, 1000, integer=True))
-        self.declare_parameter("delta_observers", 0, descriptor(
-            "subscribers of this robot's q_delta besides its peers (recorders) to wait for "
-            "before ready", 0, 1000, integer=True))
-        algorithm = declare_team_parameters(self, "base seed, as given to world_sim")
-        self.robot_id = self.get_parameter("robot_id").value
-        self.core = LearnerCore(model_params_from_node(self), algorithm, self.robot_id,
-                                self.get_parameter("seed").value)
-        self.checkpoint = output_file_parameter(self, "checkpoint")
-        self.exit_when_done = self.get_parameter("exit_when_done").value
-        if self.checkpoint and os.path.exists(self.checkpoint):
-            self.core.restore(*load_checkpoint(self.checkpoint))
-            self.get_logger().info(f"restored Q-table from {self.checkpoint} (trial "
+        self.config = cfg = read_config(self, LearnerConfig, PARAMETERS)
+        self.robot_id = cfg.robot_id
+        self.core = LearnerCore(cfg.params, cfg.algorithm, cfg.robot_id, cfg.seed)
+        output_file_parameter(self, "checkpoint")   # its folder exists and is writable
+        if cfg.checkpoint and os.path.exists(cfg.checkpoint):
+            self.core.restore(*load_checkpoint(cfg.checkpoint))
+            self.get_logger().info(f"restored Q-table from {cfg.checkpoint} (trial "
                                    f"{self.core.trial}, episode {self.core.episode})")
         self.finished = Future()
         self.ready_sent = False
@@ -97,7 +110,18 @@ class LearnerNode(Node):
         n = self.core.spec.n_robots
         self.peers = [j for j in range(n) if j != self.robot_id] \
             if (self.core.shared or self.core.spec.cooperative) else []
+        self._create_publishers()
+        self._create_subscriptions()
+        # Reused for every send: building rclpy messages costs more than sending them.
+        self.cmd_msg = TwistStamped()
+        self.cmd_msg.header.frame_id = P.robot_frame(self.robot_id)
+        self.delta_encoder = cdr.Float64ArrayEncoder(P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
+        self.ready_timer = self.create_timer(0.02, self.check_ready)
+        self.drop_report = DropReport(self, self.core.dropped)
+        self.get_logger().info(f"robot {self.robot_id} ({cfg.algorithm}) waiting for the world "
+                               "and its peers")
 
+    def _create_publishers(self):
         me = self.robot_id
         self.cmd_pub = self.create_publisher(TwistStamped, P.robot_topic(me, "cmd"), qos.STEP_QOS)
         self.delta_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_delta"),
@@ -105,6 +129,8 @@ class LearnerNode(Node):
         self.table_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_table"),
                                                qos.LATCHED_QOS)
         self.ready_pub = self.create_publisher(Header, P.robot_topic(me, "ready"), qos.LATCHED_QOS)
+
+    def _create_subscriptions(self):
         # Step records and peers' deltas arrive raw (CDR bytes) and are read with
         # team.cdr: an rclpy message object per delivery would cost more than the logic.
         self.world_subs = [self.create_subscription(
@@ -113,16 +139,9 @@ class LearnerNode(Node):
             Float64MultiArray, P.robot_topic(j, "q_delta"),
             lambda data, j=j: self.on_delta(j, data), qos.STEP_QOS, raw=True) for j in self.peers]
         # A restarted learner takes its own last snapshot; a shared replica a peer's.
-        for j in ([me] + (self.peers if self.core.shared else [])):
+        for j in ([self.robot_id] + (self.peers if self.core.shared else [])):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
                                      lambda msg, j=j: self.on_table(j, msg), qos.LATCHED_QOS)
-        # Reused for every send: building rclpy messages costs more than sending them.
-        self.cmd_msg = TwistStamped()
-        self.cmd_msg.header.frame_id = P.robot_frame(me)
-        self.delta_encoder = cdr.Float64ArrayEncoder(P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
-        self.ready_timer = self.create_timer(0.02, self.check_ready)
-        self.drop_report = DropReport(self, self.core.dropped)
-        self.get_logger().info(f"robot {me} ({algorithm}) waiting for the world and its peers")
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
     def check_ready(self):
@@ -130,11 +149,11 @@ class LearnerNode(Node):
             return
         # q_table readers: this learner itself, shared peers, and the observers.
         table_readers = 1 + (len(self.peers) if self.core.shared else 0) \
-            + self.get_parameter("observers").value
+            + self.config.observers
         matched = (all(s.get_publisher_count() >= 1 for s in self.world_subs)
                    and self.cmd_pub.get_subscription_count() >= 1
                    and self.delta_pub.get_subscription_count()
-                   >= len(self.peers) + self.get_parameter("delta_observers").value
+                   >= len(self.peers) + self.config.delta_observers
                    and all(s.get_publisher_count() >= 1 for s in self.peer_subs)
                    and self.table_pub.get_subscription_count() >= table_readers)
         if matched:
@@ -197,17 +216,16 @@ class LearnerNode(Node):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),
                                       out.tables[0])
-                if self.checkpoint:
-                    save_checkpoint(self.checkpoint, out.header, out.tables[0])
+                if self.config.checkpoint:
+                    save_checkpoint(self.config.checkpoint, out.header, out.tables[0])
         if self.core.done and not self.drop_report.closed:
             self.get_logger().info(f"robot {self.robot_id} done; dropped: "
                                    f"{self.drop_report.close()}")
         if self.core.done and not self.finished.done():
-            if self.exit_when_done:
+            if self.config.exit_when_done:
                 self.table_pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
 
 
 def main(argv=None) -> int:
-    return spin_node(LearnerNode, argv, "learner", DESCRIPTION,
-                     os.environ.get("BOXPUSH_EXECUTOR", "events"))
+    return spin_node(LearnerNode, argv, "learner", DESCRIPTION, PARAMETERS)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 
 from rclpy.node import Node
 from rclpy.task import Future
@@ -25,64 +26,88 @@ from ..bag import BagError, BagWriter, get_message_class
 from ..team import cdr
 from ..team import protocol as P
 from . import qos
-from .ros_params import descriptor
+from .ros_params import NodeParam, read_config
 from .runner import spin_node
 
 DESCRIPTION = "Record the boxpush topics of a team run into a rosbag2-compatible MCAP bag."
 
 
-class RecorderNode(Node):
-    def __init__(self, name: str = "recorder", **node_kwargs):
-        super().__init__(name, **node_kwargs)
-        self.declare_parameter("output", "", descriptor("bag directory to create (required)"))
-        self.declare_parameter("robots", 3, descriptor("robots of the team", 1, 3, integer=True))
-        self.declare_parameter("topics", [""], descriptor(
-            "topics to record (default: every boxpush topic of the team)"))
-        self.declare_parameter("compression", "zstd", descriptor("MCAP chunk compression: "
-                                                                 "zstd, lz4 or none"))
-        self.declare_parameter("chunk_size", 768 * 1024, descriptor(
-            "MCAP chunk size in bytes (smaller: less lost if the recorder is killed)",
-            1024, 64 * 1024 * 1024, integer=True))
-        self.declare_parameter("metadata", "{}", descriptor(
-            "JSON object stored in the bag's custom_data (e.g. algorithm, parameters)"))
-        self.declare_parameter("exit_when_done", True, descriptor(
-            "close the bag and exit after the world's 'done' record"))
-        output = self.get_parameter("output").value
-        if not output:
-            raise ValueError("parameter 'output' (the bag directory) is required")
-        available = P.team_topics(self.get_parameter("robots").value)
-        wanted = [t for t in self.get_parameter("topics").value if t] or list(available)
+PARAMETERS = (
+    NodeParam("output", "", "bag directory to create (required)"),
+    NodeParam("robots", 3, "robots of the team", 1, 3),
+    NodeParam("topics", [""], "topics to record (default: every boxpush topic of the team)"),
+    NodeParam("compression", "zstd", "MCAP chunk compression: zstd, lz4 or none"),
+    NodeParam("chunk_size", 768 * 1024, "MCAP chunk size in bytes (smaller: less lost if the "
+              "recorder is killed)", 1024, 64 * 1024 * 1024),
+    NodeParam("metadata", "{}", "JSON object stored in the bag's custom_data (e.g. algorithm, "
+              "parameters)"),
+    NodeParam("exit_when_done", True, "close the bag and exit after the world's 'done' record"),
+)
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """The recorder's parameters, read once (``PARAMETERS`` documents each)."""
+    output: str
+    robots: int
+    topics: list
+    compression: str
+    chunk_size: int
+    metadata: str
+    exit_when_done: bool
+
+    def wanted_topics(self) -> dict:
+        """topic -> (type, QoS profile name) of the topics to record."""
+        available = P.team_topics(self.robots)
+        wanted = [t for t in self.topics if t] or list(available)
         unknown = [t for t in wanted if t not in available]
         if unknown:
             raise ValueError(f"parameter 'topics': not a boxpush topic: {', '.join(unknown)}")
+        return {t: available[t] for t in wanted}
+
+    def custom_data(self) -> dict:
         try:
-            custom = json.loads(self.get_parameter("metadata").value)
+            custom = json.loads(self.metadata)
             if not isinstance(custom, dict):
                 raise ValueError
         except ValueError:
             raise ValueError("parameter 'metadata' must be a JSON object") from None
-        try:
-            self.bag = BagWriter(output, compression=self.get_parameter("compression").value,
-                                 chunk_size=self.get_parameter("chunk_size").value,
-                                 custom_data={k: v if isinstance(v, str) else json.dumps(v)
-                                              for k, v in custom.items()})
-        except (BagError, OSError) as e:
-            raise ValueError(f"parameter 'output': {e}") from None
-        self.exit_when_done = self.get_parameter("exit_when_done").value
+        return {k: v if isinstance(v, str) else json.dumps(v) for k, v in custom.items()}
+
+
+class RecorderNode(Node):
+    def __init__(self, name: str = "recorder", **node_kwargs):
+        super().__init__(name, **node_kwargs)
+        self.config = cfg = read_config(self, RecorderConfig, PARAMETERS)
+        if not cfg.output:
+            raise ValueError("parameter 'output' (the bag directory) is required")
+        wanted = cfg.wanted_topics()
+        self.bag = self._open_bag(cfg)
+        self.exit_when_done = cfg.exit_when_done
         self.finished = Future()
         self.count = 0
         self.subs = []
         self.deferred = []
-        for topic in wanted:
-            type_name, qos_name = available[topic]
+        self._create_subscriptions(wanted)
+        self.ready_timer = self.create_timer(0.02, self.subscribe_deferred)
+        self.get_logger().info(f"recording {len(wanted)} topics to {cfg.output}")
+
+    @staticmethod
+    def _open_bag(cfg) -> BagWriter:
+        try:
+            return BagWriter(cfg.output, compression=cfg.compression, chunk_size=cfg.chunk_size,
+                             custom_data=cfg.custom_data())
+        except (BagError, OSError) as e:
+            raise ValueError(f"parameter 'output': {e}") from None
+
+    def _create_subscriptions(self, wanted: dict):
+        for topic, (type_name, qos_name) in wanted.items():
             profile = getattr(qos, qos_name)
             self.bag.add_topic(topic, type_name, profile)
             if topic == P.EPISODE_TOPIC:
                 self.deferred.append((topic, type_name, profile))
             else:
                 self._subscribe(topic, type_name, profile)
-        self.ready_timer = self.create_timer(0.02, self.subscribe_deferred)
-        self.get_logger().info(f"recording {len(wanted)} topics to {output}")
 
     def _subscribe(self, topic, type_name, profile):
         record = self.on_step if topic == P.STEP_TOPIC else self.record(topic)
@@ -143,4 +168,4 @@ def _step_done(data: bytes) -> bool:
 
 def main(argv=None) -> int:
     # Ctrl-C / SIGTERM is the recorder's normal stop (as ros2 bag record): exit 0
-    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION, finite=False)
+    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION, PARAMETERS, finite=False)

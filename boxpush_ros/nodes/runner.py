@@ -29,7 +29,7 @@ def _in_main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def make_executor(kind: str = "events", context=None):
+def make_executor(kind: str = "events", context=None):  # kind: one of EXECUTORS
     """EventsExecutor (about twice as fast on lockstep traffic) or SingleThreadedExecutor."""
     if kind == "events":
         from rclpy.experimental.events_executor import EventsExecutor
@@ -39,17 +39,26 @@ def make_executor(kind: str = "events", context=None):
     raise ValueError(f"unknown executor '{kind}' (allowed: events, single)")
 
 
-def help_requested(argv, prog: str, description: str) -> bool:
-    """Print usage for --help without starting ROS (node options are ROS parameters)."""
-    user = argv[: argv.index("--ros-args")] if "--ros-args" in argv else argv
-    if "-h" in user or "--help" in user:
-        parser = argparse.ArgumentParser(
-            prog=prog, description=description,
-            epilog="Parameters are ROS 2 parameters: --ros-args -p name:=value, or "
-                   "--ros-args --params-file config/paper.yaml. See msg_docs/.")
-        parser.print_help()
-        return True
-    return False
+EXECUTORS = ("events", "single")
+
+
+def node_arguments(argv, prog: str, description: str, params=(), executor="events"):
+    """Parse the options before ``--ros-args``: ``--executor`` and ``--help`` (which
+    lists the node's parameters without starting ROS).  Returns (executor, ROS args);
+    raises SystemExit (0 after --help, 2 on a bad option)."""
+    argv = list(argv)
+    cut = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    from .ros_params import parameters_help
+    parser = argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(parameters_help(params) + "\n\n" if params else "")
+        + "Node options are ROS 2 parameters (see msg_docs/ and docs/ROS.md).")
+    parser.add_argument("--executor", choices=EXECUTORS, default=executor,
+                        help=f"rclpy executor: events (EventsExecutor, about twice as fast on "
+                             f"lockstep traffic) or single (SingleThreadedExecutor); "
+                             f"default {executor}")
+    args = parser.parse_args(argv[:cut])
+    return args.executor, argv[cut:]
 
 
 def params_file_error(argv) -> str | None:
@@ -116,16 +125,19 @@ class _Signals:
         return 128 + self.received if finite and self.received else 0
 
 
-def spin_node(node_factory, argv, prog: str, description: str, executor_kind="events",
+def spin_node(node_factory, argv, prog: str, description: str, params=(), executor="events",
               finite: bool = True) -> int:
     """Run one node until it reports finished (``node.finished`` future) or is stopped.
 
-    ``finite``: the node's run has an end (world_sim, learner), so Ctrl-C / SIGTERM
-    before it is an error, exit 130 / 143 after the clean close; otherwise (recorder)
-    a signal is the normal stop, exit 0."""
+    ``params`` (NodeParam entries) are what ``--help`` lists; ``executor`` is the default
+    of the ``--executor`` option.  ``finite``: the node's run has an end (world_sim,
+    learner), so Ctrl-C / SIGTERM before it is an error, exit 130 / 143 after the clean
+    close; otherwise (recorder) a signal is the normal stop, exit 0."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if help_requested(argv, prog, description):
-        return 0
+    try:
+        executor_kind, argv = node_arguments(argv, prog, description, params, executor)
+    except SystemExit as e:
+        return int(e.code or 0)
     problem = params_file_error(argv)
     if problem:
         print(f"{prog}: error: {problem}", file=sys.stderr)

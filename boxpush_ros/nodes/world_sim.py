@@ -14,9 +14,9 @@ from __future__ import annotations
 import array
 import json
 import math
-import os
 import time
 from collections import Counter
+from dataclasses import dataclass
 
 from geometry_msgs.msg import PoseStamped, TwistStamped
 from rclpy.duration import Duration
@@ -29,13 +29,13 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
 from ..bag import BagError, BagWriter
+from ..core.params import ModelParams
 from ..core.state import N_SECTORS
 from ..team import cdr, frames
 from ..team import protocol as P
 from ..team.world_sim import WorldSim
 from . import qos, scene
-from .ros_params import choice_parameter, declare_team_parameters, descriptor, \
-    model_params_from_node
+from .ros_params import NodeParam, read_config, team_parameters
 from .runner import spin_node
 from .status import DropReport, dropped_text
 
@@ -61,56 +61,83 @@ def step_message(n_robots: int) -> Float64MultiArray:
     return msg
 
 
+PARAMETERS = (
+    NodeParam("trials", 1, "trials to run", 1, 100000),
+    NodeParam("first_trial", 0, "index of the first trial", 0, 10**6),
+    NodeParam("tick_period", 0.1, "simulated seconds per tick (one observation)", 1e-6, 3600.0),
+    NodeParam("step_timeout", 5.0,
+              "seconds to wait for a step's commands before the timeout rule", 0.001, 1e6),
+    NodeParam("on_timeout", "wait", "wait: keep waiting for a step's commands (and warn every "
+              "step_timeout)", choices=TIMEOUT_RULES,
+              removed=(("skip", "a step without the missing robots' commands gives results "
+                        "that are not the reference results; use 'wait'"),)),
+    NodeParam("exit_when_done", True, "exit after the last trial"),
+    NodeParam("observers", 0, "subscribers of the episode topic (monitors, recorders) to wait "
+              "for before starting", 0, 1000),
+    NodeParam("record", "", "bag directory: the world records the run itself (its own topics "
+              "as published, the learners' through subscriptions); '' = off"),
+    NodeParam("record_metadata", "{}", "JSON object stored in the bag's custom_data"),
+) + team_parameters("base seed: trial k's layout and learning seeds derive from it")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """world_sim's parameters, read once (``PARAMETERS`` documents each)."""
+    trials: int
+    first_trial: int
+    tick_period: float
+    step_timeout: float
+    on_timeout: str
+    exit_when_done: bool
+    observers: int
+    record: str
+    record_metadata: str
+    algorithm: str
+    seed: int
+    params: ModelParams
+
+    @property
+    def tick_ns(self) -> int:
+        return max(int(round(self.tick_period * 1e9)), 1)
+
+
 class WorldSimNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("world_sim", **node_kwargs)
-        self.declare_parameter("trials", 1, descriptor("trials to run", 1, 100000, integer=True))
-        self.declare_parameter("first_trial", 0, descriptor("index of the first trial", 0, 10**6,
-                                                            integer=True))
-        self.declare_parameter("tick_period", 0.1, descriptor(
-            "simulated seconds per tick (one observation)", 1e-6, 3600.0))
-        self.declare_parameter("step_timeout", 5.0, descriptor(
-            "seconds to wait for a step's commands before the timeout rule", 0.001, 1e6))
-        self.declare_parameter("on_timeout", "wait", descriptor(
-            "wait: keep waiting for a step's commands (and warn every step_timeout)"))
-        self.declare_parameter("exit_when_done", True, descriptor("exit after the last trial"))
-        self.declare_parameter("observers", 0, descriptor(
-            "subscribers of the episode topic (monitors, recorders) to wait for before starting",
-            0, 1000, integer=True))
-        algorithm = declare_team_parameters(
-            self, "base seed: trial k's layout and learning seeds derive from it")
-        if self.get_parameter("on_timeout").value == "skip":
-            raise ValueError("parameter 'on_timeout' = 'skip' was removed: a step without "
-                             "the missing robots' commands gives results that are not the "
-                             "reference results; use 'wait'")
-        self.on_timeout = choice_parameter(self, "on_timeout", TIMEOUT_RULES)
-        self.step_timeout = self.get_parameter("step_timeout").value
-        self.declare_parameter("record", "", descriptor(
-            "bag directory: the world records the run itself (its own topics as published, "
-            "the learners' through subscriptions); '' = off"))
-        self.declare_parameter("record_metadata", "{}", descriptor(
-            "JSON object stored in the bag's custom_data"))
-        self.exit_when_done = self.get_parameter("exit_when_done").value
-        self.observers = self.get_parameter("observers").value
-        params = model_params_from_node(self)
-        tick_ns = int(round(self.get_parameter("tick_period").value * 1e9))
-        self.world = WorldSim(params, algorithm, trials=self.get_parameter("trials").value,
-                              first_trial=self.get_parameter("first_trial").value,
-                              base_seed=self.get_parameter("seed").value, tick_ns=max(tick_ns, 1))
+        self.config = cfg = read_config(self, WorldConfig, PARAMETERS)
+        self.world = WorldSim(cfg.params, cfg.algorithm, trials=cfg.trials,
+                              first_trial=cfg.first_trial, base_seed=cfg.seed,
+                              tick_ns=cfg.tick_ns)
         self.n_robots = self.world.spec.n_robots
         self.dropped = Counter()
         self.finished = Future()
         self.started = False
         self.ready_robots = set()
         self.last_publish = time.monotonic()
+        self._create_publishers()
+        self._create_subscriptions()
+        self.bag = None
+        if cfg.record:
+            self._open_bag(cfg.record, cfg.record_metadata)
+        self._make_encoders()
+        self.drop_report = DropReport(self, self.dropped)
+        self.timer = self.create_timer(min(0.05, cfg.step_timeout / 4), self.on_timer)
+        self.publish_scene()
+        self.get_logger().info(
+            f"{cfg.algorithm}: {self.n_robots} robot(s), trials {cfg.first_trial}.."
+            f"{cfg.first_trial + cfg.trials - 1}, waiting for learners")
 
+    def _create_publishers(self):
         self.clock_pub = self.create_publisher(Clock, P.CLOCK_TOPIC, qos.CLOCK_QOS)
         self.pose_pub = self.create_publisher(PoseStamped, P.BOX_POSE_TOPIC, qos.STEP_QOS)
         self.step_pub = self.create_publisher(Float64MultiArray, P.STEP_TOPIC, qos.STEP_QOS)
-        self.episode_pub = self.create_publisher(Float64MultiArray, P.EPISODE_TOPIC, qos.EPISODE_QOS)
+        self.episode_pub = self.create_publisher(Float64MultiArray, P.EPISODE_TOPIC,
+                                                 qos.EPISODE_QOS)
         self.scene_pub = self.create_publisher(MarkerArray, P.SCENE_TOPIC, qos.LATCHED_QOS)
         self.scan_pubs = [self.create_publisher(LaserScan, P.robot_topic(i, "scan"), qos.STEP_QOS)
                           for i in range(self.n_robots)]
+
+    def _create_subscriptions(self):
         for i in range(self.n_robots):
             # raw: the command's four fields are read from its CDR bytes (team.cdr)
             self.create_subscription(TwistStamped, P.robot_topic(i, "cmd"),
@@ -118,17 +145,6 @@ class WorldSimNode(Node):
                                      raw=True)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
                                      lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
-        self.bag = None
-        if self.get_parameter("record").value:
-            self._open_bag(self.get_parameter("record").value,
-                           self.get_parameter("record_metadata").value)
-        self._make_encoders()
-        self.drop_report = DropReport(self, self.dropped)
-        self.timer = self.create_timer(min(0.05, self.step_timeout / 4), self.on_timer)
-        self.publish_scene()
-        self.get_logger().info(
-            f"{algorithm}: {self.n_robots} robot(s), trials {self.world.first_trial}.."
-            f"{self.world.first_trial + self.world.trials - 1}, waiting for learners")
 
     # --- callbacks ----------------------------------------------------------------
     def on_ready(self, robot: int, msg: Header):
@@ -144,7 +160,7 @@ class WorldSimNode(Node):
         if self.started or len(self.ready_robots) < self.n_robots:
             return
         if (self.step_pub.get_subscription_count() < self.n_robots
-                or self.episode_pub.get_subscription_count() < self.observers):
+                or self.episode_pub.get_subscription_count() < self.config.observers):
             return
         self.started = True
         self.get_logger().info("all learners ready: starting")
@@ -181,13 +197,13 @@ class WorldSimNode(Node):
         if self.world.done or self.world.over:
             return
         waited = time.monotonic() - self.last_publish
-        if waited < self.step_timeout:
+        if waited < self.config.step_timeout:
             return
         missing = self.world.missing()
         self.dropped["timeouts"] += 1
         self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) {missing} "
                                f"({waited:.1f} s); dropped so far: {dropped_text(self.dropped)}",
-                               throttle_duration_sec=self.step_timeout)
+                               throttle_duration_sec=self.config.step_timeout)
         self.last_publish = time.monotonic()
 
     # --- stepping -----------------------------------------------------------------
@@ -196,10 +212,10 @@ class WorldSimNode(Node):
         if self.world.done:
             self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes; dropped: "
                                    f"{self.drop_report.close()}")
-            if self.exit_when_done and self.bag is not None:
+            if self.config.exit_when_done and self.bag is not None:
                 self.create_timer(0.05, self._finish_recording)
                 self._finish_deadline = time.monotonic() + 5.0
-            elif self.exit_when_done:
+            elif self.config.exit_when_done:
                 # Reliable delivery completes after publish() returns: let the last
                 # summaries and the 'done' record reach every reader before exiting.
                 for pub in (self.episode_pub, self.step_pub):
@@ -324,5 +340,4 @@ class WorldSimNode(Node):
 
 
 def main(argv=None) -> int:
-    return spin_node(WorldSimNode, argv, "world_sim", DESCRIPTION,
-                     os.environ.get("BOXPUSH_EXECUTOR", "events"))
+    return spin_node(WorldSimNode, argv, "world_sim", DESCRIPTION, PARAMETERS)
