@@ -5,7 +5,8 @@ import importlib
 
 import pytest
 
-NODES = {"world_sim": "WorldSimNode", "learner": "LearnerNode", "recorder": "RecorderNode"}
+NODES = {"world_sim": "WorldSimNode", "learner": "LearnerNode", "recorder": "RecorderNode",
+         "foxglove_bridge": "FoxgloveBridgeNode"}
 
 
 def help_text(name, capsys):
@@ -53,14 +54,14 @@ def test_help_lists_exactly_what_the_nodes_declare(ros_env, tmp_path, monkeypatc
     try:
         for name, cls_name in NODES.items():
             module = importlib.import_module(f"boxpush_ros.nodes.{name}")
-            overrides = [Parameter("output", value=str(tmp_path / "bag"))] \
-                if name == "recorder" else []
+            overrides = {"recorder": [Parameter("output", value=str(tmp_path / "bag"))],
+                         "foxglove_bridge": [Parameter("port", value=0)]}.get(name, [])
             node = getattr(module, cls_name)(context=context, parameter_overrides=overrides)
             try:
                 declared = set(node._parameters) - {"use_sim_time", "start_type_description_service"}
                 assert declared == {p.name for p in module.PARAMETERS}, name
                 for p in module.PARAMETERS:
-                    if p.name not in ("output",):
+                    if p.name not in ("output", "port"):
                         assert node.get_parameter(p.name).value == p.default, p.name
                     assert node.describe_parameter(p.name).description == p.doc
             finally:

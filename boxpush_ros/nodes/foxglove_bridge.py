@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import queue
 import struct
+from dataclasses import dataclass
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -28,9 +29,10 @@ from rclpy.task import Future
 
 from ..bag import get_message_class
 from ..bag.schema import full_message_definition
+from ..core.params import ModelParams
 from ..team import cdr, frames
 from ..team import protocol as P
-from .ros_params import declare_model_parameters, descriptor, model_params_from_node
+from .ros_params import NodeParam, model_parameters, read_config
 from .runner import spin_node
 
 DESCRIPTION = ("Serve the ROS topics (and /tf: world -> box -> robot_<i>) to Foxglove over "
@@ -70,24 +72,35 @@ def reader_qos(publishers) -> QoSProfile:
                       else DurabilityPolicy.VOLATILE)
 
 
+PARAMETERS = (
+    NodeParam("port", 8765, "WebSocket port (0: any free port, logged)", 0, 65535),
+    NodeParam("host", "127.0.0.1", "address to listen on (0.0.0.0: every interface)"),
+    NodeParam("discovery_period", 1.0,
+              "seconds between looks at the ROS graph for new or gone topics", 0.05, 60.0),
+) + model_parameters()      # single_contact / team_contacts for /tf
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """The bridge's parameters, read once (``PARAMETERS`` documents each)."""
+    port: int
+    host: str
+    discovery_period: float
+    params: ModelParams
+
+
 class FoxgloveBridgeNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("foxglove_bridge", **node_kwargs)
-        self.declare_parameter("port", 8765, descriptor(
-            "WebSocket port (0: any free port, logged)", 0, 65535, integer=True))
-        self.declare_parameter("host", "127.0.0.1", descriptor(
-            "address to listen on (0.0.0.0: every interface)"))
-        self.declare_parameter("discovery_period", 1.0, descriptor(
-            "seconds between looks at the ROS graph for new or gone topics", 0.05, 60.0))
-        declare_model_parameters(self)      # single_contact / team_contacts for /tf
-        self.params = model_params_from_node(self)
+        self.config = read_config(self, BridgeConfig, PARAMETERS)
+        self.params = self.config.params
         import foxglove
         from foxglove.channels import FrameTransformsChannel
         from foxglove.websocket import Capability
         self.foxglove = foxglove
         self.fg_context = foxglove.Context()
         self.events = queue.SimpleQueue()
-        host, port = self.get_parameter("host").value, self.get_parameter("port").value
+        host, port = self.config.host, self.config.port
         try:
             self.server = foxglove.start_server(
                 name="boxpush_ros", host=host, port=port, context=self.fg_context,
@@ -104,7 +117,7 @@ class FoxgloveBridgeNode(Node):
         self.sent_time = -1
         self.n_robots = None
         self.tf_channel = FrameTransformsChannel(P.TF_TOPIC, context=self.fg_context)
-        self.create_timer(self.get_parameter("discovery_period").value, self.discover)
+        self.create_timer(self.config.discovery_period, self.discover)
         self.create_timer(0.05, self.on_timer)
         self.discover()
         self.get_logger().info(f"Foxglove WebSocket server on ws://{host}:{self.server.port} "
@@ -247,5 +260,6 @@ class FoxgloveBridgeNode(Node):
 
 
 def main(argv=None) -> int:
-    return spin_node(FoxgloveBridgeNode, argv, "foxglove_bridge", DESCRIPTION, "events",
-                     finite=False)      # Ctrl-C is its normal stop: exit 0
+    # Ctrl-C / SIGTERM is the bridge's normal stop: exit 0 (as the recorder)
+    return spin_node(FoxgloveBridgeNode, argv, "foxglove_bridge", DESCRIPTION,
+                     params=PARAMETERS, finite=False)

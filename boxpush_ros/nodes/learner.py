@@ -228,4 +228,4 @@ class LearnerNode(Node):
 
 
 def main(argv=None) -> int:
-    return spin_node(LearnerNode, argv, "learner", DESCRIPTION, PARAMETERS)
+    return spin_node(LearnerNode, argv, "learner", DESCRIPTION, params=PARAMETERS)

@@ -168,4 +168,4 @@ def _step_done(data: bytes) -> bool:
 
 def main(argv=None) -> int:
     # Ctrl-C / SIGTERM is the recorder's normal stop (as ros2 bag record): exit 0
-    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION, PARAMETERS, finite=False)
+    return spin_node(RecorderNode, argv, "recorder", DESCRIPTION, params=PARAMETERS, finite=False)

@@ -125,8 +125,8 @@ class _Signals:
         return 128 + self.received if finite and self.received else 0
 
 
-def spin_node(node_factory, argv, prog: str, description: str, params=(), executor="events",
-              finite: bool = True) -> int:
+def spin_node(node_factory, argv, prog: str, description: str, executor="events", *,
+              params=(), finite: bool = True) -> int:
     """Run one node until it reports finished (``node.finished`` future) or is stopped.
 
     ``params`` (NodeParam entries) are what ``--help`` lists; ``executor`` is the default
@@ -153,14 +153,20 @@ def spin_node(node_factory, argv, prog: str, description: str, params=(), execut
         print(f"{prog}: error: {rcl_error_line(e)}", file=sys.stderr)
         return 2
     node = None
+    if signals:
+        # from here a signal is recorded, not raised: raised inside the node's __init__
+        # it would lose the node (and, for the recorder, leave its bag unclosed)
+        signals.spinning = True
     try:
         try:
             node = node_factory()
         except PARAMETER_ERRORS as e:
+            if signals and signals.received:
+                return signals.exit_code(finite)
             print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
             return 2
-        if signals:
-            signals.spinning = True
+        if signals and signals.received:
+            return signals.exit_code(finite)
         executor = make_executor(executor_kind)
         executor.add_node(node)
         # EventsExecutor busy-waits without ever running callbacks when
@@ -175,7 +181,8 @@ def spin_node(node_factory, argv, prog: str, description: str, params=(), execut
     except Exception:  # noqa: BLE001
         # a callback that was publishing when Ctrl-C / SIGTERM shut the context down
         # ("publisher's context is invalid"): that is the signal's stop, not a crash
-        if signals and signals.received and not rclpy.ok():
+        # (rclpy's handler shuts the context down before ours runs: ask rclpy.ok() first)
+        if signals and not rclpy.ok() and signals.received:
             return signals.exit_code(finite)
         raise
     finally:

@@ -340,4 +340,4 @@ class WorldSimNode(Node):
 
 
 def main(argv=None) -> int:
-    return spin_node(WorldSimNode, argv, "world_sim", DESCRIPTION, PARAMETERS)
+    return spin_node(WorldSimNode, argv, "world_sim", DESCRIPTION, params=PARAMETERS)
