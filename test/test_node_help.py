@@ -30,7 +30,7 @@ def test_help_lists_every_parameter_with_default_and_description(name, capsys):
 def test_help_shows_concrete_defaults_ranges_and_choices(capsys):
     out, _ = help_text("world_sim", capsys)
     assert "step_timeout (float, default 5; range [0.001, 1000000]): seconds to wait" in out
-    assert "on_timeout (string, default 'wait'; one of wait, skip)" in out
+    assert "on_timeout (string, default 'wait'; one of wait)" in out
     assert "alpha (float, default 0.3; range (0, 1]): learning rate (paper)" in out
     out, _ = help_text("recorder", capsys)
     assert "chunk_size (int, default 786432; range [1024, 67108864])" in out
