@@ -13,6 +13,12 @@ byte-identical are parsed in one numpy pass; anything else goes through rclpy's
 deserializer, and ``np.asarray(msg.data)`` (array.array -> numpy, a buffer copy).
 Anything that is not a readable boxpush bag raises :class:`BagError` (a
 ValueError) with one line naming the path.
+
+The records are typed: the step records are a numpy structured array
+(:class:`StepRecords`, one float64 field per ``protocol.STEP_FIELDS`` name: ``rec["x"]``)
+and the episode summaries one of ``EPISODE_FIELDS`` (``EPISODE_DTYPE``), so columns are
+named where they are used.  ``load_bag`` reads the bag (:class:`BagContent`), decodes,
+then derives the table, paths, scene, Q-tables and algorithm, one function each.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import numpy as np
 from ..bag import BagError, BagReader, deserialize
 from ..core.algorithms import get_spec
 from ..core.params import ALGORITHMS, ModelParams
-from ..core.schedule import rounds_of
+from ..core.schedule import EPISODE_MEASURES, rounds_of
 from ..team import protocol as P
 from ..team.cdr import float64_array_layout, float64_array_padding
 from ..util import one_line
@@ -36,7 +42,6 @@ from ..util import one_line
 __all__ = ["BagRun", "load_bag", "decode_float64_arrays", "decode_float64_matrix", "is_bag_path"]
 
 FLOAT64_ARRAY = "std_msgs/msg/Float64MultiArray"
-_STEP_IDX = {f: i for i, f in enumerate(P.STEP_FIELDS)}
 _LEGACY_STEP_LEN = 13          # step records before x, y, qz, qw were added (pose on box_pose)
 _EPISODE_INT = ("trial", "layout_seed", "learning_seed", "episode", "iterations", "rounds",
                 "reached_goal", "collisions")
@@ -232,55 +237,108 @@ def load_bag(path) -> BagRun:
             from None
 
 
+@dataclass
+class BagContent:
+    """The boxpush records of a bag, as read (still encoded)."""
+    types: Dict[str, str]                    # topic -> type
+    robots: Dict[int, set]                   # robot id -> its topic leaves
+    custom: dict                             # the bag's custom_data
+    step_blobs: List[bytes] = field(default_factory=list)
+    step_times: List[int] = field(default_factory=list)
+    episode_blobs: List[bytes] = field(default_factory=list)
+    scene_msgs: List[Tuple[int, str, bytes]] = field(default_factory=list)  # (t, type, data)
+    last_table: Dict[int, bytes] = field(default_factory=dict)              # robot -> snapshot
+    truncated: bool = False
+
+
+@dataclass
+class StepRecords:
+    """The decodable step records, in log-time order: ``rec`` is a structured array with
+    one float64 field per ``protocol.STEP_FIELDS`` name (``rec["trial"]``, ...)."""
+    rec: np.ndarray
+    times_ns: np.ndarray             # each record's log time
+    legacy: bool                     # 13-value records: the pose comes from box_pose
+
+    @property
+    def n(self) -> int:
+        return int(self.rec.shape[0])
+
+
+STEP_DTYPE = np.dtype([(f, "<f8") for f in P.STEP_FIELDS])
+EPISODE_DTYPE = np.dtype([(f, "<f8") for f in P.EPISODE_FIELDS])
+_POSE = ("x", "y", "qz", "qw")
+
+
+def _as_records(m: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """A (n, len(dtype.names)) float64 matrix as n records of ``dtype`` (no copy)."""
+    return np.ascontiguousarray(m, dtype=np.float64).view(dtype).reshape(-1)
+
+
 def _load(path: str) -> BagRun:
     with BagReader(path) as reader:
-        types = reader.topic_types
         warnings = list(reader.warnings)
-        robots = _robot_ids(types)
-        table_topics = {n: robot for robot, leaves in robots.items() for n in
-                        [P.robot_topic(robot, "q_table")] if "q_table" in leaves}
-        boxpush = [n for n in types if n.startswith(P.NAMESPACE + "/")]
-        if P.STEP_TOPIC not in types and P.EPISODE_TOPIC not in types:
-            raise BagError(f"{path}: not a boxpush bag (no {P.STEP_TOPIC} or {P.EPISODE_TOPIC} "
-                           f"topic; topics: {', '.join(sorted(types)) or 'none'})")
-        for name in (P.STEP_TOPIC, P.EPISODE_TOPIC, *table_topics):
-            if types.get(name) not in ("", FLOAT64_ARRAY):
-                raise BagError(f"{path}: topic {name} has type {types[name]}, expected {FLOAT64_ARRAY}")
-        custom = reader.custom_data
-        params = _params_from_custom(custom, warnings, path)
-
-        step_blobs, step_times = [], []
-        episode_blobs, scene_msgs = [], []
-        last_table: Dict[int, bytes] = {}
-        wanted = [P.STEP_TOPIC, P.EPISODE_TOPIC, P.SCENE_TOPIC, *table_topics]
-        for topic, type_name, data, t_ns in reader.messages(wanted):
-            if topic == P.STEP_TOPIC:
-                step_blobs.append(data)
-                step_times.append(t_ns)
-            elif topic == P.EPISODE_TOPIC:
-                episode_blobs.append(data)
-            elif topic == P.SCENE_TOPIC:
-                scene_msgs.append((t_ns, type_name, data))
-            else:
-                last_table[table_topics[topic]] = data
-        # -- step records -> arrays
-        steps = _decode_steps(step_blobs, warnings, path)
-        if steps is not None and steps["legacy"] and P.BOX_POSE_TOPIC in types:
+        content = _read(reader, path)
+        params = _params_from_custom(content.custom, warnings, path)
+        steps = _decode_steps(content.step_blobs, content.step_times, warnings, path)
+        if steps is not None and steps.legacy and P.BOX_POSE_TOPIC in content.types:
             # step records without the pose (older layout): a second pass for box_pose
             pose_msgs = [(ty, d) for _t, ty, d, _ns in reader.messages([P.BOX_POSE_TOPIC])]
             _poses_from_box_pose(steps, pose_msgs, warnings, path)
-        truncated = reader.truncated
-    del boxpush
-    step_times_a = np.asarray(step_times, dtype=np.int64)
-    keep_t = steps["keep"] if steps is not None else np.zeros(0, dtype=bool)
-    step_times_a = step_times_a[keep_t] if steps is not None else step_times_a[:0]
-
-    # -- episode summaries
-    summaries = _decode_episodes(episode_blobs, warnings, path)
-    if not summaries and (steps is None or steps["n"] == 0):
+    summaries = _decode_episodes(content.episode_blobs, warnings, path)
+    if not summaries.size and (steps is None or steps.n == 0):
         raise BagError(f"{path}: bag has boxpush topics but no readable step or episode records")
+    q_tables, q_headers = _q_tables(content.last_table, warnings, path)
+    n_robots = len(content.robots) if content.robots else (len(q_tables) or 0)
+    alg, source = _algorithm(content.custom, n_robots, steps, q_tables, q_headers, warnings, path)
+    # episode table: the summaries, and completed episodes without one from the steps
+    table = _episode_table(summaries, steps, alg, warnings, path)
+    train_eps = params.episodes if params is not None else None
+    if train_eps is None and len(table["phase"]):
+        ev = table["episode"][table["phase"] == "eval"]
+        if ev.size:
+            train_eps = int(ev.min())
+    paths = _paths(steps) if steps is not None else {}
+    obstacles, goal = _scene(content.scene_msgs, steps, warnings, path)
+    if params is not None:
+        _scene_from_params(params, table, paths, obstacles)
+        if goal is None:
+            goal = (float(params.goal_x), float(params.goal_y), float(params.goal_radius))
+    return BagRun(path=path, algorithm=alg, algorithm_source=source, params=params, table=table,
+                  paths=paths, obstacles=obstacles, goal=goal, q_tables=q_tables,
+                  q_table_headers=q_headers, n_robots=n_robots,
+                  n_steps=steps.n if steps is not None else 0,
+                  train_episodes=train_eps, truncated=content.truncated, warnings=warnings)
 
-    # -- Q-tables
+
+def _read(reader: BagReader, path: str) -> BagContent:
+    """Check that ``reader`` holds a boxpush bag and collect its records in one pass."""
+    types = reader.topic_types
+    robots = _robot_ids(types)
+    table_topics = {P.robot_topic(robot, "q_table"): robot for robot, leaves in robots.items()
+                    if "q_table" in leaves}
+    if P.STEP_TOPIC not in types and P.EPISODE_TOPIC not in types:
+        raise BagError(f"{path}: not a boxpush bag (no {P.STEP_TOPIC} or {P.EPISODE_TOPIC} "
+                       f"topic; topics: {', '.join(sorted(types)) or 'none'})")
+    for name in (P.STEP_TOPIC, P.EPISODE_TOPIC, *table_topics):
+        if types.get(name) not in ("", FLOAT64_ARRAY):
+            raise BagError(f"{path}: topic {name} has type {types[name]}, expected {FLOAT64_ARRAY}")
+    c = BagContent(types, robots, reader.custom_data, truncated=reader.truncated)
+    for topic, type_name, data, t_ns in reader.messages(
+            [P.STEP_TOPIC, P.EPISODE_TOPIC, P.SCENE_TOPIC, *table_topics]):
+        if topic == P.STEP_TOPIC:
+            c.step_blobs.append(data)
+            c.step_times.append(t_ns)
+        elif topic == P.EPISODE_TOPIC:
+            c.episode_blobs.append(data)
+        elif topic == P.SCENE_TOPIC:
+            c.scene_msgs.append((t_ns, type_name, data))
+        else:
+            c.last_table[table_topics[topic]] = data
+    return c
+
+
+def _q_tables(last_table: Dict[int, bytes], warnings, path):
+    """robot -> its last Q-table snapshot's table, and -> the snapshot header."""
     q_tables, q_headers = {}, {}
     for robot, blob in sorted(last_table.items()):
         arr = decode_float64_arrays([blob])[0]
@@ -294,83 +352,76 @@ def _load(path: str) -> BagRun:
             continue
         q_tables[robot] = tables[0]
         q_headers[robot] = header
+    return q_tables, q_headers
 
-    n_robots = len(robots) if robots else (len(q_tables) or 0)
 
-    # -- algorithm
+def _algorithm(custom, n_robots, steps, q_tables, q_headers, warnings, path):
+    """(algorithm, where it came from): custom_data, else inferred, else the directory."""
     alg = str(custom.get("algorithm", "")).strip()
-    source = "custom_data"
-    if alg not in ALGORITHMS:
-        if alg:
-            warnings.append(f"{path}: custom_data algorithm {alg!r} unknown; inferring")
-        alg, source = _infer_algorithm(n_robots, steps, q_tables, q_headers), "inferred"
-        hint = _dir_hint(path)
-        if alg is None:
-            alg, source = (hint, "directory") if hint else ("unknown", "unknown")
-        elif hint and hint != alg and alg in ("separate", "shared") and hint in ("separate", "shared"):
-            alg, source = hint, "directory"
-
-    # -- episode table (summaries; completed episodes without a summary from steps)
-    table = _episode_table(summaries, steps, alg, warnings, path)
-
-    train_eps = params.episodes if params is not None else None
-    if train_eps is None and len(table["phase"]):
-        ev = table["episode"][table["phase"] == "eval"]
-        if ev.size:
-            train_eps = int(ev.min())
-
-    paths = _paths(steps) if steps is not None else {}
-    obstacles, goal = _scene(scene_msgs, steps, step_times_a, warnings, path)
-    if params is not None:
-        for t in sorted(set(table["trial"].tolist()) | {t for t, _ in paths}):
-            if t not in obstacles:
-                seeds = table["layout_seed"][table["trial"] == t]
-                if seeds.size:
-                    from ..core.world import generate_obstacles
-
-                    obstacles[t] = generate_obstacles(params, int(seeds[0]))
-        if goal is None:
-            goal = (float(params.goal_x), float(params.goal_y), float(params.goal_radius))
-
-    return BagRun(path=path, algorithm=alg, algorithm_source=source, params=params, table=table,
-                  paths=paths, obstacles=obstacles, goal=goal, q_tables=q_tables,
-                  q_table_headers=q_headers, n_robots=n_robots,
-                  n_steps=int(steps["n"]) if steps is not None else 0,
-                  train_episodes=train_eps, truncated=truncated, warnings=warnings)
+    if alg in ALGORITHMS:
+        return alg, "custom_data"
+    if alg:
+        warnings.append(f"{path}: custom_data algorithm {alg!r} unknown; inferring")
+    alg, source = _infer_algorithm(n_robots, steps, q_tables, q_headers), "inferred"
+    hint = _dir_hint(path)
+    if alg is None:
+        return (hint, "directory") if hint else ("unknown", "unknown")
+    if hint and hint != alg and alg in ("separate", "shared") and hint in ("separate", "shared"):
+        return hint, "directory"
+    return alg, source
 
 
-def _decode_steps(blobs, warnings, path):
-    """Step records as a matrix of their STEP_FIELDS columns.
+def _scene_from_params(params, table, paths, obstacles) -> None:
+    """Obstacles of the trials without a scene message, regenerated from their layout seed."""
+    for t in sorted(set(table["trial"].tolist()) | {t for t, _ in paths}):
+        if t not in obstacles:
+            seeds = table["layout_seed"][table["trial"] == t]
+            if seeds.size:
+                from ..core.world import generate_obstacles
 
-    Current records carry 1-3 robots' ranges after the fields (``P.step_length``);
-    older ones end after the pose (17 values) or before it (13, ``legacy``).  The
-    width most records have wins; the others are counted as malformed.
-    """
-    if not blobs:
-        return None
-    n_full = len(P.STEP_FIELDS)
-    best, groups = None, _decode_groups(blobs)
-    for width in (*(P.step_length(k) for k in (3, 1, 2)), n_full, _LEGACY_STEP_LEN):
+                obstacles[t] = generate_obstacles(params, int(seeds[0]))
+
+
+def _step_widths():
+    """The step record lengths, most likely first: 3, 1, 2 robots' ranges, then the two
+    older layouts (17 values: no ranges; 13: no pose either)."""
+    return (*(P.step_length(k) for k in (3, 1, 2)), len(P.STEP_FIELDS), _LEGACY_STEP_LEN)
+
+
+def _best_width(blobs, groups):
+    """(width, keep mask, matrix) of the step record length most records have."""
+    best = None
+    for width in _step_widths():
         keep, m = decode_float64_matrix(blobs, width, groups)
         if best is None or keep.sum() > best[1].sum():
             best = (width, keep, m)
-    width, keep, m = best
+    return best
+
+
+def _decode_steps(blobs, times, warnings, path) -> Optional[StepRecords]:
+    """Step records with their STEP_FIELDS columns, the width most records have; the
+    others are counted as malformed."""
+    if not blobs:
+        return None
+    n_full = len(P.STEP_FIELDS)
+    width, keep, m = _best_width(blobs, _decode_groups(blobs))
     legacy = width == _LEGACY_STEP_LEN and bool(keep.any())
     if legacy:
-        m = np.concatenate([m, np.full((m.shape[0], 4), np.nan)], axis=1)
+        m = np.concatenate([m, np.full((m.shape[0], len(_POSE)), np.nan)], axis=1)
     elif keep.any():
-        m = np.ascontiguousarray(m[:, :n_full])
+        m = m[:, :n_full]
     else:
         m = np.zeros((0, n_full))
     bad = int((~keep).sum())
     if bad:
         warnings.append(f"{path}: {bad} step record(s) with a wrong length or undecodable, ignored")
-    return {"n": m.shape[0], "legacy": legacy, "keep": keep, "m": m}
+    return StepRecords(_as_records(m, STEP_DTYPE), np.asarray(times, dtype=np.int64)[keep],
+                       legacy)
 
 
-def _poses_from_box_pose(steps, pose_msgs, warnings, path):
+def _poses_from_box_pose(steps: StepRecords, pose_msgs, warnings, path):
     """Legacy step records without the pose: take it from box_pose of the same stamp."""
-    m = steps["m"]
+    rec = steps.rec
     stamps = {}
     for type_name, blob in pose_msgs:
         try:
@@ -381,18 +432,19 @@ def _poses_from_box_pose(steps, pose_msgs, warnings, path):
         o, q = msg.pose.position, msg.pose.orientation
         stamps.setdefault(s, (o.x, o.y, q.z, q.w))
     missing = 0
-    for k in range(m.shape[0]):
-        s = P.stamp_ns(m[k, 0], m[k, 1])
-        pose = stamps.get(s)
+    for k in range(steps.n):
+        pose = stamps.get(P.stamp_ns(rec["stamp_sec"][k], rec["stamp_nanosec"][k]))
         if pose is None:
             missing += 1
-        else:
-            m[k, 13:17] = pose
+            continue
+        for name, v in zip(_POSE, pose):
+            rec[name][k] = v
     if missing:
         warnings.append(f"{path}: {missing} step record(s) without a box_pose of the same stamp")
 
 
-def _decode_episodes(blobs, warnings, path) -> List[dict]:
+def _decode_episodes(blobs, warnings, path) -> np.ndarray:
+    """The valid episode summaries (EPISODE_DTYPE records), first of each (trial, episode)."""
     out, seen, bad, dup = [], set(), 0, 0
     for arr in decode_float64_arrays(blobs):
         if arr is None:
@@ -408,12 +460,12 @@ def _decode_episodes(blobs, warnings, path) -> List[dict]:
             dup += 1
             continue
         seen.add(key)
-        out.append(s)
+        out.append(tuple(s[f] for f in P.EPISODE_FIELDS))
     if bad:
         warnings.append(f"{path}: {bad} malformed episode summary record(s) ignored")
     if dup:
         warnings.append(f"{path}: {dup} duplicate episode summary record(s) ignored")
-    return out
+    return np.array(out, dtype=EPISODE_DTYPE)
 
 
 def _infer_algorithm(n_robots, steps, q_tables, q_headers) -> Optional[str]:
@@ -421,7 +473,7 @@ def _infer_algorithm(n_robots, steps, q_tables, q_headers) -> Optional[str]:
         return "single"
     if n_robots != 3:
         return None
-    if steps is not None and steps["n"] and (steps["m"][:, _STEP_IDX["acting_robot"]] >= 0).any():
+    if steps is not None and steps.n and (steps.rec["acting_robot"] >= 0).any():
         return "cooperative"
     if len(q_tables) == 3:
         keys = {(h["trial"], h["episode"]) for h in q_headers.values()}
@@ -432,17 +484,16 @@ def _infer_algorithm(n_robots, steps, q_tables, q_headers) -> Optional[str]:
     return None
 
 
-def _episode_groups(m: np.ndarray):
+def _episode_groups(rec: np.ndarray):
     """Rows of the non-'done' step records sorted by (trial, episode, step, tick), first of
     each duplicate (trial, episode, step) kept; and the start/end of each episode group."""
-    live = m[:, _STEP_IDX["done"]] == 0
-    idx = np.flatnonzero(live)
+    idx = np.flatnonzero(rec["done"] == 0)
     if not idx.size:
         return idx, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    tr, ep, st, tk = (m[idx, _STEP_IDX[f]] for f in ("trial", "episode", "step", "tick"))
-    order = np.lexsort((tk, st, ep, tr))
-    idx = idx[order]
-    tr, ep, st = tr[order], ep[order], st[order]
+    live = rec[idx]
+    order = np.lexsort((live["tick"], live["step"], live["episode"], live["trial"]))
+    idx, live = idx[order], live[order]
+    tr, ep, st = live["trial"], live["episode"], live["step"]
     dup = np.zeros(idx.size, dtype=bool)
     dup[1:] = (tr[1:] == tr[:-1]) & (ep[1:] == ep[:-1]) & (st[1:] == st[:-1])
     idx, tr, ep = idx[~dup], tr[~dup], ep[~dup]
@@ -453,73 +504,79 @@ def _episode_groups(m: np.ndarray):
     return idx, starts, ends
 
 
-def _paths(steps) -> Dict[Tuple[int, int], np.ndarray]:
-    m = steps["m"]
-    if not steps["n"]:
+def _paths(steps: StepRecords) -> Dict[Tuple[int, int], np.ndarray]:
+    if not steps.n:
         return {}
-    idx, starts, ends = _episode_groups(m)
-    x, y = m[idx, _STEP_IDX["x"]], m[idx, _STEP_IDX["y"]]
-    phi = 2.0 * np.arctan2(m[idx, _STEP_IDX["qz"]], m[idx, _STEP_IDX["qw"]])
-    xyphi = np.column_stack([x, y, phi])
-    tr, ep = m[idx, _STEP_IDX["trial"]], m[idx, _STEP_IDX["episode"]]
-    return {(int(tr[a]), int(ep[a])): xyphi[a:b] for a, b in zip(starts, ends)}
+    idx, starts, ends = _episode_groups(steps.rec)
+    r = steps.rec[idx]
+    xyphi = np.column_stack([r["x"], r["y"], 2.0 * np.arctan2(r["qz"], r["qw"])])
+    return {(int(r["trial"][a]), int(r["episode"][a])): xyphi[a:b] for a, b in zip(starts, ends)}
 
 
-def _episode_table(summaries, steps, alg, warnings, path) -> dict:
-    rows = {(int(s["trial"]), int(s["episode"])): s for s in summaries}
-    if steps is not None and steps["n"]:
-        m = steps["m"]
-        idx, starts, ends = _episode_groups(m)
+def _rebuilt_summary(rec: np.ndarray, spec, seeds):
+    """The summary of one episode's step records (``rec``, in step order), or None when
+    the episode is incomplete or records are missing."""
+    first, last = rec[0], rec[-1]
+    if last["episode_over"] != 1 or first["step"] != 0:
+        return None
+    it = int(last["step"])
+    if rec.shape[0] != it + 1:
+        return None                         # records missing: cannot rebuild exactly
+    moves = rec[1:]
+    ret = 0.0
+    for r in moves["reward"].tolist():
+        ret += r                            # the world's order of accumulation
+    trial = int(first["trial"])
+    ls, lr = seeds.get(trial, (-1, -1))
+    values = {"trial": trial, "episode": int(first["episode"]), "phase": first["phase"],
+              "iterations": it,
+              "rounds": rounds_of(it, spec.turn_taking, spec.n_robots) if spec else it,
+              "reached_goal": int(last["reached_goal"]), "return": ret,
+              "collisions": int(moves["collided"].sum()), "layout_seed": ls,
+              "learning_seed": lr}
+    return tuple(values[f] for f in P.EPISODE_FIELDS)
+
+
+def _episode_table(summaries: np.ndarray, steps, alg, warnings, path) -> dict:
+    rows = {(int(s["trial"]), int(s["episode"])): tuple(s) for s in summaries}
+    if steps is not None and steps.n:
+        idx, starts, ends = _episode_groups(steps.rec)
         seeds = {int(s["trial"]): (s["layout_seed"], s["learning_seed"]) for s in summaries}
         spec = get_spec(alg) if alg in ALGORITHMS else None
         rebuilt = 0
         for a, b in zip(starts, ends):
-            rec = m[idx[a:b]]
-            key = (int(rec[0, _STEP_IDX["trial"]]), int(rec[0, _STEP_IDX["episode"]]))
-            last = rec[-1]
-            if key in rows or last[_STEP_IDX["episode_over"]] != 1 or rec[0, _STEP_IDX["step"]] != 0:
+            rec = steps.rec[idx[a:b]]
+            key = (int(rec["trial"][0]), int(rec["episode"][0]))
+            if key in rows:
                 continue
-            it = int(last[_STEP_IDX["step"]])
-            if rec.shape[0] != it + 1:
-                continue                    # records missing: cannot rebuild exactly
-            moves = rec[1:]
-            ret = 0.0
-            for r in moves[:, _STEP_IDX["reward"]].tolist():
-                ret += r                    # the world's order of accumulation
-            ls, lr = seeds.get(key[0], (-1, -1))
-            rows[key] = {"trial": key[0], "episode": key[1], "phase": rec[0, _STEP_IDX["phase"]],
-                         "iterations": it,
-                         "rounds": rounds_of(it, spec.turn_taking, spec.n_robots) if spec else it,
-                         "reached_goal": int(last[_STEP_IDX["reached_goal"]]), "return": ret,
-                         "collisions": int(moves[:, _STEP_IDX["collided"]].sum()),
-                         "layout_seed": ls, "learning_seed": lr}
-            rebuilt += 1
+            s = _rebuilt_summary(rec, spec, seeds)
+            if s is not None:
+                rows[key] = s
+                rebuilt += 1
         if rebuilt:
             warnings.append(f"{path}: {rebuilt} episode(s) without a summary record rebuilt "
                             "from the step records")
     if not rows:
         return _empty_table()
-    keys = sorted(rows)
-    col = lambda name: np.array([int(rows[k][name]) for k in keys], dtype=np.int64)
-    phase = np.array(["eval" if int(rows[k]["phase"]) == P.PHASE_EVAL else "train" for k in keys],
-                     dtype=object)
-    return {
-        "algorithm": np.array([alg] * len(keys), dtype=object),
-        "trial": col("trial"), "layout_seed": col("layout_seed"),
-        "learning_seed": col("learning_seed"), "episode": col("episode"), "phase": phase,
-        "iterations": col("iterations"), "rounds": col("rounds"),
-        "reached_goal": col("reached_goal"),
-        "return": np.array([float(rows[k]["return"]) for k in keys], dtype=np.float64),
-        "collisions": col("collisions"),
-    }
+    t = np.array([rows[k] for k in sorted(rows)], dtype=EPISODE_DTYPE)
+    table = {"algorithm": np.array([alg] * t.size, dtype=object)}
+    for c in ("trial", "layout_seed", "learning_seed", "episode"):
+        table[c] = t[c].astype(np.int64)
+    table["phase"] = np.where(t["phase"].astype(np.int64) == P.PHASE_EVAL, "eval",
+                              "train").astype(object)
+    for c in P.EPISODE_FIELDS:
+        if c not in table:
+            table[c] = t[c].astype(np.float64 if c == "return" else np.int64)
+    return {c: table[c] for c in ("algorithm", "trial", "layout_seed", "learning_seed",
+                                  "episode", "phase", *EPISODE_MEASURES)}
 
 
-def _scene(scene_msgs, steps, step_times, warnings, path):
+def _scene(scene_msgs, steps, warnings, path):
     obstacles: Dict[int, np.ndarray] = {}
     goal = None
     if not scene_msgs:
         return obstacles, goal
-    trial_of_step = steps["m"][:, _STEP_IDX["trial"]] if steps is not None and steps["n"] else None
+    trial_of_step = steps.rec["trial"] if steps is not None and steps.n else None
     bad = 0
     for t_ns, type_name, blob in scene_msgs:
         try:
@@ -533,8 +590,8 @@ def _scene(scene_msgs, steps, step_times, warnings, path):
             if mk.id == 1:
                 goal = (float(mk.pose.position.x), float(mk.pose.position.y),
                         float(mk.scale.x) / 2.0)
-        if trial_of_step is not None and len(step_times) == len(trial_of_step):
-            k = int(np.searchsorted(step_times, t_ns, side="left"))
+        if trial_of_step is not None:
+            k = int(np.searchsorted(steps.times_ns, t_ns, side="left"))
             trial = int(trial_of_step[min(k, len(trial_of_step) - 1)])
         else:
             trial = len(obstacles)
