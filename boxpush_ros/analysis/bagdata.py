@@ -34,7 +34,7 @@ import numpy as np
 from ..bag import BagError, BagReader, deserialize
 from ..core.algorithms import get_spec
 from ..core.params import ALGORITHMS, ModelParams
-from ..core.schedule import EPISODE_MEASURES, rounds_of
+from ..core.schedule import EPISODE_MEASURES, iterations_of, rounds_of
 from ..team import protocol as P
 from ..team.cdr import float64_array_layout, float64_array_padding
 from ..util import one_line
@@ -291,7 +291,7 @@ def _load(path: str) -> BagRun:
     n_robots = len(content.robots) if content.robots else (len(q_tables) or 0)
     alg, source = _algorithm(content.custom, n_robots, steps, q_tables, q_headers, warnings, path)
     # episode table: the summaries, and completed episodes without one from the steps
-    table = _episode_table(summaries, steps, alg, warnings, path)
+    table = _episode_table(summaries, steps, alg, warnings, path, params)
     train_eps = params.episodes if params is not None else None
     if train_eps is None and len(table["phase"]):
         ev = table["episode"][table["phase"] == "eval"]
@@ -513,7 +513,7 @@ def _paths(steps: StepRecords) -> Dict[Tuple[int, int], np.ndarray]:
     return {(int(r["trial"][a]), int(r["episode"][a])): xyphi[a:b] for a, b in zip(starts, ends)}
 
 
-def _rebuilt_summary(rec: np.ndarray, spec, seeds):
+def _rebuilt_summary(rec: np.ndarray, spec, seeds, per_round=False):
     """The summary of one episode's step records (``rec``, in step order), or None when
     the episode is incomplete or records are missing."""
     first, last = rec[0], rec[-1]
@@ -529,7 +529,8 @@ def _rebuilt_summary(rec: np.ndarray, spec, seeds):
     trial = int(first["trial"])
     ls, lr = seeds.get(trial, (-1, -1))
     values = {"trial": trial, "episode": int(first["episode"]), "phase": first["phase"],
-              "iterations": it,
+              "iterations": iterations_of(it, spec.turn_taking, spec.n_robots, per_round)
+              if spec else it,
               "rounds": rounds_of(it, spec.turn_taking, spec.n_robots) if spec else it,
               "reached_goal": int(last["reached_goal"]), "return": ret,
               "collisions": int(moves["collided"].sum()), "layout_seed": ls,
@@ -537,7 +538,7 @@ def _rebuilt_summary(rec: np.ndarray, spec, seeds):
     return tuple(values[f] for f in P.EPISODE_FIELDS)
 
 
-def _episode_table(summaries: np.ndarray, steps, alg, warnings, path) -> dict:
+def _episode_table(summaries: np.ndarray, steps, alg, warnings, path, params=None) -> dict:
     rows = {(int(s["trial"]), int(s["episode"])): tuple(s) for s in summaries}
     if steps is not None and steps.n:
         idx, starts, ends = _episode_groups(steps.rec)
@@ -549,7 +550,8 @@ def _episode_table(summaries: np.ndarray, steps, alg, warnings, path) -> dict:
             key = (int(rec["trial"][0]), int(rec["episode"][0]))
             if key in rows:
                 continue
-            s = _rebuilt_summary(rec, spec, seeds)
+            s = _rebuilt_summary(rec, spec, seeds,
+                                 params is not None and params.iteration_unit == "round")
             if s is not None:
                 rows[key] = s
                 rebuilt += 1

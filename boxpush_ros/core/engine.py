@@ -69,7 +69,7 @@ class BatchResult:
     q_tables: np.ndarray      # (n_runs, n_tables_max, 8192, 6)
     n_tables: np.ndarray      # tables used by each run
     env_steps: int            # box moves simulated
-    paths: np.ndarray | None  # (n_runs, n_episodes, max_iterations + 1, 3) poses, or None
+    paths: np.ndarray | None  # (n_runs, n_episodes, max moves + 1, 3) poses, or None
     train_episodes: int       # episode columns from this one on are greedy evaluations
 
     def is_eval(self) -> np.ndarray:
@@ -123,7 +123,9 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
     latest_s = np.zeros((n_runs, MAX_ROBOTS), dtype=np.int64)
     latest_a = np.full((n_runs, MAX_ROBOTS), -1, dtype=np.int64)
     out = np.zeros((len(EPISODE_MEASURES), n_runs, n_eps))
-    paths = (np.full((n_runs, n_eps, p.max_iterations + 1, 3), np.nan) if record_paths
+    max_moves = max(schedule.move_cap(p.max_iterations, s.turn_taking, s.n_robots,
+                                      c.round_unit) for s in specs)
+    paths = (np.full((n_runs, n_eps, max_moves + 1, 3), np.nan) if record_paths
              else np.zeros((n_runs, n_eps, 1, 3)))  # one unused pose per episode
     steps = np.zeros(n_runs, dtype=np.int64)
     model = Model(c, world.action_effects(p), np.array([p.start_x, p.start_y,
@@ -141,9 +143,13 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
 
     episodes = {f: out[k].astype(np.float64 if f == "return" else np.int64)
                 for k, f in enumerate(EPISODE_MEASURES)}
+    moves = episodes["iterations"].copy()   # the kernel counts box moves
     for k, spec in enumerate(specs):
-        episodes["rounds"][k] = [rounds_of(int(i), spec.turn_taking, spec.n_robots)
-                                 for i in episodes["iterations"][k]]
+        episodes["rounds"][k] = [rounds_of(int(m), spec.turn_taking, spec.n_robots)
+                                 for m in moves[k]]
+        episodes["iterations"][k] = [schedule.iterations_of(int(m), spec.turn_taking,
+                                                            spec.n_robots, c.round_unit)
+                                     for m in moves[k]]
     return BatchResult(algorithms, layout_seeds, learning_seeds, episodes, q, n_tables,
                        int(steps.sum()), paths if record_paths else None, p.episodes)
 
@@ -174,12 +180,12 @@ def _run_chunk(e0, e1, n_robots, turn_taking, cooperative, tables, contacts, nei
 
 @njit
 def run_episode(team, learning, model, epsilon, learn, path, record_path):
-    """One episode of one run.  Returns (iterations, return, collisions, reached_goal).
+    """One episode of one run.  Returns (moves, return, collisions, reached_goal).
 
     ``team``: the run's :class:`Team`; ``learning``: its :class:`Learning` state, whose
     tables, decision counters and cooperative latest pairs are updated in place;
     ``model``: the batch's :class:`Model`; ``epsilon``: the episode's exploration rate;
-    ``learn``: whether the tables are updated; ``path``: (max_iterations + 1, 3) poses,
+    ``learn``: whether the tables are updated; ``path``: (max moves + 1, 3) poses,
     written when ``record_path``.  This is the whole protocol that world_sim and the
     learner nodes carry out over topics.
     """
@@ -198,7 +204,8 @@ def run_episode(team, learning, model, epsilon, learn, path, record_path):
     it, ret, coll, reached = 0, 0.0, 0, False
     if record_path:
         path[0, 0], path[0, 1], path[0, 2] = x, y, phi
-    while not schedule.episode_over(it, reached, c.max_iterations):
+    max_moves = schedule.move_cap(c.max_iterations, team.turn_taking, n_robots, c.round_unit)
+    while not schedule.episode_over(it, reached, max_moves):
         for i in range(n_robots):
             acting[i] = schedule.acts(i, it, n_robots, team.turn_taking)
             if acting[i]:
@@ -234,13 +241,20 @@ def run_episode(team, learning, model, epsilon, learn, path, record_path):
 
 @njit
 def cooperative_step(i, s_i, a_i, team, learning, values, have, c):
-    """Eq. 4 for robot i right after its TD update, with its neighbours' latest pairs
-    (``values``/``have``: scratch arrays of MAX_ROBOTS)."""
+    """Eq. 4 for robot i right after its TD update, pooling each neighbour's value at its
+    latest pair (coop_pool = neighbor_pairs: only neighbours that have acted) or at
+    robot i's own pair (own_pair: every neighbour).  ``values``/``have``: scratch arrays
+    of MAX_ROBOTS."""
     latest_s, latest_a = learning.latest_s, learning.latest_a
     latest_s[i], latest_a[i] = s_i, a_i
     for j in range(team.n_robots):
-        have[j] = team.neighbors[i, j] and latest_a[j] >= 0
-        if have[j]:
-            values[j] = learning.q[team.tables[j], latest_s[j], latest_a[j]]
+        if c.own_pair:
+            have[j] = team.neighbors[i, j]
+            if have[j]:
+                values[j] = learning.q[team.tables[j], s_i, a_i]
+        else:
+            have[j] = team.neighbors[i, j] and latest_a[j] >= 0
+            if have[j]:
+                values[j] = learning.q[team.tables[j], latest_s[j], latest_a[j]]
     qlearning.pooled_update(learning.q, team.tables[i], s_i, a_i, values[:team.n_robots],
                             have[:team.n_robots], c.omega, c.coop_normalize)

@@ -15,6 +15,8 @@ from typing import NamedTuple
 ALGORITHMS = ("single", "separate", "shared", "cooperative")
 COMBINE_MODES = ("mean", "sum")
 EPSILON_SCHEDULES = ("constant", "linear")
+ITERATION_UNITS = ("move", "round")
+COOP_POOLS = ("neighbor_pairs", "own_pair")
 
 PAPER = "paper"
 OURS = "our choice"
@@ -82,6 +84,10 @@ class ModelParams:
     neighbor_range: float = _p(math.inf, OURS,
                                "detection range between contact points for cooperative "
                                "neighbours (inf = every robot on the box)", 0, None)
+    coop_pool: str = _p("neighbor_pairs", OURS,
+                        "Eq. 4's pooled values: neighbor_pairs = Q_j(s_j, a_j) at each "
+                        "neighbour's latest pair; own_pair = Q_j(s_i, a_i), the neighbours' "
+                        "values at robot i's own pair", choices=COOP_POOLS)
     coop_reset_each_episode: bool = _p(True, OURS,
                                        "forget neighbours' latest (s, a) at each episode start")
     combine: str = _p("mean", OURS, "joint move of separate/shared: mean or sum of the robots' "
@@ -90,6 +96,11 @@ class ModelParams:
     # Protocol (Section 3.1).
     episodes: int = _p(80, PAPER, "training episodes per run", 1, 100000)
     max_iterations: int = _p(2000, PAPER, "iteration cap per episode", 1, 10**7)
+    iteration_unit: str = _p("move", OURS,
+                             "one iteration of cooperative (turn-taking), for the counted "
+                             "iterations and the cap: move (one robot's turn) or round "
+                             "(every robot acted once: a capped episode takes up to "
+                             "3 x max_iterations moves)", choices=ITERATION_UNITS)
     greedy_eval: bool = _p(True, OURS, "run one greedy (epsilon = 0) episode after training")
     eval_learn: bool = _p(False, OURS, "whether the greedy evaluation episode also learns")
 
@@ -270,6 +281,8 @@ class Constants(NamedTuple):
     combine_mean: bool
     terminal_at_goal: bool
     max_iterations: int
+    round_unit: bool        # iteration_unit == "round"
+    own_pair: bool          # coop_pool == "own_pair"
 
 
 def constants(p: ModelParams) -> Constants:
@@ -279,7 +292,8 @@ def constants(p: ModelParams) -> Constants:
         float(p.sensing_radius), float(p.w1), float(p.w2), float(p.w3), float(p.c_d),
         float(p.rotation_offset), float(p.r_free), float(p.r_collision), float(p.alpha),
         float(p.gamma), float(p.omega), bool(p.coop_normalize), p.combine == "mean",
-        bool(p.terminal_at_goal), int(p.max_iterations))
+        bool(p.terminal_at_goal), int(p.max_iterations), p.iteration_unit == "round",
+        p.coop_pool == "own_pair")
 
 
 if __name__ == "__main__":

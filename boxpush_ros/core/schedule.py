@@ -63,3 +63,16 @@ def episode_over(moves, reached, max_moves):
 def rounds_of(moves, turn_taking, n_robots):
     """Rounds (every robot acted once) in an episode of ``moves`` box moves."""
     return -(-moves // n_robots) if turn_taking else moves
+
+
+@njit
+def move_cap(max_iterations, turn_taking, n_robots, per_round):
+    """Moves an episode may take: the iteration cap, in rounds of n_robots turns when
+    iterations are rounds (iteration_unit = round) and robots take turns."""
+    return max_iterations * n_robots if per_round and turn_taking else max_iterations
+
+
+@njit
+def iterations_of(moves, turn_taking, n_robots, per_round):
+    """Counted iterations of an episode of ``moves`` box moves (iteration_unit)."""
+    return rounds_of(moves, turn_taking, n_robots) if per_round else moves

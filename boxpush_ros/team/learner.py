@@ -26,7 +26,7 @@ Per algorithm:
 from __future__ import annotations
 
 import enum
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,10 +86,12 @@ class Memory:
     latest: dict = field(default_factory=dict)  # cooperative: robot -> (state, action, value)
     prev_len: tuple | None = None           # (trial, episode, moves) of the previous episode
     applied: tuple | None = None            # shared: last (trial, episode, step) in the replica
+    replicas: dict = field(default_factory=dict)  # own_pair: neighbour -> its table (8192, 6)
 
     def copy(self) -> "Memory":
         return Memory(self.tables.copy(), self.trial, self.episode, self.decisions,
-                      dict(self.latest), self.prev_len, self.applied)
+                      dict(self.latest), self.prev_len, self.applied,
+                      {j: r.copy() for j, r in self.replicas.items()})
 
 
 class LearnerCore:
@@ -119,6 +121,13 @@ class LearnerCore:
         self._pending = None    # (stamp, step, s, a) of my last action, until its delta
         self.stage = Stage.IDLE
         self.shared = self.spec.table_of_robot.count(0) > 1
+        # coop_pool = own_pair: Eq. 4 reads the neighbours' values at my pair, so the
+        # learner keeps a replica of each neighbour's table, fed by its deltas in order
+        self.own_pair = self.spec.cooperative and params.coop_pool == "own_pair"
+        self._replica_queue = {j: deque() for j in self.neighbors} if self.own_pair else {}
+        if self.own_pair:
+            self.memory.replicas = {j: np.zeros((state.N_STATES, N_ACTIONS))
+                                    for j in self.neighbors}
         self._handlers = {Stage.OBSERVE: self._observe, Stage.TD: self._td,
                           Stage.POOL: self._pool, Stage.SHARE: self._share,
                           Stage.SYNC: self._sync, Stage.DECIDE: self._decide}
@@ -179,6 +188,8 @@ class LearnerCore:
             self.dropped["duplicate"] += 1
             return
         slot[robot] = f
+        if robot in self._replica_queue:   # own_pair: a neighbour's table changed
+            self._replica_queue[robot].append((key, f))
 
     def _is_stale(self, key) -> bool:
         """Deltas older than the previous episode can no longer be needed."""
@@ -268,14 +279,33 @@ class LearnerCore:
             return None  # Eq. 4 needs the neighbours' values of the steps before
         latest = self.memory.latest
         latest[self.robot_id] = (s, a, None)
-        for j in range(self.spec.n_robots):
-            self._have[j] = j in self.neighbors and j in latest
-            if self._have[j]:
-                self._values[j] = latest[j][2]
+        if self.own_pair:
+            self._pool_own_pair(step, s, a)
+        else:
+            for j in range(self.spec.n_robots):
+                self._have[j] = j in self.neighbors and j in latest
+                if self._have[j]:
+                    self._values[j] = latest[j][2]
         qlearning.pooled_update(self.memory.tables, 0, s, a, self._values, self._have,
                                 self.c.omega, self.c.coop_normalize)
         self._send_delta(f, out)
         return Stage.DECIDE
+
+    def _pool_own_pair(self, step, s, a):
+        """coop_pool = own_pair: bring each neighbour's replica up to its last turn before
+        my step (its deltas, in order: a delta's value is its table's new Q(s_j, a_j), the
+        only entry that turn changed), then pool the replicas at my (s, a)."""
+        m = self.memory
+        mine = (m.trial, m.episode, step)
+        self._have[:] = False
+        for j in self.neighbors:
+            queue, replica = self._replica_queue[j], m.replicas[j]
+            while queue and queue[0][0] < mine:
+                key, d = queue.popleft()
+                if key[0] == m.trial:
+                    replica[int(d["state"]), int(d["action"])] = d["value"]
+            self._have[j] = True
+            self._values[j] = replica[s, a]
 
     def _share(self, stamp, f, ranges, out):
         """Shared: publish my transition; the replica takes every robot's transition of
@@ -324,6 +354,11 @@ class LearnerCore:
         m.prev_len = None
         m.applied = None
         self._deltas = {k: v for k, v in self._deltas.items() if k[0] >= trial}
+        for j, replica in m.replicas.items():
+            replica[...] = 0.0
+            queue = self._replica_queue[j]
+            while queue and queue[0][0][0] < trial:
+                queue.popleft()
 
     def _stream_key(self, trial) -> np.uint64:
         seed = trial_seeds(self.base_seed, trial)[1]
@@ -356,7 +391,10 @@ class LearnerCore:
             last_turn = schedule.last_turn_before(j, my_step, n)
             key = (m.trial, m.episode, last_turn)
             if last_turn < 0:
-                if self.params.coop_reset_each_episode or m.prev_len is None \
+                # j has not acted yet in this episode: its last turn of the previous one
+                # counts without the per-episode reset, and for own_pair's replica always
+                if (self.params.coop_reset_each_episode and not self.own_pair) \
+                        or m.prev_len is None \
                         or m.prev_len[:2] != (m.trial, m.episode - 1):
                     continue
                 last_turn = schedule.last_turn_before(j, m.prev_len[2], n)

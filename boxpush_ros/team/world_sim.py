@@ -213,10 +213,13 @@ class WorldSim:
         self.coll += int(collided)
         self.last = {"reward": reward, "collided": int(collided), "reached_goal": int(reached)}
         self.actions = {}
-        if schedule.episode_over(self.step_index, reached, self.c.max_iterations):
+        cap = schedule.move_cap(self.c.max_iterations, self.spec.turn_taking, n,
+                                self.c.round_unit)
+        if schedule.episode_over(self.step_index, reached, cap):
             self.over = True
             summary = {"trial": self.trial, "episode": self.episode, "phase": self.phase,
-                       "iterations": self.step_index,
+                       "iterations": schedule.iterations_of(
+                           self.step_index, self.spec.turn_taking, n, self.c.round_unit),
                        "rounds": schedule.rounds_of(self.step_index, self.spec.turn_taking, n),
                        "reached_goal": int(reached), "return": self.ret,
                        "collisions": self.coll, "layout_seed": self.layout_seed,
