@@ -1,5 +1,6 @@
-"""The paper's ambiguous readings as parameters (docs/MODEL.md): iteration_unit and
-coop_pool on hand-worked cases, and the team protocol equal to the engine at every level."""
+"""The paper's ambiguous readings as parameters (docs/MODEL.md rules 31-33):
+iteration_unit, coop_pool and coop_schedule on hand-worked cases, and the team protocol
+(in memory and over ROS 2) equal to the engine at every level."""
 
 import math
 import random
@@ -21,7 +22,7 @@ S = 3   # the state at (0, 0) .. (30, 0), heading 0, no obstacles (test_core_eng
 def cooperative_episode(q, **overrides):
     """One cooperative episode from (0, 0) without obstacles; returns (moves, decisions)."""
     p = ModelParams().with_overrides(dict({"n_obstacles": 0}, **overrides))
-    team = engine.Team(3, True, True, np.arange(3, dtype=np.int64), np.array(TEAM),
+    team = engine.Team(3, p.coop_schedule == "turns", True, np.arange(3, dtype=np.int64), np.array(TEAM),
                        ~np.eye(3, dtype=bool), np.array([11, 22, 33], dtype=np.uint64),
                        np.zeros((0, 2)))
     learning = engine.Learning(q, np.zeros(3, dtype=np.uint64), np.zeros(3, dtype=np.int64),
@@ -84,15 +85,32 @@ def test_own_pair_pools_the_neighbours_values_at_the_robots_own_pair(pool, poole
     assert (q[1, S, 0], q[2, S, 0]) == (2.0, 4.0)
 
 
+def test_joint_schedule_moves_together_then_pools_the_values_from_before_the_move():
+    q = np.zeros((3, N_STATES, 6))
+    q[:, S, 0] = 1.0                       # all three push +x at once: the mean is +l
+    moves, decisions = cooperative_episode(q, max_iterations=2, coop_schedule="joint")
+    assert moves == 2
+    np.testing.assert_array_equal(decisions, [2, 2, 2])      # every robot acts every move
+    r1, r2 = free_reward(0.0, 10.0), free_reward(10.0, 20.0)
+    td1 = 1.0 + ALPHA * (r1 + GAMMA * 1.0 - 1.0)   # move 1: no neighbour acted before it
+    td2 = td1 + ALPHA * (r2 + GAMMA * td1 - td1)
+    # move 2: Eq. 4 pools the neighbours' Q_j(s_j, a_j) as they were before move 2 (td1)
+    expected = OMEGA * td2 + (1 - OMEGA) * td1
+    for i in range(3):
+        assert q[i, S, 0] == pytest.approx(expected, abs=1e-12)
+
+
 def test_unknown_levels_are_rejected_naming_the_parameter():
-    for name in ("iteration_unit", "coop_pool"):
+    for name in ("iteration_unit", "coop_pool", "coop_schedule"):
         with pytest.raises(ValueError, match=f"'{name}'"):
             ModelParams().with_overrides({name: "bogus"})
 
 
 LEVELS = [dict(iteration_unit="round"), dict(coop_pool="own_pair"),
           dict(coop_pool="own_pair", coop_reset_each_episode="false", neighbor_range="75"),
-          dict(coop_pool="own_pair", iteration_unit="round")]
+          dict(coop_pool="own_pair", iteration_unit="round"), dict(coop_schedule="joint"),
+          dict(coop_schedule="joint", coop_pool="own_pair", combine="sum"),
+          dict(coop_schedule="joint", coop_reset_each_episode="false", neighbor_range="75")]
 
 
 def assert_loopback_equals_engine(params, algorithm, trials=2):
@@ -119,7 +137,8 @@ def test_protocol_equals_engine_at_every_level(levels):
 
 @pytest.mark.ros
 @pytest.mark.slow
-@pytest.mark.parametrize("levels", [dict(iteration_unit="round"), dict(coop_pool="own_pair")],
+@pytest.mark.parametrize("levels", [dict(iteration_unit="round"), dict(coop_pool="own_pair"),
+                                    dict(coop_schedule="joint")],
                          ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()))
 def test_ros_team_equals_engine_at_the_new_levels(levels):
     from boxpush_ros.nodes.launch import run_team_in_process

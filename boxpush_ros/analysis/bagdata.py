@@ -34,7 +34,7 @@ import numpy as np
 from ..bag import BagError, BagReader, deserialize
 from ..core.algorithms import get_spec
 from ..core.params import ALGORITHMS, ModelParams
-from ..core.schedule import EPISODE_MEASURES, iterations_of, rounds_of
+from ..core.schedule import EPISODE_MEASURES, iterations_of, rounds_of, takes_turns
 from ..team import protocol as P
 from ..team.cdr import float64_array_layout, float64_array_padding
 from ..util import one_line
@@ -513,7 +513,7 @@ def _paths(steps: StepRecords) -> Dict[Tuple[int, int], np.ndarray]:
     return {(int(r["trial"][a]), int(r["episode"][a])): xyphi[a:b] for a, b in zip(starts, ends)}
 
 
-def _rebuilt_summary(rec: np.ndarray, spec, seeds, per_round=False):
+def _rebuilt_summary(rec: np.ndarray, spec, seeds, per_round=False, turns=False):
     """The summary of one episode's step records (``rec``, in step order), or None when
     the episode is incomplete or records are missing."""
     first, last = rec[0], rec[-1]
@@ -529,9 +529,8 @@ def _rebuilt_summary(rec: np.ndarray, spec, seeds, per_round=False):
     trial = int(first["trial"])
     ls, lr = seeds.get(trial, (-1, -1))
     values = {"trial": trial, "episode": int(first["episode"]), "phase": first["phase"],
-              "iterations": iterations_of(it, spec.turn_taking, spec.n_robots, per_round)
-              if spec else it,
-              "rounds": rounds_of(it, spec.turn_taking, spec.n_robots) if spec else it,
+              "iterations": iterations_of(it, turns, spec.n_robots, per_round) if spec else it,
+              "rounds": rounds_of(it, turns, spec.n_robots) if spec else it,
               "reached_goal": int(last["reached_goal"]), "return": ret,
               "collisions": int(moves["collided"].sum()), "layout_seed": ls,
               "learning_seed": lr}
@@ -551,7 +550,8 @@ def _episode_table(summaries: np.ndarray, steps, alg, warnings, path, params=Non
             if key in rows:
                 continue
             s = _rebuilt_summary(rec, spec, seeds,
-                                 params is not None and params.iteration_unit == "round")
+                                 params is not None and params.iteration_unit == "round",
+                                 takes_turns(spec, params) if spec else False)
             if s is not None:
                 rows[key] = s
                 rebuilt += 1

@@ -98,7 +98,7 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
     specs = [get_spec(a) for a in algorithms]
 
     n_robots = np.array([s.n_robots for s in specs], dtype=np.int64)
-    turn_taking = np.array([s.turn_taking for s in specs], dtype=np.bool_)
+    turn_taking = np.array([schedule.takes_turns(s, p) for s in specs], dtype=np.bool_)
     cooperative = np.array([s.cooperative for s in specs], dtype=np.bool_)
     n_tables = np.array([s.n_tables for s in specs], dtype=np.int64)
     tables = np.zeros((n_runs, MAX_ROBOTS), dtype=np.int64)
@@ -123,8 +123,8 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
     latest_s = np.zeros((n_runs, MAX_ROBOTS), dtype=np.int64)
     latest_a = np.full((n_runs, MAX_ROBOTS), -1, dtype=np.int64)
     out = np.zeros((len(EPISODE_MEASURES), n_runs, n_eps))
-    max_moves = max(schedule.move_cap(p.max_iterations, s.turn_taking, s.n_robots,
-                                      c.round_unit) for s in specs)
+    max_moves = max(schedule.move_cap(p.max_iterations, schedule.takes_turns(s, p),
+                                      s.n_robots, c.round_unit) for s in specs)
     paths = (np.full((n_runs, n_eps, max_moves + 1, 3), np.nan) if record_paths
              else np.zeros((n_runs, n_eps, 1, 3)))  # one unused pose per episode
     steps = np.zeros(n_runs, dtype=np.int64)
@@ -145,11 +145,10 @@ def run_batch(params: ModelParams, algorithms, layout_seeds, learning_seeds,
                 for k, f in enumerate(EPISODE_MEASURES)}
     moves = episodes["iterations"].copy()   # the kernel counts box moves
     for k, spec in enumerate(specs):
-        episodes["rounds"][k] = [rounds_of(int(m), spec.turn_taking, spec.n_robots)
-                                 for m in moves[k]]
-        episodes["iterations"][k] = [schedule.iterations_of(int(m), spec.turn_taking,
-                                                            spec.n_robots, c.round_unit)
-                                     for m in moves[k]]
+        turns = bool(turn_taking[k])
+        episodes["rounds"][k] = [rounds_of(int(m), turns, spec.n_robots) for m in moves[k]]
+        episodes["iterations"][k] = [schedule.iterations_of(int(m), turns, spec.n_robots,
+                                                            c.round_unit) for m in moves[k]]
     return BatchResult(algorithms, layout_seeds, learning_seeds, episodes, q, n_tables,
                        int(steps.sum()), paths if record_paths else None, p.episodes)
 
@@ -196,8 +195,9 @@ def run_episode(team, learning, model, epsilon, learn, path, record_path):
     s2 = np.empty(MAX_ROBOTS, dtype=np.int64)
     actions = np.zeros(MAX_ROBOTS, dtype=np.int64)
     acting = np.zeros(MAX_ROBOTS, dtype=np.bool_)
-    values = np.zeros(MAX_ROBOTS)
-    have = np.zeros(MAX_ROBOTS, dtype=np.bool_)
+    values = np.zeros((MAX_ROBOTS, MAX_ROBOTS))   # Eq. 4 scratch: robot i's pooled values
+    have = np.zeros((MAX_ROBOTS, MAX_ROBOTS), dtype=np.bool_)
+    joint_coop = team.cooperative and not team.turn_taking
     for i in range(n_robots):
         s[i] = state.robot_state(x, y, phi, team.contacts[i, 0], team.contacts[i, 1],
                                  team.obstacles, c)
@@ -222,13 +222,22 @@ def run_episode(team, learning, model, epsilon, learn, path, record_path):
                                       team.obstacles, c)
         if learn:
             terminal = reached and c.terminal_at_goal
+            if joint_coop:  # a simultaneous move: Eq. 4 reads the values from before it
+                for i in range(n_robots):
+                    neighbor_values(i, s[i], actions[i], team, learning, values[i], have[i], c)
             for i in range(n_robots):  # robot order: matters when robots share a table
                 if acting[i]:
                     qlearning.td_learn(q, tables[i], s[i], actions[i], reward, s2[i],
                                        terminal, c.alpha, c.gamma)
-            if team.cooperative:
+            if joint_coop:
+                for i in range(n_robots):
+                    qlearning.pooled_update(q, tables[i], s[i], actions[i],
+                                            values[i, :n_robots], have[i, :n_robots],
+                                            c.omega, c.coop_normalize)
+                    learning.latest_s[i], learning.latest_a[i] = s[i], actions[i]
+            elif team.cooperative:
                 i = schedule.turn_of(it, n_robots)
-                cooperative_step(i, s[i], actions[i], team, learning, values, have, c)
+                cooperative_step(i, s[i], actions[i], team, learning, values[0], have[0], c)
         for i in range(n_robots):
             s[i] = s2[i]
         it += 1
@@ -245,8 +254,16 @@ def cooperative_step(i, s_i, a_i, team, learning, values, have, c):
     latest pair (coop_pool = neighbor_pairs: only neighbours that have acted) or at
     robot i's own pair (own_pair: every neighbour).  ``values``/``have``: scratch arrays
     of MAX_ROBOTS."""
+    learning.latest_s[i], learning.latest_a[i] = s_i, a_i
+    neighbor_values(i, s_i, a_i, team, learning, values, have, c)
+    qlearning.pooled_update(learning.q, team.tables[i], s_i, a_i, values[:team.n_robots],
+                            have[:team.n_robots], c.omega, c.coop_normalize)
+
+
+@njit
+def neighbor_values(i, s_i, a_i, team, learning, values, have, c):
+    """Robot i's Eq. 4 inputs: ``values[j]``/``have[j]`` for every robot j (coop_pool)."""
     latest_s, latest_a = learning.latest_s, learning.latest_a
-    latest_s[i], latest_a[i] = s_i, a_i
     for j in range(team.n_robots):
         if c.own_pair:
             have[j] = team.neighbors[i, j]
@@ -256,5 +273,3 @@ def cooperative_step(i, s_i, a_i, team, learning, values, have, c):
             have[j] = team.neighbors[i, j] and latest_a[j] >= 0
             if have[j]:
                 values[j] = learning.q[team.tables[j], latest_s[j], latest_a[j]]
-    qlearning.pooled_update(learning.q, team.tables[i], s_i, a_i, values[:team.n_robots],
-                            have[:team.n_robots], c.omega, c.coop_normalize)

@@ -17,6 +17,7 @@ COMBINE_MODES = ("mean", "sum")
 EPSILON_SCHEDULES = ("constant", "linear")
 ITERATION_UNITS = ("move", "round")
 COOP_POOLS = ("neighbor_pairs", "own_pair")
+COOP_SCHEDULES = ("turns", "joint")
 
 PAPER = "paper"
 OURS = "our choice"
@@ -88,10 +89,16 @@ class ModelParams:
                         "Eq. 4's pooled values: neighbor_pairs = Q_j(s_j, a_j) at each "
                         "neighbour's latest pair; own_pair = Q_j(s_i, a_i), the neighbours' "
                         "values at robot i's own pair", choices=COOP_POOLS)
+    coop_schedule: str = _p("turns", OURS,
+                            "who acts in cooperative: turns (one robot per move, 0, 1, 2, "
+                            "...) or joint (all at once, as in separate; then each robot's "
+                            "Eq. 4 step with its neighbours' values from before the move)",
+                            choices=COOP_SCHEDULES)
     coop_reset_each_episode: bool = _p(True, OURS,
                                        "forget neighbours' latest (s, a) at each episode start")
-    combine: str = _p("mean", OURS, "joint move of separate/shared: mean or sum of the robots' "
-                      "action effects", choices=COMBINE_MODES)
+    combine: str = _p("mean", OURS, "joint move of separate/shared (and cooperative with "
+                      "coop_schedule=joint): mean or sum of the robots' action effects",
+                      choices=COMBINE_MODES)
     terminal_at_goal: bool = _p(True, OURS, "the goal transition's TD target is r alone")
     # Protocol (Section 3.1).
     episodes: int = _p(80, PAPER, "training episodes per run", 1, 100000)

@@ -32,6 +32,12 @@ def learns_in_episode(params, episode: int) -> bool:
     return not is_eval_episode(params, episode) or bool(params.eval_learn)
 
 
+def takes_turns(spec, params=None) -> bool:
+    """Whether the robots of ``spec``'s algorithm act one at a time: the turn-taking
+    algorithm (cooperative) unless coop_schedule = joint."""
+    return bool(spec.turn_taking) and (params is None or params.coop_schedule == "turns")
+
+
 @njit
 def turn_of(move, n_robots):
     """With turn-taking: the robot that acts at move ``move`` (0, 1, 2, 0, ...)."""
@@ -45,10 +51,12 @@ def acts(robot, move, n_robots, turn_taking):
 
 
 @njit
-def last_turn_before(robot, move, n_robots):
-    """With turn-taking: the latest move before ``move`` at which ``robot`` acted
-    (negative when it has not acted yet in the episode).  ``move`` may be an episode's
-    length: then it is the robot's last turn of that episode."""
+def last_turn_before(robot, move, n_robots, turn_taking=True):
+    """The latest move before ``move`` at which ``robot`` acted (negative when it has not
+    acted yet in the episode).  ``move`` may be an episode's length: then it is the
+    robot's last turn of that episode.  Without turn-taking every robot acts every move."""
+    if not turn_taking:
+        return move - 1
     back = (move - robot) % n_robots
     return move - (back if back != 0 else n_robots)
 

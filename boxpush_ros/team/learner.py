@@ -121,6 +121,7 @@ class LearnerCore:
         self._pending = None    # (stamp, step, s, a) of my last action, until its delta
         self.stage = Stage.IDLE
         self.shared = self.spec.table_of_robot.count(0) > 1
+        self.turn_taking = schedule.takes_turns(self.spec, params)
         # coop_pool = own_pair: Eq. 4 reads the neighbours' values at my pair, so the
         # learner keeps a replica of each neighbour's table, fed by its deltas in order
         self.own_pair = self.spec.cooperative and params.coop_pool == "own_pair"
@@ -388,7 +389,7 @@ class LearnerCore:
         """
         m, n = self.memory, self.spec.n_robots
         for j in self.neighbors:
-            last_turn = schedule.last_turn_before(j, my_step, n)
+            last_turn = schedule.last_turn_before(j, my_step, n, self.turn_taking)
             key = (m.trial, m.episode, last_turn)
             if last_turn < 0:
                 # j has not acted yet in this episode: its last turn of the previous one
@@ -397,7 +398,7 @@ class LearnerCore:
                         or m.prev_len is None \
                         or m.prev_len[:2] != (m.trial, m.episode - 1):
                     continue
-                last_turn = schedule.last_turn_before(j, m.prev_len[2], n)
+                last_turn = schedule.last_turn_before(j, m.prev_len[2], n, self.turn_taking)
                 if last_turn < 0:
                     continue
                 key = (m.trial, m.episode - 1, last_turn)

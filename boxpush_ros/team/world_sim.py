@@ -63,6 +63,7 @@ class WorldSim:
 
     def __post_init__(self):
         self.spec = get_spec(self.algorithm)
+        self.turn_taking = schedule.takes_turns(self.spec, self.params)
         self.c = constants(self.params)
         self.effects = world.action_effects(self.params)
         self.contacts = np.asarray(self.params.contacts(self.algorithm), dtype=np.float64) \
@@ -100,7 +101,7 @@ class WorldSim:
         if self.done or self.over:
             return []
         n = self.spec.n_robots
-        return [r for r in range(n) if schedule.acts(r, self.step_index, n, self.spec.turn_taking)]
+        return [r for r in range(n) if schedule.acts(r, self.step_index, n, self.turn_taking)]
 
     # --- outputs -----------------------------------------------------------------
     def observation(self) -> Observation:
@@ -110,7 +111,7 @@ class WorldSim:
         if not acting:
             who = P.NO_ROBOT
         else:
-            who = acting[0] if self.spec.turn_taking else P.ALL_ROBOTS
+            who = acting[0] if self.turn_taking else P.ALL_ROBOTS
         step = {"stamp_sec": sec, "stamp_nanosec": nsec, "tick": self.tick, "trial": self.trial,
                 "episode": self.episode, "step": self.step_index, "phase": self.phase,
                 "acting_robot": who, "episode_over": int(self.over), "done": int(self.done),
@@ -213,14 +214,14 @@ class WorldSim:
         self.coll += int(collided)
         self.last = {"reward": reward, "collided": int(collided), "reached_goal": int(reached)}
         self.actions = {}
-        cap = schedule.move_cap(self.c.max_iterations, self.spec.turn_taking, n,
+        cap = schedule.move_cap(self.c.max_iterations, self.turn_taking, n,
                                 self.c.round_unit)
         if schedule.episode_over(self.step_index, reached, cap):
             self.over = True
             summary = {"trial": self.trial, "episode": self.episode, "phase": self.phase,
                        "iterations": schedule.iterations_of(
-                           self.step_index, self.spec.turn_taking, n, self.c.round_unit),
-                       "rounds": schedule.rounds_of(self.step_index, self.spec.turn_taking, n),
+                           self.step_index, self.turn_taking, n, self.c.round_unit),
+                       "rounds": schedule.rounds_of(self.step_index, self.turn_taking, n),
                        "reached_goal": int(reached), "return": self.ret,
                        "collisions": self.coll, "layout_seed": self.layout_seed,
                        "learning_seed": self.learning_seed}
