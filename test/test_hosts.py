@@ -12,11 +12,11 @@ namespaces; skipped (with the reason printed) where namespaces cannot be created
 import os
 import shutil
 import subprocess
+import sys
 
 import pytest
 
 from boxpush_ros.core.params import ModelParams
-from boxpush_ros.nodes.launch import run_team_processes
 
 from test_ros_team import assert_matches_engine  # noqa: I100 (test helper)
 
@@ -49,7 +49,11 @@ def netns(ros_env):
                  (("link", "set", host_if, "up"), None),
                  (("addr", "add", f"{ns_ip}/30", "dev", ns_if), ns),
                  (("link", "set", ns_if, "up"), ns),
-                 (("link", "set", "lo", "up"), ns)]
+                 (("link", "set", "lo", "up"), ns),
+                 # the "other host" reaches every address of this one through the veth
+                 # (DDS announces all of a participant's interface addresses; the ones
+                 # of eth0 etc. are this machine's own, delivered locally)
+                 (("route", "add", "default", "via", host_ip), ns)]
         for args, where in steps:
             r = _ip(*args, ns=where)
             assert r.returncode == 0, f"ip {' '.join(args)}: {r.stderr}"
@@ -66,24 +70,49 @@ def _bytes(interface):
         return rx + int(f.read())
 
 
-def test_learner_in_another_network_namespace_equals_train(netns, ros_env, monkeypatch,
-                                                           tmp_path):
+TEAM_SCRIPT = """
+import json, sys
+import numpy as np
+from boxpush_ros.core.params import ModelParams
+from boxpush_ros.nodes.launch import run_team_processes
+ns, host_ip, domain, log_dir, out = sys.argv[1:6]
+params = ModelParams().with_overrides(dict(episodes=2, max_iterations=60))
+
+def wrap(k, cmd):   # learner 2 runs "on the other host", peering back with this one
+    if k != 2:
+        return cmd
+    return ["ip", "netns", "exec", ns, "env", "ROS_STATIC_PEERS=" + host_ip, *cmd]
+
+run = run_team_processes(params, "cooperative", trials=1, timeout=240, log_dir=log_dir,
+                         domain_id=int(domain), wrap=wrap)
+np.savez(out, episodes=json.dumps(run.episodes),
+         headers=json.dumps({i: h for i, (h, _t) in run.tables.items()}),
+         **{f"table_{i}": t for i, (_h, t) in run.tables.items()})
+"""
+
+
+def test_learner_in_another_network_namespace_equals_train(netns, ros_env, tmp_path):
+    """The team runs from a fresh process: Fast DDS reads FASTDDS_BUILTIN_TRANSPORTS once
+    per process, so this one (whose earlier tests used the defaults) cannot host it."""
+    import json
+
+    import numpy as np
+
+    from boxpush_ros.nodes.launch import TeamRun
     ns, host_ip, ns_ip, host_if = netns
-    # this process (the monitor) and every child here reach the namespace via its address
-    for k, v in (("ROS_STATIC_PEERS", ns_ip), ("FASTDDS_BUILTIN_TRANSPORTS", "UDPv4")):
-        monkeypatch.setenv(k, v)
-    monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE", raising=False)   # the default
-
-    def wrap(k, cmd):   # learner 2 runs "on the other host", peering back with this one
-        if k != 2:
-            return cmd
-        return ["ip", "netns", "exec", ns, "env", f"ROS_STATIC_PEERS={host_ip}", *cmd]
-
+    env = dict(ros_env, ROS_STATIC_PEERS=ns_ip, FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
+    env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)     # the default (LOCALHOST)
+    out = tmp_path / "team.npz"
     before = _bytes(host_if)
-    run = run_team_processes(TINY, "cooperative", trials=1, timeout=240, log_dir=str(tmp_path),
-                             domain_id=int(ros_env["ROS_DOMAIN_ID"]), wrap=wrap)
+    r = subprocess.run([sys.executable, "-c", TEAM_SCRIPT, ns, host_ip, env["ROS_DOMAIN_ID"],
+                        str(tmp_path), str(out)], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    with np.load(out) as f:
+        headers = {int(k): v for k, v in json.loads(str(f["headers"])).items()}
+        run = TeamRun(json.loads(str(f["episodes"])),
+                      {i: (headers[i], f[f"table_{i}"]) for i in headers}, 0.0, -1, 0.0)
     assert_matches_engine(run, TINY, "cooperative", 1)
     # learner 2's Q-table snapshots (384 KiB each) and its lockstep traffic crossed the veth
     assert _bytes(host_if) - before > 3 * 8192 * 6 * 8
-    log = (tmp_path / "learner_2.log").read_text()
-    assert "ready" in log
+    assert "ready" in (tmp_path / "learner_2.log").read_text()

@@ -126,9 +126,10 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         say(f"{alg}: {trials} trial(s) through ROS 2 "
             f"({'one process' if in_process else 'separate processes'})")
 
-        def announce(domain_id, alg=alg):
+        def announce(domain_id, exclusive, alg=alg):
             # always printed (--quiet too): a user can watch the live run in that domain
-            print(f"{PROG}: {alg}: ROS domain {domain_id} ({describe(os.environ)})",
+            shared = "" if exclusive else "; warning: another run on this machine holds it"
+            print(f"{PROG}: {alg}: ROS domain {domain_id} ({describe(os.environ)}{shared})",
                   file=sys.stderr, flush=True)
         # world_sim records the run itself: its own topics as it publishes them and the
         # learners' through its subscriptions (a fraction of a recorder process's cost).

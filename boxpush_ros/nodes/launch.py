@@ -131,7 +131,8 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     ``observers``: extra subscribers of the episode topic (e.g. a recorder) that the
     world waits for, besides this function's monitor.  ``progress(done, total)`` is
     called with the episode summaries received so far.  ``domain_id``: the ROS domain
-    (default: a free one, leased); ``on_domain(id)`` is called once it is known.  An
+    (default: a free one, leased); ``on_domain(id, exclusive)`` is called once it is
+    known (``exclusive``: no other run on this machine holds its lease).  An
     exception leaving here carries ``team_run``: what had arrived by then
     (:func:`_partial`), so a caller can keep the finished episodes.
     """
@@ -169,7 +170,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
             ex.add_node(n)
         t0 = time.monotonic()
         if on_domain:
-            on_domain(lease.domain_id)
+            on_domain(lease.domain_id, lease.exclusive)
         ex.spin_until_future_complete(world.finished, timeout_sec=timeout)
         if not world.finished.done():
             raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")
@@ -298,7 +299,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             ex.add_node(monitor)
             t0 = time.monotonic()
             if on_domain:
-                on_domain(lease.domain_id)
+                on_domain(lease.domain_id, lease.exclusive)
             for k, cmd in enumerate(commands):
                 log = open(os.path.join(log_dir, f"{names[k]}_{k}.log"), "w") \
                     if log_dir else subprocess.DEVNULL
