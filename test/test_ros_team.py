@@ -61,9 +61,11 @@ def test_single_threaded_executor_gives_the_same(tmp_path):
 
 @pytest.mark.ros
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm", ["cooperative", "shared"])
-def test_separate_processes_equal_headless(algorithm, tmp_path):
-    run = run_team_processes(SHORT, algorithm, trials=1, timeout=180, log_dir=str(tmp_path))
+@pytest.mark.parametrize("algorithm,spawn", [("cooperative", "fork"), ("shared", "exec")])
+def test_separate_processes_equal_headless(algorithm, spawn, tmp_path):
+    """Nodes forked from the warm forkserver or started as executables: same results."""
+    run = run_team_processes(SHORT, algorithm, trials=1, timeout=180, log_dir=str(tmp_path),
+                             spawn=spawn)
     assert_matches_engine(run, SHORT, algorithm, 1)
     # every episode's 384 KiB snapshot crossed the process boundary (default Fast DDS)
     assert run.snapshots == {i: len(run.episodes) for i in range(3)}

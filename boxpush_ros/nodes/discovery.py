@@ -5,20 +5,66 @@ machines' ROS graphs; a user who sets ``ROS_AUTOMATIC_DISCOVERY_RANGE`` (``SUBNE
 ``LOCALHOST``, ``OFF``, ``SYSTEM_DEFAULT``) or ``ROS_STATIC_PEERS`` (``host;host``)
 keeps them: scripts/env.sh, the team launcher and every node apply the same rule.
 With ``LOCALHOST`` and ``ROS_STATIC_PEERS`` a team spans machines (docs/ROS.md).
+
+The same call gives Fast DDS a default writer profile (unless the user names a profiles
+file of their own) whose heartbeat period is 50 ms instead of 3 s: a reliable writer's
+``wait_for_all_acked`` -- how a node makes sure its last messages arrived before it
+exits -- otherwise waits up to 3 s for the heartbeat that makes its readers acknowledge
+(2.9 s of a tiny team run's teardown; bench/bench_startup.py).
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
+
 RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 PEERS = "ROS_STATIC_PEERS"
 DEFAULT_RANGE = "LOCALHOST"
+# Fast DDS 2.x reads the first, 3.x either
+PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+HEARTBEAT_PERIOD_NS = 50_000_000
+FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8"?>
+<!-- boxpush_ros: default DataWriter profile (nodes/discovery.py) -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <data_writer profile_name="boxpush_default_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>{HEARTBEAT_PERIOD_NS}</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
+</profiles>
+"""
 
 
 def apply_discovery_defaults(env) -> None:
     """Set the discovery range to localhost in ``env`` (os.environ or a dict) unless the
-    user chose one; ROS_STATIC_PEERS is left as it is."""
+    user chose one; ROS_STATIC_PEERS is left as it is.  With Fast DDS and no profiles file
+    of the user's, name :data:`FASTDDS_PROFILE`'s file (must happen before rclpy.init)."""
     if not env.get(RANGE):
         env[RANGE] = DEFAULT_RANGE
+    rmw = env.get("RMW_IMPLEMENTATION") or "rmw_fastrtps_cpp"
+    if rmw.startswith("rmw_fastrtps") and not any(env.get(v) for v in PROFILE_VARS):
+        path = fastdds_profile_file()
+        if path:
+            env[PROFILE_VARS[0]] = path
+
+
+def fastdds_profile_file() -> str | None:
+    """:data:`FASTDDS_PROFILE` in a file of the temp dir named by its hash (written once,
+    atomically); None if it cannot be written (then Fast DDS keeps its defaults)."""
+    digest = hashlib.sha256(FASTDDS_PROFILE.encode()).hexdigest()[:16]
+    path = os.path.join(tempfile.gettempdir(), f"boxpush_ros_fastdds_{digest}.xml")
+    if os.path.exists(path):
+        return path
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(FASTDDS_PROFILE)
+        os.replace(tmp, path)
+    except OSError:
+        return None
+    return path
 
 
 def discovery_env(env) -> dict:

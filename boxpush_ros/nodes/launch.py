@@ -103,6 +103,9 @@ class TeamRun:
     steady_rate: float      # box moves/s between the first and the last episode end
     dropped: dict = dataclasses.field(default_factory=dict)  # node -> dropped-message counts
     snapshots: dict = dataclasses.field(default_factory=dict)  # robot -> Q-table snapshots received
+    # wall-clock stamps (time.time(), comparable with the nodes' log stamps) of the run's
+    # phases: start, spawned, world_exited, collected, finals, stopped (bench_startup.py)
+    phases: dict = dataclasses.field(default_factory=dict)
 
 
 def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
@@ -249,12 +252,33 @@ def ros_args(values: dict) -> list:
     return args
 
 
+SPAWN_MODES = ("fork", "exec")
+
+
+def _forkable(commands, names, spawn, wrap) -> list:
+    """Which commands run forked from the warm server (see :func:`run_team_processes`)."""
+    spawn = spawn or os.environ.get("BOXPUSH_SPAWN") or "fork"
+    if spawn not in SPAWN_MODES:
+        raise ValueError(f"spawn mode must be one of {', '.join(SPAWN_MODES)}, got '{spawn}'")
+    if spawn == "exec" or wrap is not None:
+        return [False] * len(commands)
+    from .zygote import FORKABLE
+    out = []
+    for cmd, name in zip(commands, names):
+        try:
+            ours = name in FORKABLE and cmd[0] == executable_path(name)
+        except RuntimeError:
+            ours = False
+        out.append(ours)
+    return out
+
+
 def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                        timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
                        step_timeout: float = 5.0, observers: int = 0,
                        extras_required: bool = True, world_extra: dict | None = None,
                        progress=None, domain_id: int | None = None, on_domain=None,
-                       env=None, wrap=None) -> TeamRun:
+                       env=None, wrap=None, spawn: str | None = None) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -267,6 +291,11 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     ROS_STATIC_PEERS are kept).  ``wrap(k, command)`` may return another command for
     process k (learners 0..n-1, the extras, world_sim last), e.g. one that runs it in
     another network namespace or on another host.
+
+    ``spawn``: ``fork`` (default; ``BOXPUSH_SPAWN`` overrides) forks the package's node
+    executables from a warm forkserver (:mod:`.zygote`: ~0.9 CPU-s less per process,
+    same ``main(argv)``), ``exec`` starts every command as a new program; wrapped
+    commands and other programs are always started as programs.
     """
     import rclpy
 
@@ -286,6 +315,10 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         commands.append([executable_path("world_sim"),
                          *ros_args({**world_p, "observers": 1 + observers})])
         names = [os.path.basename(c[0]) for c in commands]
+        forkable = _forkable(commands, names, spawn, wrap)
+        if any(forkable):
+            from .zygote import start_server
+            start_server()     # preloads while this process starts its monitor
         if wrap is not None:
             commands = [list(wrap(k, c)) for k, c in enumerate(commands)]
         apply_discovery_defaults(os.environ)   # the monitor here, as the children
@@ -293,6 +326,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         rclpy.init(context=context, domain_id=lease.domain_id)
         procs, logs = [], []
         monitor, t0 = None, time.monotonic()
+        phases = {"start": time.time()}
         try:
             monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
             ex = make_executor("events", context=context)
@@ -301,10 +335,15 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             if on_domain:
                 on_domain(lease.domain_id, lease.exclusive)
             for k, cmd in enumerate(commands):
-                log = open(os.path.join(log_dir, f"{names[k]}_{k}.log"), "w") \
-                    if log_dir else subprocess.DEVNULL
+                path = os.path.join(log_dir, f"{names[k]}_{k}.log") if log_dir else None
+                if forkable[k]:
+                    from .zygote import ForkedProcess
+                    procs.append(ForkedProcess(names[k], cmd[1:], env, path))
+                    continue
+                log = open(path, "w") if path else subprocess.DEVNULL
                 logs.append(log)
                 procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT))
+            phases["spawned"] = time.time()
             world = procs[-1]
             while time.monotonic() - t0 < timeout:
                 ex.spin_once(timeout_sec=0.1)
@@ -322,18 +361,21 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             if world.returncode != 0:
                 raise RuntimeError(f"world_sim exited with code {world.returncode} "
                                    f"(logs: {log_dir or 'not kept'})")
+            phases["world_exited"] = time.time()
             deadline = time.monotonic() + 15.0
             while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
+            phases["collected"] = time.time()
             # the members' final dropped-message counts (/boxpush/status) follow their
             # last snapshots: a short wait for them
             deadline = time.monotonic() + 3.0
             while monitor.finals() < spec.n_robots + 1 and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
+            phases["finals"] = time.time()
             wall = time.monotonic() - t0
             return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1,
                            monitor.steady_rate(), monitor.dropped_counts(),
-                           dict(monitor.table_counts))
+                           dict(monitor.table_counts), phases)
         except BaseException as e:
             e.team_run = _partial(monitor, t0)
             raise
@@ -353,3 +395,4 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             if monitor is not None:
                 monitor.destroy_node()
             rclpy.try_shutdown(context=context)
+            phases["stopped"] = time.time()

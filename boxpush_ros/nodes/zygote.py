@@ -1,0 +1,162 @@
+"""Start a team's node processes fast: forks of a warm server instead of new interpreters.
+
+Each node process started as ``ros2 run`` starts it pays ~0.9 CPU-s before its node
+exists: the interpreter (and the ROS wheels' re-exec of it), rclpy, numba (0.4-0.5 s)
+and numba's cache loads of the compiled kernels; a team of four pays it four times on
+a 2-core machine.  A multiprocessing *forkserver* pays it once: it is started as a
+fresh interpreter (no threads, no ROS context ever initialised), imports this module,
+which imports rclpy, the node modules and loads every compiled kernel a node calls,
+then forks one child per node.  A child sets its environment (ROS_DOMAIN_ID, the
+discovery defaults, ...), sends its output to its log and runs the executable's
+``main(argv)`` -- the same function the console script runs, with the same arguments
+-- so the node, its parameters and its exit codes are those of ``ros2 run``.
+
+:class:`ForkedProcess` has the part of ``subprocess.Popen``'s interface the launcher
+uses.  ``nodes.launch.run_team_processes(spawn="exec")`` (or ``BOXPUSH_SPAWN=exec``)
+starts real executables instead; so does a launch that wraps the commands (another
+network namespace, another host).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+
+from ..executables import EXECUTABLES
+
+# executables a team launch may fork (the others always run as commands)
+FORKABLE = ("world_sim", "learner", "recorder")
+
+
+def warm_kernels() -> None:
+    """Load every compiled function a world or a learner calls (numba's cache loads
+    happen on a function's first call): one tiny in-memory team per algorithm."""
+    from ..core.params import ALGORITHMS, ModelParams
+    from ..team.loopback import run_loopback
+    params = ModelParams(episodes=1, max_iterations=3)
+    for algorithm in ALGORITHMS:
+        run_loopback(params, algorithm)
+
+
+def preload() -> None:
+    """What the forkserver does once (boxpush_ros.nodes.zygote_preload imports it)."""
+    import rclpy  # noqa: F401
+    import rclpy.node  # noqa: F401
+    for name in FORKABLE:
+        importlib.import_module(EXECUTABLES[name].split(":")[0])
+    warm_kernels()
+
+
+def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
+    """In the forked child: environment, output, then the executable's main(argv)."""
+    os.environ.clear()
+    os.environ.update(env)
+    fd = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    for std in (1, 2):
+        os.dup2(fd, std)
+    os.close(fd)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)
+    sys.stderr = open(2, "w", buffering=1, closefd=False)
+    # the forkserver ignores SIGINT; a node stops on it as a started executable does
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    sys.argv = [name, *argv]
+    module, func = EXECUTABLES[name].split(":")
+    code = getattr(importlib.import_module(module), func)(argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    sys.exit(int(code or 0))
+
+
+_context = None
+
+
+def _forkserver():
+    global _context
+    if _context is None:
+        _context = multiprocessing.get_context("forkserver")
+        _context.set_forkserver_preload([f"{__package__}.zygote_preload"])
+    return _context
+
+
+def start_server() -> None:
+    """Start the forkserver now (it preloads in the background), so that its start-up
+    overlaps the caller's; the first fork waits for it."""
+    _forkserver()
+    from multiprocessing import forkserver
+    # The server (and multiprocessing's resource tracker) would inherit this process's
+    # stdout/stderr and hold a caller's pipe open until they exit, seconds after this
+    # process; the nodes write to their logs (run_node), so the server gets /dev/null.
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    saved = [os.dup(1), os.dup(2)]
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        forkserver.ensure_running()
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def _without_main_module():
+    """multiprocessing re-imports the parent's ``__main__`` in every child (a script,
+    pytest, ...); a node needs none of it."""
+    from multiprocessing import spawn
+    original = spawn.get_preparation_data
+
+    def preparation_data(name):
+        data = original(name)
+        data.pop("init_main_from_name", None)
+        data.pop("init_main_from_path", None)
+        return data
+    spawn.get_preparation_data = preparation_data
+    try:
+        yield
+    finally:
+        spawn.get_preparation_data = original
+
+
+class ForkedProcess:
+    """A node forked from the warm server: poll / wait / send_signal / kill /
+    returncode as ``subprocess.Popen`` (a negative returncode is the killing signal)."""
+
+    def __init__(self, name: str, argv: list, env: dict, log_path: str | None = None):
+        if name not in FORKABLE:
+            raise ValueError(f"'{name}' is not a forkable node executable ({', '.join(FORKABLE)})")
+        self.args = [name, *argv]
+        self._proc = _forkserver().Process(target=run_node, args=(name, list(argv), dict(env),
+                                                                   log_path), name=name)
+        start_server()
+        with _without_main_module():
+            self._proc.start()
+        self.pid = self._proc.pid
+
+    @property
+    def returncode(self):
+        return self._proc.exitcode
+
+    def poll(self):
+        return self._proc.exitcode
+
+    def wait(self, timeout=None):
+        self._proc.join(timeout)
+        if self._proc.exitcode is None:
+            raise subprocess.TimeoutExpired(self.args, timeout)
+        return self._proc.exitcode
+
+    def send_signal(self, sig):
+        if self._proc.exitcode is None:
+            os.kill(self.pid, sig)
+
+    def kill(self):
+        self.send_signal(signal.SIGKILL)
+
