@@ -69,6 +69,13 @@ def test_which_commands_are_forked(monkeypatch):
         _forkable(commands, names, "vfork", None)
 
 
+def test_forkable_nodes_run_the_console_scripts_main():
+    from boxpush_ros.executables import EXECUTABLES
+    from boxpush_ros.nodes.zygote import FORKABLE
+    for name, module in FORKABLE.items():
+        assert EXECUTABLES[name] == f"boxpush_ros.nodes.{module}:main"
+
+
 def _wait_for(path, text, proc, seconds=60):
     end = time.monotonic() + seconds
     while time.monotonic() < end and proc.poll() is None:

@@ -27,10 +27,9 @@ import signal
 import subprocess
 import sys
 
-from ..executables import EXECUTABLES
-
-# executables a team launch may fork (the others always run as commands)
-FORKABLE = ("world_sim", "learner", "recorder")
+# executables a team launch may fork -> their module in this package, whose main(argv)
+# the console script runs (boxpush_ros.executables; test_startup checks they agree)
+FORKABLE = {"world_sim": "world_sim", "learner": "learner", "recorder": "recorder"}
 
 
 def warm_kernels() -> None:
@@ -48,8 +47,12 @@ def preload() -> None:
     import rclpy  # noqa: F401
     import rclpy.node  # noqa: F401
     for name in FORKABLE:
-        importlib.import_module(EXECUTABLES[name].split(":")[0])
+        _module(name)
     warm_kernels()
+
+
+def _module(name: str):
+    return importlib.import_module(f"{__package__}.{FORKABLE[name]}")
 
 
 def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
@@ -65,8 +68,7 @@ def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
     # the forkserver ignores SIGINT; a node stops on it as a started executable does
     signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.argv = [name, *argv]
-    module, func = EXECUTABLES[name].split(":")
-    code = getattr(importlib.import_module(module), func)(argv)
+    code = _module(name).main(argv)
     sys.stdout.flush()
     sys.stderr.flush()
     sys.exit(int(code or 0))
