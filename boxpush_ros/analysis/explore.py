@@ -588,14 +588,14 @@ def explore_figure(ex: Exploration):
     code = {FAILS: 0, PARTLY: 1, HOLDS: 2, NA: 3}
     grid = np.array([[code[ver[i][cid]] for i in order] for cid in CLAIM_IDS])
     n = len(order)
-    fig = Figure(figsize=(min(16.0, max(6.0, 0.06 * n + 4.0)), 2.6 + 0.28 * len(rank)),
+    fig = Figure(figsize=(min(16.0, max(7.5, 0.06 * n + 4.0)), 2.6 + 0.28 * len(rank)),
                  layout="constrained")
     axes = fig.subplots(2, 1, height_ratios=[len(CLAIM_IDS), max(1, len(rank))], sharex=True)
     cmap = ListedColormap(["#d62728", "#ffbf3f", "#2ca02c", "#bbbbbb"])
     axes[0].imshow(grid, aspect="auto", cmap=cmap, vmin=-0.5, vmax=3.5, interpolation="nearest")
     axes[0].set_yticks(range(len(CLAIM_IDS)), [f"claim {c}" for c in CLAIM_IDS], fontsize=8)
-    axes[0].set_title(f"The paper's claims over {n} configurations ({ex.n_trials} trials each)",
-                      fontsize=10)
+    axes[0].set_title(f"The paper's claims over {n} configurations ({ex.n_trials} trials "
+                      f"each)", fontsize=10, loc="left")
     axes[0].legend(handles=[Patch(color=cmap(code[v]), label=v) for v in (HOLDS, PARTLY, FAILS)],
                    fontsize=7, ncols=3, loc="upper right", bbox_to_anchor=(1, 1.32))
     strip = np.array([[ex.design[name].index(ex.configs[i][name]) /
@@ -604,8 +604,8 @@ def explore_figure(ex: Exploration):
                    interpolation="nearest")
     axes[1].set_yticks(range(len(rank)),
                        [f"{name} ({' / '.join(ex.design[name])})" for name in rank], fontsize=7)
-    axes[1].set_xlabel("configurations, sorted by the levels below (top row first; light = "
-                       "first level)", fontsize=8)
+    axes[1].set_xlabel("configurations, sorted by the levels below (top row first; "
+                       "light = first level)", fontsize=8)
     if n <= 40:
         axes[1].set_xticks(range(n), [str(i + 1) for i in order], fontsize=6)
     else:
