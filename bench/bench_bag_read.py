@@ -1,7 +1,7 @@
 """How fast ``analysis.bagdata.load_bag`` reads a recorded team run.
 
 Builds a bag of ``--steps`` step records (default 100 000) by running the transport-free
-team (``analysis.testing.record_team_bag``: every topic the nodes publish -- step,
+team (``boxpush_ros.testing.team_bag.record_team_bag``: every topic the nodes publish -- step,
 box_pose, scan, cmd, q_delta, q_table snapshots, scene, clock), then times ``load_bag``
 (best of ``--repeat``) and, for comparison, decoding every step record with rclpy.
 
