@@ -415,7 +415,10 @@ def _check(res, algorithm, episodes=3, max_iterations=100):
         assert lr.drops == {"malformed": 0, "foreign": 0, "stale": 0, "duplicate": 0}
         # every tick processed: moves + one episode_over per episode + done
         assert lr.processed == total_moves + (episodes + 1) + 1
-    assert "dropped" not in stderr.lower(), f"world dropped commands:\n{tail}"
+    # the world warns "dropped robot i's command" for each command it rejects, and its
+    # final line counts every dropped message ("dropped: none" when there were none)
+    assert "dropped robot" not in stderr, f"world dropped commands:\n{tail}"
+    assert "dropped: none" in stderr, f"world's final line counts drops:\n{tail}"
 
 
 def test_third_party_single(ros_env, tmp_path):
