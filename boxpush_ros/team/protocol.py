@@ -108,6 +108,46 @@ def step_layout(n_robots: int) -> list:
 DELTA_LAYOUT = [(",".join(DELTA_FIELDS), len(DELTA_FIELDS), len(DELTA_FIELDS))]
 
 
+# --- trial batching (msg_docs/step_protocol.md, "Trial-batched lockstep") ---------------
+# A team may step K independent worlds (trials) per tick.  A trial-batched record is K
+# rows of the single-trial record, and its layout says so: layout.dim[0] is
+# ("trials", K, K * row length), followed by the single-trial record's dims.  K = 1 is
+# exactly today's records (no "trials" dim), so a reader tells the two apart by dim[0].
+TRIALS_LABEL = "trials"
+# a batched command: one row per trial; action NO_ACTION where the robot does not act
+BATCH_COMMAND_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "action")
+NO_ACTION = -1
+
+
+def batched_layout(layout, k: int) -> list:
+    """layout.dim of K rows of a record whose single-trial layout is ``layout``."""
+    if k == 1:
+        return list(layout)
+    return [(TRIALS_LABEL, k, k * record_length(layout)), *layout]
+
+
+def record_length(layout) -> int:
+    """Values in one row of a record with single-trial ``layout``: the fields (dim[0]),
+    then each further dim's blocks (a step record's n_robots x 8 ranges)."""
+    return layout[0][1] + sum(size * stride for _label, size, stride in layout[1:])
+
+
+def batch_size(layout) -> int:
+    """K of a record's layout.dim (label, size, stride): 1 without a "trials" dim."""
+    return layout[0][1] if layout and layout[0][0] == TRIALS_LABEL else 1
+
+
+BATCH_COMMAND_LAYOUT = [(",".join(BATCH_COMMAND_FIELDS), len(BATCH_COMMAND_FIELDS),
+                         len(BATCH_COMMAND_FIELDS))]
+
+
+def batch_rows(data, k: int, row_length: int, what: str) -> list:
+    """The K rows of a trial-batched record; MessageError on a wrong length."""
+    if len(data) != k * row_length:
+        raise MessageError(f"{what}: expected {k} rows of {row_length} values, got {len(data)}")
+    return [data[j * row_length:(j + 1) * row_length] for j in range(k)]
+
+
 def pack_step(values: dict, ranges) -> list:
     """A step record's data: STEP_FIELDS, then the (n_robots, 8) ranges robot-major."""
     return pack(STEP_FIELDS, values) + [float(v) for v in np.ravel(ranges)]
