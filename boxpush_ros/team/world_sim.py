@@ -153,13 +153,12 @@ class WorldSim:
     def missing(self) -> list:
         return [r for r in self.acting_robots() if r not in self.actions]
 
-    def step(self, sink: WorldSink, skip_missing: bool = False):
-        """The team driver's one call per step, once ``ready()`` (or to skip missing
-        robots): apply the move and publish the next observation; if that ended the
+    def step(self, sink: WorldSink):
+        """The team driver's one call per step, once ``ready()``: apply the move and publish the next observation; if that ended the
         episode, publish its summary, cross the boundary (:meth:`end_episode`), publish
         a new trial's scene and the next episode's first observation (or 'done').
         Returns the summary of the episode that ended, else None."""
-        summary = self.move(skip_missing)
+        summary = self.move()
         sink.publish_observation(self.observation())
         if summary is not None:
             sink.publish_episode(summary)
@@ -168,7 +167,7 @@ class WorldSim:
             sink.publish_observation(self.observation())
         return summary
 
-    def advance(self, skip_missing: bool = False):
+    def advance(self):
         """Apply the step's actions (or, with an episode over, start the next one).
 
         Returns an episode summary dict when an episode ended, else None.
@@ -176,12 +175,12 @@ class WorldSim:
         if self.over:
             self.end_episode()
             return None
-        return self.move(skip_missing)
+        return self.move()
 
-    def move(self, skip_missing: bool = False):
+    def move(self):
         """Apply the acting robots' actions: one tick.  Returns the episode's summary
         when this move ended it (``over``), else None."""
-        summary = self._move(skip_missing)
+        summary = self._move()
         self.tick += 1
         return summary
 
@@ -197,14 +196,14 @@ class WorldSim:
         self.episode_start_tick = self.tick
         return self.trial != trial and not self.done
 
-    def _move(self, skip_missing):
+    def _move(self):
         n = self.spec.n_robots
         acts = np.zeros(n, dtype=np.int64)
         acting = np.zeros(n, dtype=np.bool_)
         for r in self.acting_robots():
             if r in self.actions:
                 acts[r], acting[r] = self.actions[r], True
-            elif not skip_missing:
+            else:   # (on_timeout 'skip', which stepped without them, was removed)
                 raise RuntimeError(f"robot {r} has not acted at tick {self.tick}")
         tx, ty, rot = world.combined_effect(acts, acting, self.effects, self.c.combine_mean)
         self.x, self.y, self.phi, reward, collided, reached = world.step_world(
