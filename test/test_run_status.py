@@ -115,3 +115,40 @@ def test_replay_stopped_by_a_signal_exits_0(sig, tmp_path, ros_env):
     rc, err = _stop_after([sys.executable, "-m", "boxpush_ros", "replay", str(tmp_path / "bag")],
                           ros_env, sig, delay=8.0)
     assert rc == 0 and "Traceback" not in err, err[-1500:]
+
+
+ROGUE = """
+import time, rclpy
+from std_msgs.msg import Float64MultiArray
+from boxpush_ros.nodes import qos
+rclpy.init()
+node = rclpy.create_node("rogue")
+pub = node.create_publisher(Float64MultiArray, "/boxpush/robot_0/q_delta", qos.STEP_QOS)
+end = time.monotonic() + 60
+while pub.get_subscription_count() < 2 and time.monotonic() < end:   # robot 0's peers
+    time.sleep(0.05)
+for _ in range(20):
+    pub.publish(Float64MultiArray(data=[1.0, 2.0]))     # wrong size: malformed
+    time.sleep(0.05)
+time.sleep(1.0)
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def test_dropped_counts_cross_processes_into_the_team_run(tmp_path, ros_env, monkeypatch):
+    """A separate process sends malformed deltas: robot 0's peers count them, the counts
+    reach the launcher over /boxpush/status, and the results still equal train's."""
+    from boxpush_ros.nodes.launch import run_team_processes
+
+    from test_ros_team import assert_matches_engine
+    monkeypatch.setenv("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])
+    params = ModelParams().with_overrides(dict(episodes=40, max_iterations=400))
+    run = run_team_processes(params, "cooperative", trials=1, timeout=240, log_dir=str(tmp_path),
+                             domain_id=int(ros_env["ROS_DOMAIN_ID"]),
+                             extra_commands=[[sys.executable, "-c", ROGUE]])
+    assert_matches_engine(run, params, "cooperative", 1)
+    got = [run.dropped[f"learner_{i}"].get("malformed", 0) for i in (1, 2)]
+    assert min(got) > 0, run.dropped
+    assert run.dropped["world_sim"] == {} and run.dropped["learner_0"] == {}
+    assert "dropped so far: malformed" in (tmp_path / "learner_1.log").read_text()
