@@ -136,8 +136,10 @@ def run_cli(main_fn, argv, prog):
 
     Ctrl-C and SIGTERM raise :class:`Interrupted` (a KeyboardInterrupt) wherever the run
     is, so its ``finally`` clean-up runs; the exit code is then 130 or 143."""
+    import threading
     previous = signal.signal(signal.SIGTERM, _raise_interrupted) \
-        if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL else None
+        if (signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+            and threading.current_thread() is threading.main_thread()) else None
     try:
         return main_fn(argv)
     except CliError as e:
