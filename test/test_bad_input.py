@@ -158,7 +158,8 @@ def test_executables_work_without_env_sh(tmp_path, ros_env):
     args = ["--algorithm", "single", "--episodes", "1", "--max-iterations", "30", "--quiet"]
     r = run(["experiment", *args, "--out", str(tmp_path / "ros")], env=env, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "ROS domain" in r.stderr and "discovery LOCALHOST" in r.stderr
+    # ROS_DOMAIN_ID (given) is honoured and printed; discovery stays on localhost
+    assert f"ROS domain {ros_env['ROS_DOMAIN_ID']} (discovery LOCALHOST" in r.stderr
     t = run(["train", *args, "--out", str(tmp_path / "headless")], env=env)
     assert t.returncode == 0, t.stderr
     assert (tmp_path / "ros" / "episodes.csv").read_text() == \
