@@ -61,3 +61,39 @@ def test_finished_worlds_stay_as_idle_rows():
     assert world.worlds[0].tick < world.worlds[1].tick == world.tick
     got = np.array([[e["iterations"] for e in w.episodes_done] for w in world.worlds])
     assert np.array_equal(got, ref.episodes["iterations"])
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm", ["cooperative", "shared"])
+def test_batched_team_over_dds_equals_the_engine(algorithm):
+    """K = 3 trials per tick through real DDS (one process), every episode as train's."""
+    from boxpush_ros.nodes.launch import run_team_in_process
+    run = run_team_in_process(SHORT, algorithm, trials=3, timeout=180, batch=True)
+    ref = run_comparison(SHORT, [algorithm], 3, 0)
+    got = sorted(run.episodes, key=lambda e: (e["trial"], e["episode"]))
+    assert np.array_equal(np.array([e["iterations"] for e in got]).reshape(3, -1),
+                          ref.episodes["iterations"])
+    assert np.array_equal(np.array([e["return"] for e in got]).reshape(3, -1),
+                          ref.episodes["return"])
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_batched_experiment_csv_equals_train_across_processes(tmp_path, ros_env):
+    """experiment --batch (forked node processes, one team per algorithm, K = 3 per
+    tick) writes train's episodes.csv byte for byte."""
+    import subprocess
+    import sys
+    base = ["--algorithm", "single,cooperative", "--trials", "3", "--episodes", "2",
+            "--max-iterations", "40", "--quiet"]
+    exp = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", *base, "--batch",
+                          "--out", str(tmp_path / "ros")], env=ros_env, capture_output=True,
+                         text=True, timeout=300)
+    assert exp.returncode == 0, exp.stderr[-2000:]
+    tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base,
+                         "--out", str(tmp_path / "headless")], env=ros_env, capture_output=True,
+                        text=True, timeout=300)
+    assert tr.returncode == 0, tr.stderr[-2000:]
+    assert (tmp_path / "ros" / "episodes.csv").read_bytes() == \
+        (tmp_path / "headless" / "episodes.csv").read_bytes()

@@ -41,6 +41,9 @@ def build_parser() -> Parser:
                    help="world_sim's step_timeout in seconds (default: 5)")
     p.add_argument("--record", action="store_true",
                    help="record each algorithm's run to its own bag, OUT/bags/<algorithm>")
+    p.add_argument("--batch", action="store_true",
+                   help="trial-batched lockstep: each algorithm's --trials run together in "
+                        "one team, K = --trials worlds per tick (no --record yet)")
     p.add_argument("--domain", type=int, metavar="ID",
                    help="ROS domain of the teams (default: ROS_DOMAIN_ID when set, else a "
                         "free one leased per team); printed for each team")
@@ -79,7 +82,8 @@ class ExperimentResult:
 def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | None = None,
                    record: bool = False, in_process: bool = False, executor: str = "events",
                    timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
-                   log=None, progress=None, domain: int | None = None) -> ExperimentResult:
+                   log=None, progress=None, domain: int | None = None,
+                   batch: bool = False) -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, one team after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``.
 
@@ -116,6 +120,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
             result.run_json = write_run_json(
                 os.path.join(out, "run.json"), params, command=list(command or [PROG]),
                 mode=mode, algorithms=list(algorithms), trials=trials, base_seed=seed,
+                trials_per_tick=trials if batch else 1,
                 status=status, reason=reason, episodes_completed=len(table["episode"]),
                 dropped={a: r.dropped for a, r in runs.items()} | partial_dropped,
                 wall_time_s=result.wall_time_s,
@@ -142,7 +147,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                     run = run_team_in_process(
                         params, alg, trials, seed, timeout, executor=executor,
                         step_timeout=step_timeout, world_extra=extra, progress=bar,
-                        domain_id=domain, on_domain=announce)
+                        domain_id=domain, on_domain=announce, batch=batch)
                 else:
                     log_dir = os.path.join(out, "logs", alg) if out else None
                     if log_dir:
@@ -150,7 +155,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                     run = run_team_processes(
                         params, alg, trials, seed, timeout, log_dir=log_dir,
                         step_timeout=step_timeout, world_extra=extra, progress=bar,
-                        domain_id=domain, on_domain=announce)
+                        domain_id=domain, on_domain=announce, batch=batch)
         except BaseException as e:
             got = getattr(e, "team_run", None)
             if got is not None and got.episodes:
@@ -191,6 +196,8 @@ def experiment(argv=None) -> int:
     params = params_from_args(args)
     if not (args.timeout > 0 and args.step_timeout > 0):    # NaN fails too
         raise CliError("--timeout and --step-timeout must be > 0")
+    if args.batch and args.record:
+        raise CliError("--batch does not record yet: drop --record or --batch")
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
     domain = chosen_domain(args)
@@ -204,7 +211,7 @@ def experiment(argv=None) -> int:
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),
-                            domain=domain)
+                            domain=domain, batch=args.batch)
     if not args.quiet:
         print(format_summary(summarize(result.table, params.max_iterations)))
         if out:

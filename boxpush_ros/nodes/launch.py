@@ -124,11 +124,24 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
     return world, learner
 
 
+def batch_node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
+                          step_timeout: float, world_extra: dict | None) -> tuple[dict, dict]:
+    """(world, learner) parameters of a trial-batched team (nodes/batch.py: K = trials
+    per tick); it neither records nor takes other world parameters."""
+    if world_extra:
+        raise ValueError(f"a trial-batched team takes no {', '.join(sorted(world_extra))} "
+                         "(it does not record yet)")
+    model = ros_parameter_values(params)
+    common = {**model, "algorithm": algorithm, "seed": seed, "trials": trials,
+              "step_timeout": step_timeout}
+    return common, {**common, "observers": 1}
+
+
 def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                         timeout: float = 600.0, executor: str = "events", domain_id=None,
                         extra_nodes=(), step_timeout: float = 5.0, observers: int = 0,
                         world_extra: dict | None = None, progress=None,
-                        on_domain=None) -> TeamRun:
+                        on_domain=None, batch: bool = False) -> TeamRun:
     """All nodes on one executor in this process; ``extra_nodes(context)`` adds more.
 
     ``observers``: extra subscribers of the episode topic (e.g. a recorder) that the
@@ -137,20 +150,24 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     (default: a free one, leased); ``on_domain(id, exclusive)`` is called once it is
     known (``exclusive``: no other run on this machine holds its lease).  An
     exception leaving here carries ``team_run``: what had arrived by then
-    (:func:`_partial`), so a caller can keep the finished episodes.
+    (:func:`_partial`), so a caller can keep the finished episodes.  ``batch``: the
+    trials run together, K = ``trials`` per tick (nodes/batch.py).
     """
     import rclpy
     from rclpy.parameter import Parameter
 
-    from .learner import LearnerNode
     from .monitor import TeamMonitor
     from .runner import make_executor
-    from .world_sim import WorldSimNode
+    if batch:
+        from .batch import BatchLearnerNode as LearnerNode, BatchWorldSimNode as WorldSimNode
+    else:
+        from .learner import LearnerNode
+        from .world_sim import WorldSimNode
 
     spec = get_spec(algorithm)
     expected = trials * n_episodes(params)
-    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
-                                         world_extra)
+    world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
+        params, algorithm, trials, seed, step_timeout, world_extra)
     lease = DomainLease(exact=domain_id) if domain_id is not None else DomainLease()
     apply_discovery_defaults(os.environ)
     context = rclpy.Context()
@@ -185,7 +202,8 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
             ex.spin_once(timeout_sec=0.05)
         wall = time.monotonic() - t0
         dropped = {"world_sim": dict(world.dropped),
-                   **{f"learner_{l.robot_id}": dict(l.core.dropped) for l in learners}}
+                   **{f"learner_{l.robot_id}": dict(getattr(l.core, "dropped", {}))
+                      for l in learners}}
         return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, world.world.tick,
                        monitor.steady_rate(), dropped, dict(monitor.table_counts))
     except BaseException as e:
@@ -278,7 +296,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                        step_timeout: float = 5.0, observers: int = 0,
                        extras_required: bool = True, world_extra: dict | None = None,
                        progress=None, domain_id: int | None = None, on_domain=None,
-                       env=None, wrap=None, spawn: str | None = None) -> TeamRun:
+                       env=None, wrap=None, spawn: str | None = None,
+                       batch: bool = False) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -295,7 +314,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     ``spawn``: ``fork`` (default; ``BOXPUSH_SPAWN`` overrides) forks the package's node
     executables from a warm forkserver (:mod:`.zygote`: ~0.9 CPU-s less per process,
     same ``main(argv)``), ``exec`` starts every command as a new program; wrapped
-    commands and other programs are always started as programs.
+    commands and other programs are always started as programs.  ``batch``: the trials
+    run together, K = ``trials`` per tick (nodes/batch.py; forked nodes only).
     """
     import rclpy
 
@@ -304,18 +324,24 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
 
     spec = get_spec(algorithm)
     expected = trials * n_episodes(params)
-    world_p, learner_p = node_parameters(params, algorithm, trials, seed, step_timeout,
-                                         world_extra)
+    world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
+        params, algorithm, trials, seed, step_timeout, world_extra)
+    if batch and (wrap is not None or (spawn or os.environ.get("BOXPUSH_SPAWN")) == "exec"):
+        raise ValueError("a trial-batched team runs forked nodes only (no executables yet)")
     with (DomainLease(exact=domain_id) if domain_id is not None else DomainLease()) as lease:
         env = dict(discovery_env(os.environ if env is None else env),
                    ROS_DOMAIN_ID=str(lease.domain_id), PYTHONUNBUFFERED="1")
-        commands = [[executable_path("learner"), *ros_args({**learner_p, "robot_id": i}),
+        learner_exe, world_exe = ("batch_learner", "batch_world_sim") if batch else \
+            (executable_path("learner"), executable_path("world_sim"))
+        commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i}),
                      "-r", f"__node:=learner_{i}"] for i in range(spec.n_robots)]
         commands += [list(c) for c in extra_commands]
-        commands.append([executable_path("world_sim"),
-                         *ros_args({**world_p, "observers": 1 + observers})])
+        commands.append([world_exe, *ros_args({**world_p, "observers": 1 + observers})])
         names = [os.path.basename(c[0]) for c in commands]
         forkable = _forkable(commands, names, spawn, wrap)
+        if batch:
+            forkable[:spec.n_robots] = [True] * spec.n_robots
+            forkable[-1] = True
         if any(forkable):
             from .zygote import start_server
             start_server()     # preloads while this process starts its monitor

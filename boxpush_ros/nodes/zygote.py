@@ -29,7 +29,10 @@ import sys
 
 # executables a team launch may fork -> their module in this package, whose main(argv)
 # the console script runs (boxpush_ros.executables; test_startup checks they agree)
-FORKABLE = {"world_sim": "world_sim", "learner": "learner", "recorder": "recorder"}
+FORKABLE = {"world_sim": "world_sim:main", "learner": "learner:main",
+            "recorder": "recorder:main",
+            # trial-batched teams (nodes/batch.py): forked only, no executable yet
+            "batch_world_sim": "batch:world_main", "batch_learner": "batch:learner_main"}
 
 
 def warm_kernels() -> None:
@@ -47,12 +50,13 @@ def preload() -> None:
     import rclpy  # noqa: F401
     import rclpy.node  # noqa: F401
     for name in FORKABLE:
-        _module(name)
+        _main(name)
     warm_kernels()
 
 
-def _module(name: str):
-    return importlib.import_module(f"{__package__}.{FORKABLE[name]}")
+def _main(name: str):
+    module, func = FORKABLE[name].split(":")
+    return getattr(importlib.import_module(f"{__package__}.{module}"), func)
 
 
 def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
@@ -68,7 +72,7 @@ def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
     # the forkserver ignores SIGINT; a node stops on it as a started executable does
     signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.argv = [name, *argv]
-    code = _module(name).main(argv)
+    code = _main(name)(argv)
     sys.stdout.flush()
     sys.stderr.flush()
     sys.exit(int(code or 0))

@@ -15,10 +15,9 @@ carry K trials at once (msg_docs/step_protocol.md, "Trial-batched lockstep"):
   K transitions, NaN rows where it has none) and the per-trial snapshots.
 
 The worlds and learners are the single-trial classes, so every rule (schedules, TD,
-Eq. 4, the shared replica) keeps its one home and K = 1 is today's protocol.  What this
-module does not do yet: the learners' K updates are a Python loop over the K
-LearnerCores (one compiled batch kernel per tick is the next step), and the nodes do
-not use it yet (``world_sim``/``learner`` run K = 1 teams).
+Eq. 4, the shared replica) keeps its one home and K = 1 is today's protocol.  Not done
+yet: the learners' K updates are a Python loop over the K LearnerCores (one compiled
+batch kernel per tick is the next step).  The nodes carrying it are nodes/batch.py.
 """
 
 from __future__ import annotations
