@@ -53,6 +53,15 @@ def test_in_process_team_equals_headless(algorithm):
 
 
 @pytest.mark.ros
+def test_in_process_team_stops_at_its_timeout():
+    """The in-process launcher's wait ends at ``timeout`` even while the team is busy
+    (EventsExecutor's own timed wait did not: a 12 s timeout ran 400 episodes to the end)."""
+    long_run = ModelParams().with_overrides({"episodes": 400, "max_iterations": 50})
+    with pytest.raises(TimeoutError, match="did not finish within 2.0 s"):
+        run_team_in_process(long_run, "cooperative", timeout=2.0)
+
+
+@pytest.mark.ros
 @pytest.mark.slow
 def test_single_threaded_executor_gives_the_same(tmp_path):
     run = run_team_in_process(SHORT, "shared", trials=1, timeout=120, executor="single")

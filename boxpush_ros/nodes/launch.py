@@ -155,6 +155,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     """
     import rclpy
     from rclpy.parameter import Parameter
+    from rclpy.task import Future
 
     from .monitor import TeamMonitor
     from .runner import make_executor
@@ -191,7 +192,15 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         t0 = time.monotonic()
         if on_domain:
             on_domain(lease.domain_id, lease.exclusive)
-        ex.spin_until_future_complete(world.finished, timeout_sec=timeout)
+        # EventsExecutor's spin_until_future_complete does not return at its timeout
+        # while callbacks keep coming (measured: a 4 s timeout ran a 60 s team to its
+        # end), so a timer of the executor's own ends the wait.
+        ended = Future()
+        world.finished.add_done_callback(lambda _: ended.done() or ended.set_result(True))
+        deadline_timer = monitor.create_timer(
+            timeout, lambda: ended.done() or ended.set_result(False))
+        ex.spin_until_future_complete(ended, timeout_sec=timeout + 60.0)  # never unbounded
+        monitor.destroy_timer(deadline_timer)
         if not world.finished.done():
             raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")
         deadline = time.monotonic() + 10.0
