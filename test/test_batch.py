@@ -97,3 +97,13 @@ def test_batched_experiment_csv_equals_train_across_processes(tmp_path, ros_env)
     assert tr.returncode == 0, tr.stderr[-2000:]
     assert (tmp_path / "ros" / "episodes.csv").read_bytes() == \
         (tmp_path / "headless" / "episodes.csv").read_bytes()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_batched_team_reports_its_drops_on_status():
+    """The batch nodes' final /boxpush/status reports reach the team run (all zero)."""
+    from boxpush_ros.nodes.launch import run_team_in_process
+    run = run_team_in_process(SHORT, "separate", trials=2, timeout=180, batch=True)
+    assert set(run.dropped) == {"world_sim", "learner_0", "learner_1", "learner_2"}
+    assert not any(run.dropped.values())

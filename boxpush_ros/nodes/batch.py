@@ -7,8 +7,9 @@ learners, publishing batched Q-deltas on its ``q_delta`` topic and the per-trial
 snapshots on ``q_table``.  Episode summaries go to ``/boxpush/episode`` as in a K = 1
 team, so the monitor and ``experiment`` read them unchanged.
 
-Scope (msg_docs/step_protocol.md section 11): no recording, no tool topics (/clock, box
-pose, scans, scene), no checkpoints or catch-up, no timeout rule but the warning; the
+Scope (msg_docs/step_protocol.md section 11): dropped-message counts on /boxpush/status
+as the K = 1 nodes; no recording, no tool topics (/clock, box pose, scans, scene), no
+checkpoints or catch-up, no timeout rule but the warning; the
 launcher starts these nodes in one process (``run_team_in_process(batch=True)``) or
 forked from the warm forkserver (``run_team_processes(batch=True)``).
 """
@@ -32,6 +33,7 @@ from . import qos
 from .learner import snapshot_message
 from .ros_params import NodeParam, read_config, team_parameters
 from .runner import spin_node
+from .status import DropReport
 from .world_sim import labelled_array
 
 CMD_LEAF = "cmd_batch"
@@ -82,6 +84,7 @@ class BatchWorldSimNode(Node):
                                      lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
         self.n_cmd = n_cmd
         self.timer = self.create_timer(0.05, self.on_timer)
+        self.drop_report = DropReport(self, self.dropped)
         self.get_logger().info(f"{cfg.algorithm}: {self.n_robots} robot(s), {cfg.trials} trials "
                                "per tick, waiting for learners")
 
@@ -120,7 +123,7 @@ class BatchWorldSimNode(Node):
             self.world.step(self)
             if self.world.done:
                 self.get_logger().info(f"done: {self.world.k} trials"
-                                       + (f"; dropped {self.dropped}" if self.dropped else ""))
+                                       f"{self.drop_report.close()}")
                 for pub in (self.episode_pub, self.step_pub):
                     pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
@@ -176,6 +179,7 @@ class BatchLearnerNode(Node):
         self.delta_encoder = cdr.Float64ArrayEncoder(
             P.batched_layout(P.DELTA_LAYOUT, cfg.trials), cfg.trials * n_delta)
         self.ready_timer = self.create_timer(0.02, self.check_ready)
+        self.drop_report = DropReport(self, self.core.dropped)
         self.get_logger().info(f"robot {me} ({cfg.algorithm}, {cfg.trials} trials per tick) "
                                "waiting for the world and its peers")
 
@@ -218,6 +222,7 @@ class BatchLearnerNode(Node):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
         if self.core.done and not self.finished.done():
             self.table_pub.wait_for_all_acked(Duration(seconds=5))
+            self.get_logger().info(f"robot {self.robot_id} done{self.drop_report.close()}")
             self.finished.set_result(0)
 
 

@@ -23,7 +23,7 @@ batch kernel per tick is the next step).  The nodes carrying it are nodes/batch.
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 
 from . import protocol as P
@@ -114,6 +114,38 @@ class BatchWorldSim:
                 return
 
 
+class _SummedCounts:
+    """The K learners' dropped-message counts summed, read live (the mapping methods a
+    node's drop report and ``dict()`` use)."""
+
+    def __init__(self, cores):
+        self.cores = cores
+
+    def _sum(self) -> Counter:
+        total = Counter()
+        for c in self.cores:
+            total.update(c.dropped)
+        return total
+
+    def items(self):
+        return self._sum().items()
+
+    def values(self):
+        return self._sum().values()
+
+    def keys(self):
+        return self._sum().keys()
+
+    def __getitem__(self, key):
+        return self._sum()[key]
+
+    def get(self, key, default=0):
+        return self._sum().get(key, default)
+
+    def __bool__(self):
+        return any(self.values())
+
+
 class BatchLearnerCore:
     """One robot's K trials (see the module docstring)."""
 
@@ -125,6 +157,7 @@ class BatchLearnerCore:
         self.row_length = P.step_length(self.spec.n_robots)
         self._records = deque()      # batched step records not yet fed to the cores
         self._current = None         # (row ticks, per-core outputs) of the tick in progress
+        self.dropped = _SummedCounts(self.cores)
 
     @property
     def done(self) -> bool:
@@ -134,7 +167,7 @@ class BatchLearnerCore:
         try:
             rows = P.batch_rows(data, self.k, self.row_length, "batched step")
         except P.MessageError:
-            self.cores[0].dropped["malformed"] += 1
+            self.cores[0].dropped["malformed"] += 1     # counted once, in trial 0's
             return
         self._records.append(rows)
 
