@@ -164,7 +164,9 @@ def box_corners(x: float, y: float, phi: float, length: float, width: float) -> 
     return local @ np.array([[c, s], [-s, c]]) + (x, y)
 
 
-def _draw_scene(ax, obstacles, goal, obstacle_radius, arena):
+def draw_scene(ax, obstacles, goal, obstacle_radius, arena):
+    """Draw the arena on ``ax``: its border (``arena`` = (width, height), or None), the
+    obstacle discs ((N, 2) centres) and the goal doughnut (``goal`` = (x, y, radius))."""
     if arena is not None:
         w, h = arena
         ax.plot([0, w, w, 0, 0], [0, 0, h, h, 0], color="0.6", lw=0.8, ls="--")
@@ -175,7 +177,9 @@ def _draw_scene(ax, obstacles, goal, obstacle_radius, arena):
         ax.add_patch(Wedge((gx, gy), gr, 0, 360, width=0.45 * gr, color="black", zorder=3))
 
 
-def _draw_path(ax, path, box, every, color, label):
+def draw_path(ax, path, box, every, color, label):
+    """Draw one episode's box path ((T, 3) poses x, y, phi) with its start marked, and
+    the box outline (``box`` = (length, width)) at every ``every``-th pose and the last."""
     path = np.asarray(path, dtype=np.float64).reshape(-1, 3)
     if box is not None and every:
         length, width = box
@@ -189,7 +193,9 @@ def _draw_path(ax, path, box, every, color, label):
     ax.plot(path[0, 0], path[0, 1], "o", color=color, ms=4, zorder=5)
 
 
-def _finish_map(ax, points, arena, pad):
+def finish_map(ax, points, arena, pad):
+    """Equal-aspect limits that hold the origin, the arena and every array of (x, y)
+    ``points``, with ``pad`` around them, and axis labels."""
     pts = np.vstack([p for p in points if len(p)]) if any(len(p) for p in points) else np.zeros((0, 2))
     xs = [0.0] + ([arena[0]] if arena else []) + pts[:, 0].tolist()
     ys = [0.0] + ([arena[1]] if arena else []) + pts[:, 1].tolist()
@@ -214,16 +220,16 @@ def path_figure(train_path, eval_path, obstacles, goal, *, box=(120.0, 80.0), ev
     goal_pts = [np.array([[goal[0], goal[1]]])] if goal is not None else []
     for k, (p, lab, reached) in enumerate(panels or [(None, "no path", None)]):
         ax = fig.add_subplot(1, max(len(panels), 1), k + 1)
-        _draw_scene(ax, obstacles, goal, obstacle_radius, arena)
+        draw_scene(ax, obstacles, goal, obstacle_radius, arena)
         pts = list(goal_pts)
         if p is not None:
-            _draw_path(ax, p, box, every, "tab:blue", None)
+            draw_path(ax, p, box, every, "tab:blue", None)
             pts.append(np.asarray(p)[:, :2])
             lab = f"{lab}: {len(p) - 1} moves"
         if reached is not None:
             lab += ", goal reached" if reached else ", goal NOT reached"
         ax.set_title(lab, fontsize=9, color="black" if reached or reached is None else "tab:red")
-        _finish_map(ax, pts, arena, pad=max(box) if box else 50.0)
+        finish_map(ax, pts, arena, pad=max(box) if box else 50.0)
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
@@ -236,7 +242,7 @@ def all_paths_figure(runs, obstacle_radius=10.0, arena=(1000.0, 700.0)) -> Figur
     fig = Figure(figsize=(6.0 * max(len(runs), 1), 4.8), layout="constrained")
     for k, (title, paths, obstacles, goal) in enumerate(runs):
         ax = fig.add_subplot(1, max(len(runs), 1), k + 1)
-        _draw_scene(ax, obstacles, goal, obstacle_radius, arena)
+        draw_scene(ax, obstacles, goal, obstacle_radius, arena)
         cmap = matplotlib.colormaps["viridis"]
         n = max(len(paths), 1)
         pts = [np.array([[goal[0], goal[1]]])] if goal is not None else []
@@ -245,7 +251,7 @@ def all_paths_figure(runs, obstacle_radius=10.0, arena=(1000.0, 700.0)) -> Figur
             ax.plot(p[:, 0], p[:, 1], color=cmap(e / max(n - 1, 1)), lw=0.7, alpha=0.8, zorder=2)
             pts.append(p[:, :2])
         ax.set_title(f"{title}: all {len(paths)} episodes (dark = early, yellow = late)", fontsize=9)
-        _finish_map(ax, pts, arena, pad=60.0)
+        finish_map(ax, pts, arena, pad=60.0)
     return fig
 
 

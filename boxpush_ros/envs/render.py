@@ -27,10 +27,10 @@ def arena_frame(arena, title: str | None = None, every: int = 10, size=(6.0, 4.4
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     goal = (p.goal_x, p.goal_y, p.goal_radius)
-    figures._draw_scene(ax, arena.obstacles, goal, p.obstacle_radius,
+    figures.draw_scene(ax, arena.obstacles, goal, p.obstacle_radius,
                         (p.arena_width, p.arena_height))
     path = np.asarray(arena.path, dtype=np.float64)
-    figures._draw_path(ax, path, (p.box_length, p.box_width), every, "tab:blue", None)
+    figures.draw_path(ax, path, (p.box_length, p.box_width), every, "tab:blue", None)
     x, y, phi = arena.pose
     ax.add_patch(Polygon(figures.box_corners(x, y, phi, p.box_length, p.box_width),
                          closed=True, fc="tab:blue", ec="navy", alpha=0.35, zorder=4))
@@ -39,7 +39,7 @@ def arena_frame(arena, title: str | None = None, every: int = 10, size=(6.0, 4.4
         ax.add_patch(Circle((px, py), p.sensing_radius, fill=False, ec="tab:green", lw=0.6,
                             ls="--", zorder=4))
         ax.plot(px, py, "o", color="tab:green", ms=4, zorder=6)
-    figures._finish_map(ax, [path[:, :2], np.array([[p.goal_x, p.goal_y]])],
+    figures.finish_map(ax, [path[:, :2], np.array([[p.goal_x, p.goal_y]])],
                         (p.arena_width, p.arena_height), pad=max(p.box_length, p.box_width))
     ax.set_title(title or f"layout seed {arena.layout_seed}: move {arena.moves}"
                  + (", goal reached" if arena.reached else ""), fontsize=9)
