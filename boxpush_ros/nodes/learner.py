@@ -219,7 +219,8 @@ class LearnerNode(Node):
                 if self.config.checkpoint:
                     save_checkpoint(self.config.checkpoint, out.header, out.tables[0])
         if self.core.done and not self.drop_report.closed:
-            self.get_logger().info(f"robot {self.robot_id} done{self.drop_report.close()}")
+            self.get_logger().info(f"robot {self.robot_id} done; dropped: "
+                                   f"{self.drop_report.close()}")
         if self.core.done and not self.finished.done():
             if self.config.exit_when_done:
                 self.table_pub.wait_for_all_acked(Duration(seconds=5))

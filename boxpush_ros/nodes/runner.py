@@ -188,7 +188,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
     finally:
         report = getattr(node, "drop_report", None)
         if report is not None and not report.closed:   # stopped before its end
-            print(f"{prog}: stopped{report.close()}", file=sys.stderr, flush=True)
+            print(f"{prog}: stopped; dropped: {report.close()}", file=sys.stderr, flush=True)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

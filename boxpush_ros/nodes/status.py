@@ -64,9 +64,8 @@ class DropReport:
 
     def close(self) -> str:
         """The final report (published and acknowledged if the context is still up);
-        returns the end of the node's last log line: "; dropped: <counts>", or "" when
-        nothing was dropped (msg_docs/README.md: the line mentions drops only then)."""
-        text = f"; dropped: {dropped_text(self.counts)}" if any(self.counts.values()) else ""
+        returns the counts as text for the node's last log line."""
+        text = dropped_text(self.counts)
         if not self.closed:
             self.closed = True
             self.timer.cancel()

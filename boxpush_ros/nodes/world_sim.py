@@ -210,7 +210,7 @@ class WorldSimNode(Node):
     def step_world(self):
         self.world.step(self)   # publishes through the WorldSink methods
         if self.world.done:
-            self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes"
+            self.get_logger().info(f"done: {len(self.world.episodes_done)} episodes; dropped: "
                                    f"{self.drop_report.close()}")
             if self.config.exit_when_done and self.bag is not None:
                 self.create_timer(0.05, self._finish_recording)
