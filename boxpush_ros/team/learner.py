@@ -8,7 +8,7 @@ waits until the peer values it depends on have arrived, which keeps the run
 deterministic and equal to the headless engine.
 
 Processing one observation is a small state machine (:class:`Stage`, one handler per
-stage, diagram in msg_docs/learner_protocol.md): a handler either moves on to the
+stage, diagram in msg_docs/step_protocol.md §10): a handler either moves on to the
 next stage or reports that it waits for a peer's delta; the next ``poll`` resumes at
 the stage where it stopped.  What a learner carries from one episode into the next is
 one object, :class:`Memory` (``LearnerCore.memory``), so that an episode's start can be
@@ -20,7 +20,9 @@ Per algorithm:
 * ``shared``: a replica of the one table; every robot's transition of a step is
   applied in robot order once all of them have arrived.
 * ``cooperative``: own table; after its TD update a robot averages with its
-  neighbours' latest published (state, action, value), Eq. 4.
+  neighbours' latest published (state, action, value), Eq. 4 (``coop_pool`` =
+  ``own_pair``: with replicas of the neighbours' tables at its own pair;
+  ``coop_schedule`` = ``joint``: all robots act every step).
 """
 
 from __future__ import annotations
