@@ -62,9 +62,9 @@ def test_twist_stamped_fields(frame):
     msg.header.stamp.sec, msg.header.stamp.nanosec = 7, 123456789
     msg.header.frame_id = frame
     msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = -10.0, 2.5, 0.1745
-    msg.twist.linear.z, msg.twist.angular.x = 99.0, 98.0          # unused fields
+    msg.twist.linear.z, msg.twist.angular.x = 99.0, 98.0          # identity, unused
     buf = serialize_message(msg)
-    assert cdr.twist_stamped_fields(buf) == (7, 123456789, frame, -10.0, 2.5, 0.1745)
+    assert cdr.twist_stamped_fields(buf) == (7, 123456789, frame, -10.0, 2.5, 0.1745, 99.0)
     assert cdr.twist_stamped_fields(buf[:-8]) is None
     assert cdr.twist_stamped_fields(serialize_message(_array([], [1.0] * 3))) is None
 

@@ -87,7 +87,7 @@ def _check_cdr(data: bytes):
     pads = cdr.float64_array_padding(data)
     assert pads is None or all(0 <= a < b <= len(data) for a, b in pads)
     twist = cdr.twist_stamped_fields(data)
-    assert twist is None or len(twist) == 6
+    assert twist is None or len(twist) == 7    # with the identity (linear.z)
 
 
 @FAST
@@ -139,7 +139,7 @@ decode_float64_arrays([b"\x00\x00\x00\x00" + bytes(12)])   # load rclpy's deseri
 def test_big_endian_commands_decode_like_little_endian(x, y, z, order):
     got = cdr.twist_stamped_fields(_twist_bytes(order, values=(x, y, 0.0, 0.0, 0.0, z)))
     assert got is not None and got[:3] == (7, 9, "robot_0")
-    assert np.array_equal(np.array(got[3:]), np.array([x, y, z]), equal_nan=True)
+    assert np.array_equal(np.array(got[3:]), np.array([x, y, z, 0.0]), equal_nan=True)
 
 
 @FAST

@@ -130,9 +130,10 @@ def test_bad_messages_are_dropped_counted_and_learning_continues():
                               extra_nodes=[Rogue])
     assert_matches_engine(run, SHORT, "cooperative", 1)
     world = run.dropped["world_sim"]
-    # A duplicate of robot 0's command arrives after the world has already stepped
-    # (robot 0 acts alone in its turn), so it counts as stale.
-    assert world.get("stale", 0) > 40 and world.get("foreign", 0) > 0
+    # A duplicate of robot 0's command (its identity copied) arrives after the world has
+    # already stepped (robot 0 acts alone in its turn), so it counts as stale; the rogue's
+    # own commands carry no identity of robot 0's learner: foreign.
+    assert world.get("stale", 0) > 10 and world.get("foreign", 0) > 40
     learners = run.dropped
     assert learners["learner_0"].get("unknown_robot", 0) > 0 or learners["learner_2"].get("unknown_robot", 0) > 0
     assert learners["learner_0"].get("malformed", 0) > 0
@@ -222,11 +223,12 @@ def test_experiment_cli_writes_the_same_csv_as_train(tmp_path, ros_env):
 
 
 def test_learners_count_the_recording_world_among_their_readers():
-    """When world_sim records it reads every q_table and q_delta: the learners must wait
-    for that reader too, or it stands in for a monitor or peer not yet matched."""
+    """When world_sim records it reads every q_delta: the learners must wait for that
+    reader too, or it stands in for a peer not yet matched. (The world always reads every
+    q_table, to hand a restarted learner its snapshot: the learner counts it itself.)"""
     from boxpush_ros.nodes.launch import node_parameters
     _, plain = node_parameters(SHORT, "shared", 1, 0, 5.0)
     world, recording = node_parameters(SHORT, "shared", 1, 0, 5.0, {"record": "/tmp/x"})
     assert (plain["observers"], plain["delta_observers"]) == (1, 0)
-    assert (recording["observers"], recording["delta_observers"]) == (2, 1)
+    assert (recording["observers"], recording["delta_observers"]) == (1, 1)
     assert world["record"] == "/tmp/x" and "record" not in recording

@@ -78,9 +78,10 @@ def test_malformed_inputs_are_counted():
     core.on_step(fields + [np.inf] * 8 + [1.0, -1.0] + [np.inf] * 14)  # own range negative
     core.on_step(fields + [np.inf] * 8 + [float("nan")] + [np.inf] * 15)  # own range NaN
     core.on_step(fields + [-1.0] + [np.inf] * 23)               # robot 0's range: not checked
-    bad_value = [0, 0, 0, 0, 0, 0, 3, 1, 3, 0.5, 0, float("nan")]
+    core.set_peer_identity(0, 77)
+    bad_value = [0, 0, 0, 0, 0, 0, 3, 1, 3, 0.5, 0, float("nan"), 77]
     core.on_delta(0, bad_value)                    # NaN value from a cooperative peer
-    core.on_delta(1, [0, 0, 0, 0, 0, 1, 3, 1, 3, 0.5, 0, 0.0])  # claims to be me
+    core.on_delta(1, [0, 0, 0, 0, 0, 1, 3, 1, 3, 0.5, 0, 0.0, core.identity])  # claims to be me
     assert core.dropped == {"malformed": 6, "foreign": 1}
     assert list(core._obs.values())[0][1] == [np.inf] * 8
     assert core.on_snapshot([0, 0, 0, 0, 1] + [0.0] * 10) is None

@@ -73,8 +73,9 @@ STEP_FIELDS = (
 S = {name: k for k, name in enumerate(STEP_FIELDS)}
 DELTA_LABEL = (
     "stamp_sec,stamp_nanosec,trial,episode,step,robot,state,action,next_state,"
-    "reward,terminal,value"
+    "reward,terminal,value,sender"
 )
+PROGRESS_LABEL = "identity,trial,episode,tick"   # progress.md
 EPISODE_FIELDS = (
     "trial,episode,phase,iterations,rounds,reached_goal,return,collisions,"
     "layout_seed,learning_seed"
@@ -127,6 +128,8 @@ class ThirdPartyLearner(Node):
         self.algorithm = algorithm
         self.n = ROBOTS[algorithm]
         self.frame = f"robot_{robot_id}"
+        # identity (recovery.md): random, 0 < identity < 2**52, new for every process
+        self.identity = int(np.random.default_rng().integers(1, 2 ** 52))
         self.goal = goal
         self.effects = action_effects(step_length, rotation_step_deg)
         self.epsilon, self.alpha, self.gamma = epsilon, alpha, gamma
@@ -164,6 +167,14 @@ class ThirdPartyLearner(Node):
         self.table_pub = self.create_publisher(
             Float64MultiArray, f"{base}/q_table", LATCHED_QOS)
         self.ready_pub = self.create_publisher(Header, f"{base}/ready", LATCHED_QOS)
+        # progress.md: the identity at once; trial/episode/tick -1 (this learner does not
+        # keep episode starts, so a restarted world starts it afresh)
+        self.progress_pub = self.create_publisher(Float64MultiArray, f"{base}/progress",
+                                                  LATCHED_QOS)
+        progress = Float64MultiArray()
+        progress.layout.dim = [MultiArrayDimension(label=PROGRESS_LABEL, size=4, stride=4)]
+        progress.data = [float(self.identity), -1.0, -1.0, -1.0]
+        self.progress_pub.publish(progress)
         self.ready_timer = self.create_timer(0.02, self._check_ready)
 
     # -- handshake (ready.md) ----------------------------------------------------
@@ -176,7 +187,7 @@ class ThirdPartyLearner(Node):
             # to its own q_table and has no observers, so no q_table condition.
             msg = Header()
             msg.frame_id = self.frame
-            msg.stamp = self.get_clock().now().to_msg()
+            msg.stamp.sec, msg.stamp.nanosec = divmod(self.identity, 1_000_000_000)
             self.ready_pub.publish(msg)
             self.ready_sent = True
             self.ready_timer.cancel()
@@ -278,17 +289,18 @@ class ThirdPartyLearner(Node):
         cmd.header.stamp.nanosec = int(f[S["stamp_nanosec"]])
         cmd.header.frame_id = self.frame
         cmd.twist.linear.x, cmd.twist.linear.y, cmd.twist.angular.z = self.effects[a]
+        cmd.twist.linear.z = float(self.identity)
         out_cmds.append(cmd)
         self.pending = (int(f[S["stamp_sec"]]), int(f[S["stamp_nanosec"]]), trial,
                         episode, int(f[S["step"]]), s_now, a)
 
     def _delta(self, sec, nsec, trial, episode, step, s, a, s2, r, terminal, value):
         m = Float64MultiArray()
-        m.layout.dim = [MultiArrayDimension(label=DELTA_LABEL, size=12, stride=12)]
+        m.layout.dim = [MultiArrayDimension(label=DELTA_LABEL, size=13, stride=13)]
         m.layout.data_offset = 0
         m.data = [float(sec), float(nsec), float(trial), float(episode), float(step),
                   float(self.i), float(s), float(a), float(s2), float(r),
-                  1.0 if terminal else 0.0, float(value)]
+                  1.0 if terminal else 0.0, float(value), float(self.identity)]
         self.deltas_sent += 1
         return m
 

@@ -444,8 +444,9 @@ def _poses_from_box_pose(steps: StepRecords, pose_msgs, warnings, path):
 
 
 def _decode_episodes(blobs, warnings, path) -> np.ndarray:
-    """The valid episode summaries (EPISODE_DTYPE records), first of each (trial, episode)."""
-    out, seen, bad, dup = [], set(), 0, 0
+    """The valid episode summaries (EPISODE_DTYPE records), the last of each (trial,
+    episode): an episode replayed after a restart (msg_docs/recovery.md) counts once."""
+    seen, bad, dup = {}, 0, 0
     for arr in decode_float64_arrays(blobs):
         if arr is None:
             bad += 1
@@ -457,15 +458,14 @@ def _decode_episodes(blobs, warnings, path) -> np.ndarray:
             continue
         key = (s["trial"], s["episode"])
         if key in seen:
-            dup += 1
-            continue
-        seen.add(key)
-        out.append(tuple(s[f] for f in P.EPISODE_FIELDS))
+            dup += 1    # an episode replayed after a restart: the last version counts
+        seen[key] = tuple(s[f] for f in P.EPISODE_FIELDS)
     if bad:
         warnings.append(f"{path}: {bad} malformed episode summary record(s) ignored")
     if dup:
-        warnings.append(f"{path}: {dup} duplicate episode summary record(s) ignored")
-    return np.array(out, dtype=EPISODE_DTYPE)
+        warnings.append(f"{path}: {dup} episode summary record(s) superseded by a later "
+                        "version of the same episode (a replay after a restart, or a copy)")
+    return np.array(list(seen.values()), dtype=EPISODE_DTYPE)
 
 
 def _infer_algorithm(n_robots, steps, q_tables, q_headers) -> Optional[str]:
@@ -486,11 +486,22 @@ def _infer_algorithm(n_robots, steps, q_tables, q_headers) -> Optional[str]:
 
 def _episode_groups(rec: np.ndarray):
     """Rows of the non-'done' step records sorted by (trial, episode, step, tick), first of
-    each duplicate (trial, episode, step) kept; and the start/end of each episode group."""
+    each duplicate (trial, episode, step) kept; and the start/end of each episode group.
+
+    An episode replayed after a restart (msg_docs/recovery.md) has several attempts, each
+    starting with a step-0 record at a later tick: only the last attempt is kept."""
     idx = np.flatnonzero(rec["done"] == 0)
     if not idx.size:
         return idx, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     live = rec[idx]
+    keys, inverse = np.unique(np.column_stack([live["trial"], live["episode"]]), axis=0,
+                              return_inverse=True)
+    inverse = inverse.ravel()
+    last_start = np.full(len(keys), -np.inf)
+    first = live["step"] == 0
+    np.maximum.at(last_start, inverse[first], live["tick"][first])
+    keep = live["tick"] >= last_start[inverse]
+    idx, live = idx[keep], live[keep]
     order = np.lexsort((live["tick"], live["step"], live["episode"], live["trial"]))
     idx, live = idx[order], live[order]
     tr, ep, st = live["trial"], live["episode"], live["step"]

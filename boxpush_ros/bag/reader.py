@@ -170,6 +170,15 @@ class BagReader:
         cd = info.get("custom_data") if isinstance(info, dict) else None
         return {str(k): v for k, v in cd.items()} if isinstance(cd, dict) else {}
 
+    def channel_metadata(self, topic: str) -> Dict[str, str]:
+        """The MCAP channel metadata stored for ``topic`` (offered_qos_profiles, hash);
+        BagWriter copies it when it finishes a file a crash left open."""
+        for f in self._files:
+            for ch in f.index.channels.values():
+                if ch.topic == topic:
+                    return dict(ch.metadata)
+        raise KeyError(topic)
+
     # -- messages -----------------------------------------------------------------
     def messages(self, topics: Optional[Iterable[str]] = None, *,
                  start_ns: Optional[int] = None,

@@ -70,6 +70,49 @@ class _DirectSink:
             os.close(self._fd)
 
 
+def _finish_previous(path: str, name: str) -> list:
+    """The storage files already in bag directory ``path`` (``<name>_<k>.mcap``, k = 0, 1,
+    ...), each one finished (summary and footer written) if a crash left it open; returns
+    their metadata entries (path, times, counts, per-topic counts)."""
+    from .mcap_writer import ChunkedMcapWriter, chunk_compression
+    from .reader import BagReader
+
+    out = []
+    while os.path.exists(os.path.join(path, f"{name}_{len(out)}.mcap")):
+        file_name = f"{name}_{len(out)}.mcap"
+        full = os.path.join(path, file_name)
+        reader = BagReader(full)
+        try:
+            topics = {t.name: t.count for t in reader.topics}
+            if reader.recovered or reader.truncated:
+                tmp = full + ".finishing"
+                sink = _DirectSink(tmp)
+                writer = ChunkedMcapWriter(sink, DEFAULT_CHUNK_SIZE, chunk_compression("zstd"))
+                writer.start(profile="ros2", library=_library_string())
+                channels, schemas = {}, {}
+                for t in reader.topics:
+                    if t.type not in schemas:
+                        encoding, text = reader.message_definition(t.name)
+                        schemas[t.type] = writer.register_schema(
+                            name=t.type, encoding=encoding, data=text.encode("utf-8"))
+                    sid = schemas[t.type]
+                    channels[t.name] = writer.register_channel(
+                        topic=t.name, message_encoding="cdr", schema_id=sid,
+                        metadata=reader.channel_metadata(t.name))
+                for m in reader.messages():
+                    writer.add_message(channels[m.topic], m.log_time_ns, m.data, m.log_time_ns)
+                writer.finish()
+                sink.close()
+                os.replace(tmp, full)
+            start, end = reader.start_time_ns, reader.end_time_ns
+        finally:
+            reader.close()
+        out.append({"path": file_name, "starting_time_ns": start or 0,
+                    "duration_ns": (end or 0) - (start or 0),
+                    "message_count": sum(topics.values()), "topics": topics})
+    return out
+
+
 def _library_string() -> str:
     try:
         from importlib.metadata import version
@@ -96,6 +139,7 @@ class BagWriter:
         *,
         custom_data: Optional[Dict[str, str]] = None,
         fsync: bool = False,
+        append: bool = False,
     ):
         from .mcap_writer import ChunkedMcapWriter, chunk_compression  # lazy: keep import light
 
@@ -103,21 +147,26 @@ class BagWriter:
         comp = chunk_compression(compression)   # checked before anything is created
         if chunk_size <= 0:
             raise ValueError("chunk_size must be positive")
-        if os.path.lexists(self.path):
-            raise BagExistsError(f"{self.path}: already exists; refusing to overwrite a bag")
-        parent = os.path.dirname(os.path.abspath(self.path))
-        if not os.path.isdir(parent):
-            raise BagError(f"{self.path}: parent directory {parent} does not exist")
-        try:
-            os.mkdir(self.path)
-        except FileExistsError:
-            raise BagExistsError(
-                f"{self.path}: already exists; refusing to overwrite a bag") from None
-        except OSError as exc:
-            raise BagError(f"{self.path}: cannot create bag directory: {exc.strerror}") from None
-
         name = os.path.basename(os.path.normpath(self.path)) or "bag"
-        self.file_name = f"{name}_0.mcap"
+        # append: a restarted recorder continues the bag in a further storage file
+        # <name>_<k>.mcap; earlier files left unfinished by a crash are finished first.
+        self._previous = _finish_previous(self.path, name) \
+            if append and os.path.isdir(self.path) else []
+        if not self._previous:
+            if os.path.lexists(self.path) and not (append and os.path.isdir(self.path)):
+                raise BagExistsError(f"{self.path}: already exists; refusing to overwrite a bag")
+            parent = os.path.dirname(os.path.abspath(self.path))
+            if not os.path.isdir(parent):
+                raise BagError(f"{self.path}: parent directory {parent} does not exist")
+            try:
+                os.makedirs(self.path, exist_ok=append)
+            except FileExistsError:
+                raise BagExistsError(
+                    f"{self.path}: already exists; refusing to overwrite a bag") from None
+            except OSError as exc:
+                raise BagError(f"{self.path}: cannot create bag directory: {exc.strerror}") from None
+
+        self.file_name = f"{name}_{len(self._previous)}.mcap"
         self.mcap_path = os.path.join(self.path, self.file_name)
         self._sink = _DirectSink(self.mcap_path, fsync=fsync)
         self._writer = ChunkedMcapWriter(self._sink, int(chunk_size), comp)
@@ -204,20 +253,33 @@ class BagWriter:
 
     # -- closing -------------------------------------------------------------
     def _metadata(self) -> Dict[str, Any]:
-        first, last = self._writer.time_range() or (0, 0)
-        start, duration, count = first, last - first, self._writer.message_count
+        span = self._writer.time_range()
+        first, last = span or (0, 0)
+        files = [*self._previous, {"path": self.file_name, "starting_time_ns": first,
+                                   "duration_ns": last - first,
+                                   "message_count": self._writer.message_count,
+                                   "topics": {}}]
+        spans = [(f["starting_time_ns"], f["starting_time_ns"] + f["duration_ns"])
+                 for f in files if f["message_count"]]
+        start = min(a for a, _ in spans) if spans else 0
+        end = max(b for _, b in spans) if spans else 0
+        earlier = {}
+        for f in self._previous:
+            for topic, n in f["topics"].items():
+                earlier[topic] = earlier.get(topic, 0) + n
         topics = [
             {"name": n, "type": t["type"], "offered_qos_profiles": t["qos"],
              "type_description_hash": t["hash"],
-             "message_count": self._writer.channel_message_count(t["channel_id"])}
+             "message_count": earlier.get(n, 0)
+             + self._writer.channel_message_count(t["channel_id"])}
             for n, t in self._topics.items()
         ]
         return build_bag_metadata(
-            relative_file_paths=[self.file_name],
-            files=[{"path": self.file_name, "starting_time_ns": start,
-                    "duration_ns": duration, "message_count": count}],
-            topics=topics, starting_time_ns=start, duration_ns=duration,
-            message_count=count, custom_data=self._custom_data,
+            relative_file_paths=[f["path"] for f in files],
+            files=[{k: f[k] for k in ("path", "starting_time_ns", "duration_ns", "message_count")}
+                   for f in files],
+            topics=topics, starting_time_ns=start, duration_ns=end - start,
+            message_count=sum(f["message_count"] for f in files), custom_data=self._custom_data,
         )
 
     def close(self) -> None:

@@ -39,6 +39,10 @@ def build_parser() -> Parser:
                    help="seconds allowed per algorithm (default: 3600)")
     p.add_argument("--step-timeout", type=float, default=5.0,
                    help="world_sim's step_timeout in seconds (default: 5)")
+    p.add_argument("--respawn", type=int, default=3,
+                   help="times each team process (world_sim, a learner) that dies is started "
+                        "again, like launch's respawn; the team replays the episode it was in "
+                        "(default: 3; 0 = a death ends the run)")
     p.add_argument("--record", action="store_true",
                    help="record each algorithm's run to its own bag, OUT/bags/<algorithm>")
     p.add_argument("--batch", action="store_true",
@@ -83,7 +87,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    record: bool = False, in_process: bool = False, executor: str = "events",
                    timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
                    log=None, progress=None, domain: int | None = None,
-                   batch: bool = False) -> ExperimentResult:
+                   batch: bool = False, respawn: int = 3) -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, one team after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``.
 
@@ -114,6 +118,13 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         """episodes.csv (every episode completed) and run.json (with the status)."""
         episodes = {a: r.episodes for a, r in runs.items()} | partial
         table = table_from_summaries(episodes, params.episodes)
+        dropped = {a: r.dropped for a, r in runs.items()} | partial_dropped
+        # messages of participants that are not the team (msg_docs/recovery.md, identity)
+        foreign = {a: n for a, d in dropped.items()
+                   if (n := sum(c.get("foreign", 0) for c in d.values()))}
+        if foreign and not reason:
+            reason = ("foreign traffic seen and dropped (results unaffected): "
+                      + ", ".join(f"{a} {n} message(s)" for a, n in foreign.items()))
         result = ExperimentResult(table, runs, time.monotonic() - t0, mode)
         if out:
             write_episodes_csv(os.path.join(out, "episodes.csv"), table)
@@ -122,9 +133,12 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 mode=mode, algorithms=list(algorithms), trials=trials, base_seed=seed,
                 trials_per_tick=trials if batch else 1,
                 status=status, reason=reason, episodes_completed=len(table["episode"]),
-                dropped={a: r.dropped for a, r in runs.items()} | partial_dropped,
+                dropped=dropped, foreign_traffic=foreign,
                 wall_time_s=result.wall_time_s,
-                wall_time_per_algorithm_s={a: r.wall_time for a, r in runs.items()})
+                wall_time_per_algorithm_s={a: r.wall_time for a, r in runs.items()},
+                # recovery (msg_docs/recovery.md): processes respawned, episodes replayed
+                restarts={a: r.restarts for a, r in runs.items() if r.restarts},
+                replayed_episodes={a: r.replayed for a, r in runs.items() if r.replayed})
         return result
 
     for alg in algorithms:
@@ -155,7 +169,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                     run = run_team_processes(
                         params, alg, trials, seed, timeout, log_dir=log_dir,
                         step_timeout=step_timeout, world_extra=extra, progress=bar,
-                        domain_id=domain, on_domain=announce, batch=batch)
+                        domain_id=domain, on_domain=announce, batch=batch,
+                        respawn=respawn)
         except BaseException as e:
             got = getattr(e, "team_run", None)
             if got is not None and got.episodes:
@@ -175,7 +190,9 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         moves = sum(int(e["iterations"]) for e in run.episodes)
         say(f"{alg}: {len(run.episodes)} episodes, {moves} box moves in {run.wall_time:.1f} s "
             f"with start-up; {run.steady_rate:.0f} moves/s once running; dropped: "
-            f"{dropped_summary(run.dropped)}")
+            f"{dropped_summary(run.dropped)}"
+            + (f"; recovered from {sum(run.restarts.values())} restart(s) "
+               f"({', '.join(run.restarts)})" if run.restarts else ""))
     return finish("ok")
 
 
@@ -198,6 +215,8 @@ def experiment(argv=None) -> int:
         raise CliError("--timeout and --step-timeout must be > 0")
     if args.batch and args.record:
         raise CliError("--batch does not record yet: drop --record or --batch")
+    if args.respawn < 0:
+        raise CliError("--respawn must be >= 0")
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
     domain = chosen_domain(args)
@@ -207,7 +226,7 @@ def experiment(argv=None) -> int:
     result = run_experiment(params, algorithms, args.trials, args.seed, out=out,
                             record=args.record, in_process=args.in_process,
                             executor=args.executor, timeout=args.timeout,
-                            step_timeout=args.step_timeout,
+                            step_timeout=args.step_timeout, respawn=args.respawn,
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),

@@ -106,6 +106,52 @@ class TeamRun:
     # wall-clock stamps (time.time(), comparable with the nodes' log stamps) of the run's
     # phases: start, spawned, world_exited, collected, finals, stopped (bench_startup.py)
     phases: dict = dataclasses.field(default_factory=dict)
+    restarts: dict = dataclasses.field(default_factory=dict)   # process name -> times respawned
+    replayed: int = 0       # episode summaries superseded by a replay (recovery)
+
+
+class Team:
+    """The processes of a team run: started as ``ros2 run`` starts them; ``restart(k)``
+    starts process k again with the same command (a respawn, or a person's restart)."""
+
+    def __init__(self, commands, env, log_dir=None, names=None, forkable=None):
+        self.commands, self.env, self.log_dir = commands, env, log_dir
+        self.procs, self.logs = [], []
+        self.restarts = [0] * len(commands)
+        self.kinds = names or [os.path.basename(c[0]) for c in commands]
+        self.names = [f"{n}_{k}" for k, n in enumerate(self.kinds)]
+        self.forkable = forkable or [False] * len(commands)
+        for k in range(len(commands)):
+            path = os.path.join(log_dir, f"{self.names[k]}.log") if log_dir else None
+            if path:
+                open(path, "w").close()     # a restart appends to it
+            self.logs.append(path)
+            self.procs.append(self._start(k))
+
+    def _start(self, k):
+        if self.forkable[k]:
+            from .zygote import ForkedProcess
+            return ForkedProcess(self.kinds[k], self.commands[k][1:], self.env, self.logs[k])
+        with open(self.logs[k], "a") if self.logs[k] else open(os.devnull, "w") as log:
+            return subprocess.Popen(self.commands[k], env=self.env, stdout=log,
+                                    stderr=subprocess.STDOUT)
+
+    def restart(self, k):
+        if self.procs[k].poll() is None:
+            raise RuntimeError(f"{self.names[k]} is still running")
+        self.restarts[k] += 1
+        self.procs[k] = self._start(k)
+
+    def close(self):
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in self.procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
@@ -114,12 +160,12 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
     model = ros_parameter_values(params)
     world = {**model, "algorithm": algorithm, "trials": trials, "seed": seed,
              "step_timeout": step_timeout, **(world_extra or {})}
-    # A learner's readers besides itself and its peers: the monitor (q_table), and the
-    # world when it records (q_table and q_delta). Counting only the monitor let the
-    # world's reader stand in for a monitor not yet matched, which then missed every
+    # A learner's readers besides itself, the world's q_table reader and its peers: the
+    # monitor (q_table), and the world when it records (q_delta). Counting too few let
+    # another reader stand in for a monitor not yet matched, which then missed every
     # snapshot; the same holds for a peer's q_delta reader.
     records = 1 if world.get("record") else 0
-    learner = {**model, "algorithm": algorithm, "seed": seed, "observers": 1 + records,
+    learner = {**model, "algorithm": algorithm, "seed": seed, "observers": 1,
                "delta_observers": records}
     return world, learner
 
@@ -300,13 +346,33 @@ def _forkable(commands, names, spawn, wrap) -> list:
     return out
 
 
+def team_commands(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
+                  step_timeout: float = 5.0, world_extra: dict | None = None,
+                  learner_extra: dict | None = None, observers: int = 0,
+                  extra_commands=(), batch: bool = False) -> list:
+    """The command lines of a team: one learner per robot, the extras, world_sim last
+    (``batch``: the trial-batched nodes, forked only)."""
+    world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
+        params, algorithm, trials, seed, step_timeout, world_extra)
+    learner_p.update(learner_extra or {})
+    learner_exe, world_exe = ("batch_learner", "batch_world_sim") if batch else \
+        (executable_path("learner"), executable_path("world_sim"))
+    commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i}),
+                 "-r", f"__node:=learner_{i}"] for i in range(get_spec(algorithm).n_robots)]
+    commands += [list(c) for c in extra_commands]
+    commands.append([world_exe,
+                     *ros_args({"observers": 1 + observers, **world_p})])   # 1: the monitor
+    return commands
+
+
 def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                        timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
                        step_timeout: float = 5.0, observers: int = 0,
                        extras_required: bool = True, world_extra: dict | None = None,
                        progress=None, domain_id: int | None = None, on_domain=None,
                        env=None, wrap=None, spawn: str | None = None,
-                       batch: bool = False) -> TeamRun:
+                       batch: bool = False, learner_extra: dict | None = None,
+                       respawn: int = 0, fault=None) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -325,6 +391,10 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     same ``main(argv)``), ``exec`` starts every command as a new program; wrapped
     commands and other programs are always started as programs.  ``batch``: the trials
     run together, K = ``trials`` per tick (nodes/batch.py; forked nodes only).
+    ``respawn``: like launch's ``respawn``, a team process (world_sim, a learner) that
+    dies (non-zero exit or signal) is started again with the same command, up to that
+    many times each; the team then recovers (msg_docs/recovery.md; not for ``batch``).
+    ``fault(team, monitor)`` is called while the run goes (tests inject faults with it).
     """
     import rclpy
 
@@ -333,19 +403,13 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
 
     spec = get_spec(algorithm)
     expected = trials * n_episodes(params)
-    world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
-        params, algorithm, trials, seed, step_timeout, world_extra)
     if batch and (wrap is not None or (spawn or os.environ.get("BOXPUSH_SPAWN")) == "exec"):
         raise ValueError("a trial-batched team runs forked nodes only (no executables yet)")
+    commands = team_commands(params, algorithm, trials, seed, step_timeout, world_extra,
+                             learner_extra, observers, extra_commands, batch)
     with (DomainLease(exact=domain_id) if domain_id is not None else DomainLease()) as lease:
         env = dict(discovery_env(os.environ if env is None else env),
                    ROS_DOMAIN_ID=str(lease.domain_id), PYTHONUNBUFFERED="1")
-        learner_exe, world_exe = ("batch_learner", "batch_world_sim") if batch else \
-            (executable_path("learner"), executable_path("world_sim"))
-        commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i}),
-                     "-r", f"__node:=learner_{i}"] for i in range(spec.n_robots)]
-        commands += [list(c) for c in extra_commands]
-        commands.append([world_exe, *ros_args({**world_p, "observers": 1 + observers})])
         names = [os.path.basename(c[0]) for c in commands]
         forkable = _forkable(commands, names, spawn, wrap)
         if batch:
@@ -359,8 +423,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         apply_discovery_defaults(os.environ)   # the monitor here, as the children
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=lease.domain_id)
-        procs, logs = [], []
-        monitor, t0 = None, time.monotonic()
+        team = monitor = None
+        t0 = time.monotonic()
         phases = {"start": time.time()}
         try:
             monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
@@ -369,28 +433,29 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             t0 = time.monotonic()
             if on_domain:
                 on_domain(lease.domain_id, lease.exclusive)
-            for k, cmd in enumerate(commands):
-                path = os.path.join(log_dir, f"{names[k]}_{k}.log") if log_dir else None
-                if forkable[k]:
-                    from .zygote import ForkedProcess
-                    procs.append(ForkedProcess(names[k], cmd[1:], env, path))
-                    continue
-                log = open(path, "w") if path else subprocess.DEVNULL
-                logs.append(log)
-                procs.append(subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT))
+            team = Team(commands, env, log_dir, names, forkable)
             phases["spawned"] = time.time()
-            world = procs[-1]
+            last = len(commands) - 1       # world_sim
+            team_members = set(range(spec.n_robots)) | {last}
             while time.monotonic() - t0 < timeout:
                 ex.spin_once(timeout_sec=0.1)
-                if world.poll() is not None:
+                if fault is not None:
+                    fault(team, monitor)
+                if team.procs[last].poll() == 0:
                     break
-                watched = [(c, p) for k, (c, p) in enumerate(zip(commands, procs))
-                           if extras_required or k < spec.n_robots]
-                dead = [(c, p) for c, p in watched if p.poll() not in (None, 0)]
-                if dead:
-                    name = names[commands.index(dead[0][0])]
-                    raise RuntimeError(f"{name} exited with code {dead[0][1].returncode} "
-                                       f"(logs: {log_dir or 'not kept'})")
+                for k, p in enumerate(team.procs):
+                    code = p.poll()
+                    if code in (None, 0) or not (extras_required or k in team_members):
+                        continue
+                    if k in team_members and team.restarts[k] < respawn:
+                        print(f"{team.names[k]} exited with code {code}: respawning "
+                              f"({team.restarts[k] + 1} of {respawn})", file=sys.stderr,
+                              flush=True)
+                        team.restart(k)
+                        continue
+                    raise RuntimeError(f"{team.names[k].rsplit('_', 1)[0]} exited with code "
+                                       f"{code} (logs: {log_dir or 'not kept'})")
+            world = team.procs[last]
             if world.poll() is None:
                 raise TimeoutError(f"{algorithm} team run did not finish within {timeout} s")
             if world.returncode != 0:
@@ -410,23 +475,15 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             wall = time.monotonic() - t0
             return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1,
                            monitor.steady_rate(), monitor.dropped_counts(),
-                           dict(monitor.table_counts), phases)
+                           dict(monitor.table_counts), phases,
+                           {n: r for n, r in zip(team.names, team.restarts) if r},
+                           monitor.replayed)
         except BaseException as e:
             e.team_run = _partial(monitor, t0)
             raise
         finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.send_signal(signal.SIGINT)
-            for p in procs:
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-            for log in logs:
-                if log is not subprocess.DEVNULL:
-                    log.close()
+            if team is not None:
+                team.close()
             if monitor is not None:
                 monitor.destroy_node()
             rclpy.try_shutdown(context=context)

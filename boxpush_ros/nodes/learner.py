@@ -13,6 +13,8 @@ this node only moves messages.
 from __future__ import annotations
 
 import os
+import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +79,9 @@ PARAMETERS = (
               "wait for before ready", 0, 1000),
     NodeParam("delta_observers", 0, "subscribers of this robot's q_delta besides its peers "
               "(recorders) to wait for before ready", 0, 1000),
+    NodeParam("world_timeout", 120.0, "seconds without a step record from the world (while it "
+              "waits, the world re-sends one every step_timeout) after which this learner "
+              "gives up and exits with code 1", 0.1, 1e6),
 ) + team_parameters("base seed, as given to world_sim")
 
 
@@ -88,6 +93,7 @@ class LearnerConfig:
     exit_when_done: bool
     observers: int
     delta_observers: int
+    world_timeout: float
     algorithm: str
     seed: int
     params: ModelParams
@@ -104,9 +110,12 @@ class LearnerNode(Node):
             self.core.restore(*load_checkpoint(cfg.checkpoint))
             self.get_logger().info(f"restored Q-table from {cfg.checkpoint} (trial "
                                    f"{self.core.trial}, episode {self.core.episode})")
+        self.last_step_time = time.monotonic()
         self.finished = Future()
         self.ready_sent = False
         self.last_snapshot = None
+        self.recent = deque(maxlen=2 * self.core.spec.n_robots + 2)  # re-sent when asked
+        self.published_progress = None
         n = self.core.spec.n_robots
         self.peers = [j for j in range(n) if j != self.robot_id] \
             if (self.core.shared or self.core.spec.cooperative) else []
@@ -115,9 +124,15 @@ class LearnerNode(Node):
         # Reused for every send: building rclpy messages costs more than sending them.
         self.cmd_msg = TwistStamped()
         self.cmd_msg.header.frame_id = P.robot_frame(self.robot_id)
+        self.cmd_msg.twist.linear.z = float(self.core.identity)    # cmd.md: the identity
         self.delta_encoder = cdr.Float64ArrayEncoder(P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
+        self.progress_encoder = cdr.Float64ArrayEncoder(
+            [(",".join(P.PROGRESS_FIELDS), len(P.PROGRESS_FIELDS), len(P.PROGRESS_FIELDS))],
+            len(P.PROGRESS_FIELDS))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
+        self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
+        self.publish_progress()
         self.get_logger().info(f"robot {self.robot_id} ({cfg.algorithm}) waiting for the world "
                                "and its peers")
 
@@ -129,6 +144,8 @@ class LearnerNode(Node):
         self.table_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_table"),
                                                qos.LATCHED_QOS)
         self.ready_pub = self.create_publisher(Header, P.robot_topic(me, "ready"), qos.LATCHED_QOS)
+        self.progress_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "progress"),
+                                                  qos.LATCHED_QOS)
 
     def _create_subscriptions(self):
         # Step records and peers' deltas arrive raw (CDR bytes) and are read with
@@ -138,7 +155,16 @@ class LearnerNode(Node):
         self.peer_subs = [self.create_subscription(
             Float64MultiArray, P.robot_topic(j, "q_delta"),
             lambda data, j=j: self.on_delta(j, data), qos.STEP_QOS, raw=True) for j in self.peers]
-        # A restarted learner takes its own last snapshot; a shared replica a peer's.
+        # Peers' identities (their deltas count only with them), the world's hand-back of
+        # this robot's episode-start snapshot after a restart (msg_docs/recovery.md).
+        for j in self.peers:
+            self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
+                                     lambda msg, j=j: self.on_progress(j, msg), qos.LATCHED_QOS)
+        self.restore_sub = self.create_subscription(
+            Float64MultiArray, P.robot_topic(self.robot_id, "restore"),
+            lambda msg: self.on_table(self.robot_id, msg), qos.RESTORE_QOS)
+        # Its own last snapshot (a restart, while another publisher of it lives); a shared
+        # replica also reads its peers' (to compare replicas).
         for j in ([self.robot_id] + (self.peers if self.core.shared else [])):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
                                      lambda msg, j=j: self.on_table(j, msg), qos.LATCHED_QOS)
@@ -147,18 +173,22 @@ class LearnerNode(Node):
     def check_ready(self):
         if self.ready_sent:
             return
-        # q_table readers: this learner itself, shared peers, and the observers.
-        table_readers = 1 + (len(self.peers) if self.core.shared else 0) \
+        # q_table readers: this learner itself, the world (it keeps the snapshot for a
+        # restart), shared peers, and the observers.
+        table_readers = 2 + (len(self.peers) if self.core.shared else 0) \
             + self.config.observers
         matched = (all(s.get_publisher_count() >= 1 for s in self.world_subs)
                    and self.cmd_pub.get_subscription_count() >= 1
                    and self.delta_pub.get_subscription_count()
                    >= len(self.peers) + self.config.delta_observers
                    and all(s.get_publisher_count() >= 1 for s in self.peer_subs)
+                   and self.restore_sub.get_publisher_count() >= 1
+                   and all(j in self.core.peer_identity for j in self.peers)
                    and self.table_pub.get_subscription_count() >= table_readers)
         if matched:
+            # the stamp is this learner's identity (msg_docs/ready.md)
             msg = Header(frame_id=P.robot_frame(self.robot_id))
-            msg.stamp = self.get_clock().now().to_msg()
+            msg.stamp.sec, msg.stamp.nanosec = P.split_stamp(self.core.identity)
             self.ready_pub.publish(msg)
             self.ready_sent = True
             self.ready_timer.cancel()
@@ -173,10 +203,44 @@ class LearnerNode(Node):
         return values
 
     def on_step(self, data: bytes):
+        self.last_step_time = time.monotonic()
         values = self._values(data)
         if values is not None:
             self.core.on_step(values)
+            if self.core.resend:        # the world asks again: my answers may be lost
+                self.core.resend = False
+                for out in self.recent:
+                    self.send(out)
         self.pump()
+
+    def on_progress(self, robot, msg):
+        try:
+            identity = P.unpack(P.PROGRESS_FIELDS, msg.data, "progress")["identity"]
+        except P.MessageError:
+            self.core.dropped["malformed"] += 1
+            return
+        self.core.set_peer_identity(robot, identity)
+
+    def publish_progress(self):
+        progress = self.core.progress()
+        key = tuple(progress.values())
+        if key != self.published_progress:
+            self.progress_pub.publish(self.progress_encoder.encode(P.pack(P.PROGRESS_FIELDS,
+                                                                          progress)))
+            self.published_progress = key
+
+    def check_world(self):
+        """Liveness: a learner whose world is gone gives up (its state is saved)."""
+        waited = time.monotonic() - self.last_step_time
+        if waited < self.config.world_timeout or self.finished.done():
+            return
+        where = f"; state saved in {self.config.checkpoint}" if self.config.checkpoint else \
+            "; no checkpoint parameter: the episode-start state is lost with this process"
+        self.get_logger().error(
+            f"robot {self.robot_id}: no step record from world_sim for {waited:.0f} s "
+            f"(world_timeout), giving up at trial {self.core.trial} episode {self.core.episode}"
+            f"{where}; dropped: {self.drop_report.close()}")
+        self.finished.set_result(1)
 
     def on_delta(self, robot, data: bytes):
         values = self._values(data)
@@ -190,10 +254,15 @@ class LearnerNode(Node):
             self.get_logger().warn(f"dropped a malformed Q-table from robot {robot}")
             return
         header, tables = got
-        if self.core.trial is None and self.core.last_tick is None:
+        # A restarted learner continues from its own snapshot (the world's hand-back on
+        # restore, or its own q_table while another publisher of it lives), never from a
+        # peer's: the team replays the episode after this robot's own last snapshot.
+        if self.core.last_tick is None and not self.core.rewinds \
+                and header["robot"] == self.robot_id:
             self.core.restore(header, tables[0])
-            self.get_logger().info(f"caught up from robot {robot}'s snapshot (trial "
-                                   f"{self.core.trial}, episode {self.core.episode})")
+            self.get_logger().info(f"caught up from robot {int(header['robot'])}'s snapshot "
+                                   f"(trial {self.core.trial}, episode {self.core.episode})")
+            self.pump()
         elif robot != self.robot_id and self.last_snapshot is not None \
                 and (header["trial"], header["episode"]) == self.last_snapshot[:2] \
                 and not np.array_equal(tables[0], self.last_snapshot[2]):
@@ -202,22 +271,28 @@ class LearnerNode(Node):
                                     f"{int(header['episode'])}")
 
     # --- outputs ----------------------------------------------------------------------
+    def send(self, out):
+        if isinstance(out, Command):
+            msg = self.cmd_msg
+            msg.header.stamp.sec, msg.header.stamp.nanosec = P.split_stamp(out.stamp_ns)
+            msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = out.effect
+            self.cmd_pub.publish(msg)
+        else:
+            self.delta_pub.publish(self.delta_encoder.encode(P.pack(P.DELTA_FIELDS, out.fields)))
+
     def pump(self):
         # Commands first: the world waits for them, nobody waits for a delta as long.
         for out in sorted(self.core.poll(), key=lambda m: not isinstance(m, Command)):
-            if isinstance(out, Command):
-                msg = self.cmd_msg
-                msg.header.stamp.sec, msg.header.stamp.nanosec = P.split_stamp(out.stamp_ns)
-                msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = out.effect
-                self.cmd_pub.publish(msg)
-            elif isinstance(out, Delta):
-                self.delta_pub.publish(self.delta_encoder.encode(P.pack(P.DELTA_FIELDS, out.fields)))
+            if isinstance(out, (Command, Delta)):
+                self.send(out)
+                self.recent.append(out)
             elif isinstance(out, Snapshot):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),
                                       out.tables[0])
                 if self.config.checkpoint:
                     save_checkpoint(self.config.checkpoint, out.header, out.tables[0])
+        self.publish_progress()
         if self.core.done and not self.drop_report.closed:
             self.get_logger().info(f"robot {self.robot_id} done; dropped: "
                                    f"{self.drop_report.close()}")

@@ -33,6 +33,8 @@ class TeamMonitor(Node):
         self.dropped = 0
         self.status = {}        # node name -> (dropped-message counts, final) from /boxpush/status
         self.create_subscription(String, P.STATUS_TOPIC, self.on_status, SNAPSHOT_READER_QOS)
+        self.replayed = 0       # summaries that superseded an earlier one (recovery)
+        self._index = {}        # (trial, episode) -> position in episodes
         self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
                                  qos.EPISODE_QOS)
         for i in range(n_robots):
@@ -42,11 +44,18 @@ class TeamMonitor(Node):
 
     def on_episode(self, msg):
         try:
-            self.episodes.append(P.unpack(P.EPISODE_FIELDS, msg.data, "episode"))
-            self.arrivals.append(time.monotonic())
+            summary = P.unpack(P.EPISODE_FIELDS, msg.data, "episode")
         except P.MessageError:
             self.dropped += 1
             return
+        key = (summary["trial"], summary["episode"])
+        if key in self._index:          # replayed after a restart: the last complete
+            self.episodes[self._index[key]] = summary   # version counts
+            self.replayed += 1
+            return
+        self._index[key] = len(self.episodes)
+        self.episodes.append(summary)
+        self.arrivals.append(time.monotonic())
         if self.progress is not None:
             self.progress(len(self.episodes), self.expected)
 

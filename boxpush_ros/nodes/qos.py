@@ -17,3 +17,8 @@ EPISODE_QOS = QoSProfile(depth=10000, history=HistoryPolicy.KEEP_LAST,
 CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                        reliability=ReliabilityPolicy.BEST_EFFORT,
                        durability=DurabilityPolicy.VOLATILE)
+# The world's hand-back of a restarted learner's episode-start snapshot (one 384 KiB
+# message, sent when that learner announces itself).
+RESTORE_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)

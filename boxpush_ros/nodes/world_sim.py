@@ -71,6 +71,9 @@ PARAMETERS = (
               "step_timeout)", choices=TIMEOUT_RULES,
               removed=(("skip", "a step without the missing robots' commands gives results "
                         "that are not the reference results; use 'wait'"),)),
+    NodeParam("give_up_after", 120.0, "seconds without progress (no command accepted, no "
+              "learner ready) after which the world gives up: it closes its bag and exits "
+              "with code 1 naming the missing robots", 0.1, 1e6),
     NodeParam("exit_when_done", True, "exit after the last trial"),
     NodeParam("observers", 0, "subscribers of the episode topic (monitors, recorders) to wait "
               "for before starting", 0, 1000),
@@ -88,6 +91,7 @@ class WorldConfig:
     tick_period: float
     step_timeout: float
     on_timeout: str
+    give_up_after: float
     exit_when_done: bool
     observers: int
     record: str
@@ -113,7 +117,13 @@ class WorldSimNode(Node):
         self.finished = Future()
         self.started = False
         self.ready_robots = set()
-        self.last_publish = time.monotonic()
+        self.last_publish = self.last_progress = time.monotonic()
+        # Recovery (msg_docs/recovery.md): each learner's identity (its ready stamp), its
+        # progress record, and its last Q-table snapshot (bytes), handed back on restart.
+        self.identity = {}
+        self.progress = {}
+        self.snapshots = {}
+        self.last_step_data = None
         self._create_publishers()
         self._create_subscriptions()
         self.bag = None
@@ -136,6 +146,8 @@ class WorldSimNode(Node):
         self.scene_pub = self.create_publisher(MarkerArray, P.SCENE_TOPIC, qos.LATCHED_QOS)
         self.scan_pubs = [self.create_publisher(LaserScan, P.robot_topic(i, "scan"), qos.STEP_QOS)
                           for i in range(self.n_robots)]
+        self.restore_pubs = [self.create_publisher(Float64MultiArray, P.robot_topic(i, "restore"),
+                                                   qos.RESTORE_QOS) for i in range(self.n_robots)]
 
     def _create_subscriptions(self):
         for i in range(self.n_robots):
@@ -145,25 +157,86 @@ class WorldSimNode(Node):
                                      raw=True)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
                                      lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
+            self.create_subscription(Float64MultiArray, P.robot_topic(i, "progress"),
+                                     lambda data, i=i: self.on_progress(i, data),
+                                     qos.LATCHED_QOS, raw=True)
+            self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
+                                     lambda data, i=i: self.on_table(i, data),
+                                     qos.LATCHED_QOS, raw=True)
 
     # --- callbacks ----------------------------------------------------------------
     def on_ready(self, robot: int, msg: Header):
         self._record(P.robot_topic(robot, "ready"), msg)
-        if P.parse_robot_frame(msg.frame_id) != robot:
+        identity = P.stamp_ns(msg.stamp.sec, msg.stamp.nanosec)
+        if P.parse_robot_frame(msg.frame_id) != robot or not P.valid_identity(identity):
             self.dropped["foreign"] += 1
             return
+        known = self.identity.get(robot)
+        self.identity[robot] = float(identity)
         self.ready_robots.add(robot)
+        self.last_progress = time.monotonic()
+        if self.started and known is not None and known != identity:
+            self.replay_for_restarted(robot)
         self.try_start()
+
+    def on_progress(self, robot: int, data: bytes):
+        self._record(P.robot_topic(robot, "progress"), data)
+        values = cdr.float64_array_values(data)
+        try:
+            if values is None:
+                raise P.MessageError("not a Float64MultiArray")
+            self.progress[robot] = P.unpack(P.PROGRESS_FIELDS, values, "progress")
+        except P.MessageError:
+            self.dropped["malformed"] += 1
+            return
+        self.try_start()
+
+    def on_table(self, robot: int, data: bytes):
+        """Keep each robot's last snapshot: a restarted learner gets it back."""
+        self._record(P.robot_topic(robot, "q_table"), data)
+        if self.bag is not None:
+            self.tables_recorded[robot] = self.tables_recorded.get(robot, 0) + 1
+        values = cdr.float64_array_values(data)
+        if values is None or len(values) < len(P.SNAPSHOT_HEADER):
+            self.dropped["bad_table"] += 1
+            return
+        header = dict(zip(P.SNAPSHOT_HEADER, (float(v) for v in values[:len(P.SNAPSHOT_HEADER)])))
+        if header["robot"] != robot or not math.isfinite(header["trial"] + header["episode"]):
+            self.dropped["bad_table"] += 1
+            return
+        self.snapshots[robot] = (header, data)
+
+    def replay_for_restarted(self, robot: int):
+        """A learner came back (new identity): hand it its episode-start snapshot and
+        replay, for the whole team, the episode that snapshot starts."""
+        kept = self.snapshots.get(robot)
+        target = (self.world.first_trial, 0) if kept is None else \
+            self.world.episode_after(int(kept[0]["trial"]), int(kept[0]["episode"]))
+        if target is None:     # its last snapshot is the run's last: nothing to replay
+            return
+        if kept is not None:
+            self.restore_pubs[robot].publish(kept[1])
+        self.get_logger().warn(f"robot {robot} restarted (new identity): replaying trial "
+                               f"{target[0]} episode {target[1]} from its start")
+        self.world.rewind_to(*target, self.world.tick + 1)   # a fresh stamp
+        self.publish_observation(self.world.observation())
 
     def try_start(self):
         """Start once every learner is ready and every world publisher sees its readers."""
-        if self.started or len(self.ready_robots) < self.n_robots:
+        if self.started or len(self.ready_robots) < self.n_robots \
+                or len(self.progress) < self.n_robots:
             return
         if (self.step_pub.get_subscription_count() < self.n_robots
                 or self.episode_pub.get_subscription_count() < self.config.observers):
             return
         self.started = True
-        self.get_logger().info("all learners ready: starting")
+        resume = self.world.resume_point(list(self.progress.values()))
+        if resume is None:
+            self.get_logger().info("all learners ready: starting")
+        else:       # a restarted world: continue where the learners are
+            self.get_logger().warn(f"the learners are at trial {resume[0]} episode "
+                                   f"{resume[1]}: resuming there (tick {resume[2]})")
+            self.world.rewind_to(*resume)
         self.publish_observation(self.world.observation())
 
     def on_cmd(self, robot: int, data: bytes):
@@ -172,8 +245,8 @@ class WorldSimNode(Node):
         if fields is None:
             self.dropped["malformed"] += 1
             return
-        sec, nanosec, frame, tx, ty, rot = fields
-        if P.parse_robot_frame(frame) != robot:
+        sec, nanosec, frame, tx, ty, rot, identity = fields
+        if P.parse_robot_frame(frame) != robot or identity != self.identity.get(robot):
             self.dropped["foreign"] += 1
             return
         if not self.started or self.world.done:
@@ -187,14 +260,33 @@ class WorldSimNode(Node):
                                    f"(dropped so far: {dict(self.dropped)})",
                                    throttle_duration_sec=5.0)
             return
+        self.last_progress = time.monotonic()
         if self.world.ready():
             self.step_world()
 
+    def give_up(self, missing, waited):
+        """Liveness: everything completed is written, the bag is closed (on destroy)."""
+        if self.finished.done():
+            return
+        self.get_logger().error(
+            f"giving up at tick {self.world.tick} (trial {self.world.trial} episode "
+            f"{self.world.episode}): no progress for {waited:.0f} s (give_up_after), waiting "
+            f"for robot(s) {missing}; {len(self.world.episodes_done)} episodes completed; "
+            f"dropped: {self.drop_report.close()}")
+        self.finished.set_result(1)
+
     def on_timer(self):
+        stalled = time.monotonic() - self.last_progress
         if not self.started:
+            if stalled >= self.config.give_up_after:
+                self.give_up(sorted(set(range(self.n_robots))
+                                    - (self.ready_robots & set(self.progress))), stalled)
             self.try_start()
             return
         if self.world.done or self.world.over:
+            return
+        if stalled >= self.config.give_up_after:
+            self.give_up(self.world.missing(), stalled)
             return
         waited = time.monotonic() - self.last_publish
         if waited < self.config.step_timeout:
@@ -202,8 +294,12 @@ class WorldSimNode(Node):
         missing = self.world.missing()
         self.dropped["timeouts"] += 1
         self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) {missing} "
-                               f"({waited:.1f} s); dropped so far: {dropped_text(self.dropped)}",
+                               f"({stalled:.1f} s; re-sending the step record); dropped so "
+                               f"far: {dropped_text(self.dropped)}",
                                throttle_duration_sec=self.config.step_timeout)
+        # Lost messages never deadlock: the learners answer a re-sent step record by
+        # sending their command and recent deltas again (idempotent by stamp).
+        self.step_pub.publish(self.last_step_data)
         self.last_publish = time.monotonic()
 
     # --- stepping -----------------------------------------------------------------
@@ -249,6 +345,10 @@ class WorldSimNode(Node):
     def publish_episode(self, summary: dict):
         self._send(self.episode_pub, P.EPISODE_TOPIC, labelled_array(
             ",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary)))
+        if self.bag is not None:
+            # the episode's records on disk now: a killed world loses no completed
+            # episode, and its restart (which resumes at the learners' episode) needs none
+            self.bag.flush()
         self.get_logger().info(
             f"trial {summary['trial']} episode {summary['episode']}: {summary['iterations']} "
             f"iterations, goal {'reached' if summary['reached_goal'] else 'not reached'}",
@@ -258,6 +358,7 @@ class WorldSimNode(Node):
         # The step record first: it is what the learners wait for.
         data = self.step_encoder.encode(P.pack_step(o.step, o.ranges))
         self.step_pub.publish(data)
+        self.last_step_data = data
         self._record(P.STEP_TOPIC, data)
         self.last_publish = time.monotonic()
         sec, nsec = P.split_stamp(o.stamp_ns)
@@ -284,26 +385,20 @@ class WorldSimNode(Node):
         except ValueError:
             raise ValueError("parameter 'record_metadata' must be a JSON object") from None
         try:
-            self.bag = BagWriter(path, custom_data={k: v if isinstance(v, str) else json.dumps(v)
-                                                    for k, v in custom.items()})
+            # append: a restarted world (same record path) continues the same bag
+            self.bag = BagWriter(path, append=True, custom_data={
+                k: v if isinstance(v, str) else json.dumps(v) for k, v in custom.items()})
         except (BagError, OSError) as e:
             raise ValueError(f"parameter 'record': {e}") from None
         for topic, (type_name, qos_name) in P.team_topics(self.n_robots).items():
             self.bag.add_topic(topic, type_name, getattr(qos, qos_name))
         self.bag.add_topic(P.TF_TOPIC, "tf2_msgs/msg/TFMessage", qos.STEP_QOS)
         self.tables_recorded = {}
-        for i in range(self.n_robots):
-            for leaf, kind, profile in (("q_delta", Float64MultiArray, qos.STEP_QOS),
-                                        ("q_table", Float64MultiArray, qos.LATCHED_QOS)):
-                topic = P.robot_topic(i, leaf)
-                self.create_subscription(kind, topic, self._recorder(topic, i), profile, raw=True)
-
-    def _recorder(self, topic, robot):
-        def write(data: bytes):
-            self._record(topic, data)
-            if topic.endswith("/q_table"):
-                self.tables_recorded[robot] = self.tables_recorded.get(robot, 0) + 1
-        return write
+        for i in range(self.n_robots):   # (q_table: on_table records it)
+            topic = P.robot_topic(i, "q_delta")
+            self.create_subscription(Float64MultiArray, topic,
+                                     lambda data, topic=topic: self._record(topic, data),
+                                     qos.STEP_QOS, raw=True)
 
     def _record(self, topic, data):
         """Serialized bytes (received or sent) into the bag.  One time base: log and

@@ -63,7 +63,8 @@ def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
     """In the forked child: environment, output, then the executable's main(argv)."""
     os.environ.clear()
     os.environ.update(env)
-    fd = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    # append: a respawned node (nodes.launch.Team.restart) continues its log
+    fd = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     for std in (1, 2):
         os.dup2(fd, std)
     os.close(fd)

@@ -130,8 +130,9 @@ class Float64ArrayEncoder:
 
 
 def twist_stamped_fields(buf: bytes) -> Optional[tuple]:
-    """(stamp sec, stamp nanosec, frame_id, linear.x, linear.y, angular.z) of a
-    serialized ``geometry_msgs/TwistStamped``, or None."""
+    """(stamp sec, stamp nanosec, frame_id, linear.x, linear.y, angular.z, linear.z) of a
+    serialized ``geometry_msgs/TwistStamped``, or None (a boxpush command carries the
+    sender's identity in linear.z)."""
     try:
         order = byte_order(buf)
         if order is None:
@@ -144,8 +145,8 @@ def twist_stamped_fields(buf: bytes) -> Optional[tuple]:
         pos = _align(pos, 8)
         if pos + 48 != len(buf):
             return None
-        lx, ly, _lz, _ax, _ay, az = struct.unpack_from(order + "6d", buf, pos)
-        return sec, nanosec, frame, lx, ly, az
+        lx, ly, lz, _ax, _ay, az = struct.unpack_from(order + "6d", buf, pos)
+        return sec, nanosec, frame, lx, ly, az, lz
     except (struct.error, UnicodeDecodeError, IndexError):
         return None
 

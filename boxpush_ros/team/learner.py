@@ -14,6 +14,12 @@ the stage where it stopped.  What a learner carries from one episode into the ne
 one object, :class:`Memory` (``LearnerCore.memory``), so that an episode's start can be
 saved with ``memory.copy()`` and returned to with ``LearnerCore.restore_memory``.
 
+Recovery (msg_docs/recovery.md): the learner keeps the memory at the start of its
+current and its previous episode; when the world replays one of them (a team member
+restarted), the replay's first observation takes the learner back to that start.
+Deltas and commands carry the learner's identity; a peer's deltas count only with
+the identity that peer announced.
+
 Per algorithm:
 
 * ``single``/``separate``: own table; peers' deltas are ignored.
@@ -96,8 +102,18 @@ class Memory:
                       {j: r.copy() for j, r in self.replicas.items()})
 
 
+def introduce(learners) -> None:
+    """Tell every learner of a team its peers' identities (what their progress records
+    announce over DDS): the in-memory drivers' handshake."""
+    for a in learners:
+        for b in learners:
+            if a is not b:
+                a.set_peer_identity(b.robot_id, b.identity)
+
+
 class LearnerCore:
-    def __init__(self, params: ModelParams, algorithm: str, robot_id: int, base_seed: int = 0):
+    def __init__(self, params: ModelParams, algorithm: str, robot_id: int, base_seed: int = 0,
+                 identity: int | None = None):
         self.params = params
         self.spec = get_spec(algorithm)
         if not 0 <= robot_id < self.spec.n_robots:
@@ -134,6 +150,18 @@ class LearnerCore:
         self._handlers = {Stage.OBSERVE: self._observe, Stage.TD: self._td,
                           Stage.POOL: self._pool, Stage.SHARE: self._share,
                           Stage.SYNC: self._sync, Stage.DECIDE: self._decide}
+        # Identity: carried by my deltas and commands; a peer's deltas count only when
+        # they carry the identity that peer announced last.
+        self.identity = P.new_identity() if identity is None else int(identity)
+        self.peer_identity = {}     # robot -> identity from its progress record
+        # Recovery: (trial, episode) -> (Memory at its start, tick of its first
+        # observation) for the current and the previous episode; the stamp at which the
+        # current attempt of each started (older deltas of it are a rewound attempt's).
+        self._starts = {}
+        self._epoch = {}
+        self.newest_stamp = -1      # newest step stamp received
+        self.resend = False         # the world re-sent a step I had: send my answers again
+        self.rewinds = 0
 
     # --- the carried state, by name ---------------------------------------------------
     q = property(lambda self: self.memory.tables[0], doc="my table (8192, 6), a view")
@@ -154,12 +182,13 @@ class LearnerCore:
         except P.MessageError:
             self.dropped["malformed"] += 1
             return
-        if stamp <= self.last_stamp:
-            self.dropped["stale"] += 1
-        elif stamp in self._obs:
-            self.dropped["duplicate"] += 1
+        if stamp <= self.last_stamp or stamp in self._obs:
+            # The world re-sends the step it waits on: my answers may have been lost.
+            self.resend = self.resend or stamp == self.newest_stamp
+            self.dropped["stale" if stamp <= self.last_stamp else "duplicate"] += 1
         else:
             self._obs[stamp] = (f, ranges)
+            self.newest_stamp = max(self.newest_stamp, stamp)
 
     def on_delta(self, topic_robot: int, data):
         """A peer's Q-delta, received on robot ``topic_robot``'s topic."""
@@ -174,7 +203,8 @@ class LearnerCore:
         if not 0 <= robot < self.spec.n_robots:
             self.dropped["unknown_robot"] += 1
             return
-        if robot != topic_robot or robot == self.robot_id:
+        if robot != topic_robot or robot == self.robot_id \
+                or f["sender"] != self.peer_identity.get(robot):
             self.dropped["foreign"] += 1
             return
         if not (0 <= s < state.N_STATES and 0 <= s2 < state.N_STATES and 0 <= a < N_ACTIONS):
@@ -183,14 +213,17 @@ class LearnerCore:
         if self.spec.cooperative and not np.isfinite(f["value"]):
             self.dropped["malformed"] += 1
             return
-        if self._is_stale(key):
-            self.dropped["stale"] += 1
+        stamp = P.stamp_ns(P.as_int(f, "stamp_sec"), P.as_int(f, "stamp_nanosec"))
+        if self._is_stale(key) or stamp < self._epoch.get(key[:2], -1):
+            self.dropped["stale"] += 1     # an older trial, or a rewound attempt's
             return
         slot = self._deltas.setdefault(key, {})
         if robot in slot:
-            self.dropped["duplicate"] += 1
-            return
-        slot[robot] = f
+            old = P.stamp_ns(slot[robot]["stamp_sec"], slot[robot]["stamp_nanosec"])
+            if stamp <= old:
+                self.dropped["duplicate" if stamp == old else "stale"] += 1
+                return
+        slot[robot] = f   # a newer attempt of the step (after a rewind) replaces the older
         if robot in self._replica_queue:   # own_pair: a neighbour's table changed
             self._replica_queue[robot].append((key, f))
 
@@ -216,6 +249,7 @@ class LearnerCore:
         m.trial, m.episode = int(header["trial"]), int(header["episode"])
         m.decisions = int(header["decisions"])
         self.key = self._stream_key(m.trial)
+        self._starts.clear()
 
     def restore_memory(self, memory: Memory):
         """Return to a copy of :attr:`memory` taken at an episode's start.  Observations
@@ -225,14 +259,101 @@ class LearnerCore:
         self._pending = None
         self.stage = Stage.IDLE
 
+    # --- identity and recovery (msg_docs/recovery.md) -------------------------------------
+    def set_peer_identity(self, robot: int, identity: float) -> bool:
+        """A peer's progress record announced its identity; False if it is not one."""
+        if not (0 <= robot < self.spec.n_robots and robot != self.robot_id
+                and P.valid_identity(identity)):
+            self.dropped["foreign"] += 1
+            return False
+        self.peer_identity[robot] = float(identity)
+        return True
+
+    def progress(self) -> dict:
+        """PROGRESS_FIELDS: the newest episode whose start I can return to (-1: none)."""
+        if self._starts:
+            key = max(self._starts)
+            return {"identity": self.identity, "trial": key[0], "episode": key[1],
+                    "tick": self._starts[key][1]}
+        if self.trial is not None and self.episode is not None:   # restored from a snapshot
+            nxt = self._episode_after(self.trial, self.episode)
+            return {"identity": self.identity, "trial": nxt[0], "episode": nxt[1], "tick": -1}
+        return {"identity": self.identity, "trial": -1, "episode": -1, "tick": -1}
+
+    def _episode_after(self, trial, episode):
+        if episode + 1 < schedule.n_episodes(self.params):
+            return trial, episode + 1
+        return trial + 1, 0
+
+    def _save_start(self, stamp, tick):
+        key = (self.memory.trial, self.memory.episode)
+        self._starts[key] = (self.memory.copy(), tick)
+        self._epoch[key] = stamp
+        for k in sorted(self._starts)[:-2]:
+            del self._starts[k]
+        for k in [k for k in self._epoch if k not in self._starts]:
+            del self._epoch[k]
+
+    def _rewind(self, stamp, f):
+        """Back to the start of f's episode: the world replays it from ``stamp``."""
+        key = (int(f["trial"]), int(f["episode"]))
+        memory, _ = self._starts[key]
+        self.restore_memory(memory)
+        self._starts = {k: v for k, v in self._starts.items() if k <= key}
+        self._starts[key] = (memory, int(f["tick"]))
+        self._epoch[key] = stamp
+        # what the abandoned attempt left behind: its observations, its deltas
+        self._obs = {s: o for s, o in self._obs.items() if s >= stamp}
+        for k, slot in list(self._deltas.items()):
+            if k[:2] >= key:
+                for r in [r for r, d in slot.items()
+                          if P.stamp_ns(d["stamp_sec"], d["stamp_nanosec"]) < stamp]:
+                    del slot[r]
+        self._deltas = {k: v for k, v in self._deltas.items() if v}
+        self.last_tick = int(f["tick"]) - 1   # the replay need not follow the last tick
+        self.rewinds += 1
+
+    def _restart_point(self, f) -> str:
+        """How an observation stands to recovery: 'rewind' (a new attempt of an episode
+        whose start I kept), 'wait' (an episode start I cannot take before a restore),
+        'skip' (a restarted learner ignores everything before an episode start), or ''."""
+        if f["done"] or f["episode_over"] or f["step"] != 0:
+            return "skip" if self.last_tick is None and not f["done"] else ""
+        key = (int(f["trial"]), int(f["episode"]))
+        if key in self._starts and self._epoch.get(key, -1) < P.stamp_ns(
+                int(f["stamp_sec"]), int(f["stamp_nanosec"])):
+            return "rewind"
+        if self.last_tick is None:
+            # A fresh learner starts a trial; a restored one the episode after its snapshot.
+            if self.trial is None or self.episode is None:
+                ok = key[1] == 0
+            else:
+                ok = key == self._episode_after(self.trial, self.episode) \
+                    or (key[0] != self.trial and key[1] == 0)
+            if not ok:
+                return "wait"
+        return ""
+
     # --- processing: the state machine -------------------------------------------------
     def poll(self) -> list:
         """Process every observation that can be processed now; return outgoing messages."""
         out = []
+        # The world replays an episode from its start (a member restarted): whatever
+        # this learner is doing, it goes back to that start.
+        rewind = [st for st, (f, _) in self._obs.items() if self._restart_point(f) == "rewind"]
+        if rewind:
+            self._rewind(max(rewind), self._obs[max(rewind)][0])
         while self.stage is not Stage.DONE and self._obs:
             stamp = min(self._obs)
             f, ranges = self._obs[stamp]
             if self.stage is Stage.IDLE:
+                point = self._restart_point(f)
+                if point == "skip":
+                    del self._obs[stamp]
+                    self.dropped["before_start"] += 1
+                    continue
+                if point == "wait":
+                    break  # a restarted learner waits for its episode-start snapshot
                 if self.last_tick is not None and f["tick"] != self.last_tick + 1:
                     break  # an earlier tick is still on its way
                 self.stage = Stage.OBSERVE
@@ -258,6 +379,8 @@ class LearnerCore:
             self._new_trial(trial)
         if episode != self.memory.episode:
             self._new_episode(episode)
+        if f["step"] == 0 and (trial, episode) not in self._starts:
+            self._save_start(stamp, int(f["tick"]))
         theta = state.theta_bits(f["x"], f["y"], f["qz"], f["qw"], self.c.goal_x, self.c.goal_y)
         self._s_now = state.encode_state(theta, state.sector_code_from_ranges(ranges))
         if self._pending is None or not self._learning():
@@ -437,7 +560,8 @@ class LearnerCore:
         d = Delta({"stamp_sec": sec, "stamp_nanosec": nsec, "trial": self.memory.trial,
                    "episode": self.memory.episode, "step": step, "robot": self.robot_id,
                    "state": s, "action": a, "next_state": self._s_now, "reward": f["reward"],
-                   "terminal": int(self._terminal(f)), "value": value})
+                   "terminal": int(self._terminal(f)), "value": value,
+                   "sender": self.identity})
         out.append(d)
         self._pending = None
         return d

@@ -18,7 +18,7 @@ from __future__ import annotations
 import random
 
 from . import protocol as P
-from .learner import Command, Delta, LearnerCore, Snapshot
+from .learner import Command, Delta, LearnerCore, Snapshot, introduce
 from .world_sim import Observation, WorldSim
 
 
@@ -35,6 +35,7 @@ class Loopback:
         self.world = WorldSim(params, algorithm, trials=trials, base_seed=base_seed)
         self.learners = [LearnerCore(params, algorithm, i, base_seed)
                          for i in range(self.world.spec.n_robots)]
+        introduce(self.learners)
         self.interleave = interleave
         self.tamper = tamper
         self.finals = {}

@@ -10,6 +10,7 @@ Every per-step message identifies its step by the world's simulated-time stamp
 from __future__ import annotations
 
 import math
+import secrets
 
 import numpy as np
 
@@ -30,7 +31,9 @@ TF_TOPIC = "/tf"    # tf2_msgs/msg/TFMessage in bags, foxglove.FrameTransforms l
 
 
 def robot_topic(robot_id: int, leaf: str) -> str:
-    """Per-robot topics: scan (LaserScan), cmd (TwistStamped), q_delta, q_table, ready."""
+    """Per-robot topics: scan (LaserScan), cmd (TwistStamped), q_delta, q_table, ready,
+    progress (the learner's identity and position), restore (the world hands a restarted
+    learner its episode-start snapshot)."""
     return f"{NAMESPACE}/robot_{robot_id}/{leaf}"
 
 
@@ -56,13 +59,31 @@ STEP_FIELDS = ("stamp_sec", "stamp_nanosec", "tick", "trial", "episode", "step",
                "x", "y", "qz", "qw")
 RANGES_LABEL = "sector_ranges"  # layout.dim[1] of a step record: n_robots x N_SECTORS
 DELTA_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "episode", "step", "robot", "state",
-                "action", "next_state", "reward", "terminal", "value")
+                "action", "next_state", "reward", "terminal", "value", "sender")
+# A learner's progress (latched, msg_docs/recovery.md): its identity, the episode whose
+# start it can return to, and the tick of that episode's first observation (-1: none yet).
+PROGRESS_FIELDS = ("identity", "trial", "episode", "tick")
 EPISODE_FIELDS = ("trial", "episode", "phase") + EPISODE_MEASURES + ("layout_seed",
                                                                      "learning_seed")
 SNAPSHOT_HEADER = ("trial", "episode", "robot", "decisions", "n_tables")
 ALL_ROBOTS = -1     # acting_robot when every robot acts (joint move)
 NO_ROBOT = -2       # acting_robot when nobody acts (episode over, done)
 PHASE_TRAIN, PHASE_EVAL = 0, 1
+
+
+# Identities are random integers below 2**52 (exact in a float64 field) and never 0.
+IDENTITY_LIMIT = 2 ** 52
+
+
+def new_identity() -> int:
+    """A learner's identity for one process lifetime: announced on its ``progress``
+    topic and carried by each of its commands (``twist.linear.z``) and deltas
+    (``sender``), so that nobody else's messages are taken for its own."""
+    return 1 + secrets.randbelow(IDENTITY_LIMIT - 1)
+
+
+def valid_identity(value: float) -> bool:
+    return math.isfinite(value) and value == int(value) and 0 < value < IDENTITY_LIMIT
 
 
 class MessageError(ValueError):
@@ -225,4 +246,6 @@ def team_topics(n_robots: int) -> dict:
         topics[robot_topic(i, "q_delta")] = ("std_msgs/msg/Float64MultiArray", "STEP_QOS")
         topics[robot_topic(i, "q_table")] = ("std_msgs/msg/Float64MultiArray", "LATCHED_QOS")
         topics[robot_topic(i, "ready")] = ("std_msgs/msg/Header", "LATCHED_QOS")
+        topics[robot_topic(i, "progress")] = ("std_msgs/msg/Float64MultiArray", "LATCHED_QOS")
+        topics[robot_topic(i, "restore")] = ("std_msgs/msg/Float64MultiArray", "RESTORE_QOS")
     return topics

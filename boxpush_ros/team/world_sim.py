@@ -92,6 +92,49 @@ class WorldSim:
         self.over = False
         self.actions = {}
 
+    def episode_after(self, trial: int, episode: int):
+        """(trial, episode) that follows ``episode`` of ``trial`` (None after the last)."""
+        if episode + 1 < self.n_episodes:
+            return trial, episode + 1
+        if trial + 1 < self.first_trial + self.trials:
+            return trial + 1, 0
+        return None
+
+    def rewind_to(self, trial: int, episode: int, tick: int):
+        """Return to the start of ``episode`` of ``trial`` (recovery, msg_docs/recovery.md),
+        its first observation at ``tick`` (later than any published: stamps never repeat).
+
+        An episode's start is fully determined by its trial and index; the summaries of
+        the episodes from there on are forgotten: they will be run again.
+        """
+        if not (self.first_trial <= trial < self.first_trial + self.trials
+                and 0 <= episode < self.n_episodes):
+            raise ValueError(f"cannot rewind to trial {trial} episode {episode}")
+        self.done = False
+        if trial != self.trial or not hasattr(self, "obstacles"):
+            self.trial = trial
+            self._start_trial()
+        self.episode = episode
+        self._start_episode()
+        self.tick = self.episode_start_tick = tick
+        self.episodes_done[:] = [e for e in self.episodes_done
+                                 if (e["trial"], e["episode"]) < (trial, episode)]
+
+    def resume_point(self, progress: list):
+        """Where a (re)started world continues, from every learner's progress record:
+        None for a fresh team, else (trial, episode, tick).
+
+        The earliest episode start any learner reports (each keeps its current and its
+        previous episode start, so every one can return there); a tick past anything the
+        previous world can have published to them, so no learner takes it as stale.
+        """
+        known = [p for p in progress if p["trial"] >= 0]
+        if not known:
+            return None
+        trial, episode = min((int(p["trial"]), int(p["episode"])) for p in known)
+        last = max(int(p["tick"]) for p in known)
+        return trial, episode, max(last, 0) + 2 * (self.params.max_iterations + 1) + 1
+
     @property
     def phase(self) -> int:
         return P.PHASE_EVAL if schedule.is_eval_episode(self.params, self.episode) \

@@ -124,6 +124,7 @@ class _BagTeam(Loopback):
             m.header.frame_id = P.robot_frame(robot)
             m.header.stamp.sec, m.header.stamp.nanosec = P.split_stamp(cmd.stamp_ns)
             m.twist.linear.x, m.twist.linear.y, m.twist.angular.z = cmd.effect
+            m.twist.linear.z = float(self.learners[robot].identity)   # cmd.md
             self.put(P.robot_topic(robot, "cmd"), m)
         super().on_command(robot, cmd)
 

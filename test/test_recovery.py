@@ -1,0 +1,381 @@
+"""Fault tolerance (msg_docs/recovery.md): a team that loses a member recovers exactly,
+or stops within a bounded time with a clear reason and everything completed kept.
+
+Every team runs as separate processes (world_sim and one learner each, as ``ros2 run``
+starts them) on a leased ROS domain; faults are injected from the launcher's loop
+(``run_team_processes(fault=...)``).  Each recovery test checks that the episodes and
+the final Q-tables equal the headless engine's (``train``).
+"""
+
+import os
+import signal
+import time
+
+import random
+
+import numpy as np
+import pytest
+import yaml
+
+from boxpush_ros.core.params import ModelParams
+from boxpush_ros.nodes.launch import Team, run_team_processes, team_commands
+from boxpush_ros.team.learner import LearnerCore, introduce
+from boxpush_ros.team.loopback import Loopback
+from boxpush_ros.team.world_sim import WorldSim
+from test_ros_team import assert_matches_engine
+
+SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
+
+
+
+class CrashingLoopback(Loopback):
+    """The team in memory (no DDS), with one crash at tick ``at``: learner ``victim``
+    (a new LearnerCore, a new identity; the world hands it its last snapshot and replays)
+    or, with victim None, the world (a new WorldSim resumes from the learners' progress).
+    Messages in flight to the crashed member are lost; those from a dead world still
+    arrive."""
+
+    def __init__(self, params, algorithm, victim, at, **kw):
+        super().__init__(params, algorithm, **kw)
+        self.victim, self.at, self.crashed = victim, at, False
+        self.kept = {}      # the world's copy of each robot's last snapshot
+
+    def on_snapshot(self, robot, snapshot):
+        super().on_snapshot(robot, snapshot)
+        self.kept[robot] = snapshot
+
+    def on_command(self, robot, cmd):
+        if cmd.stamp_ns != self.world.tick * self.world.tick_ns:
+            return      # an answer to an abandoned attempt: the world drops it as stale
+        super().on_command(robot, cmd)
+        if not self.crashed and self.world.tick >= self.at:
+            self.crashed = True
+            self.crash()
+
+    def crash(self):
+        w = self.world
+        if self.victim is None:
+            new = WorldSim(w.params, w.algorithm, trials=w.trials, base_seed=w.base_seed)
+            new.episodes_done = w.episodes_done     # summaries already out stay out
+            trial, episode, tick = new.resume_point([l.progress() for l in self.learners])
+            new.rewind_to(trial, episode, tick)
+            self.world = new
+        else:
+            k = self.victim
+            self.queue = [m for m in self.queue if m[0] != k]
+            old = self.learners[k]
+            fresh = LearnerCore(old.params, old.algorithm, k, old.base_seed)
+            self.learners[k] = fresh
+            introduce(self.learners)
+            kept = self.kept.get(k)
+            target = (w.first_trial, 0) if kept is None else \
+                w.episode_after(int(kept.header["trial"]), int(kept.header["episode"]))
+            if kept is not None:
+                fresh.restore(kept.header, kept.tables[0])
+            w.rewind_to(*target, w.tick + 1)
+        self.publish_observation(self.world.observation())
+
+
+@pytest.mark.parametrize("algorithm", ["shared", "cooperative"])
+@pytest.mark.parametrize("victim, at", [(2, 100), (0, 251), (1, 252), (None, 252), (None, 600)])
+def test_in_memory_crash_and_replay_equal_the_engine(algorithm, victim, at):
+    """The recovery rules alone: any crash tick (mid-episode, at the boundary), any
+    member, interleaved delivery; the run equals the engine's."""
+    from boxpush_ros.core.trials import run_comparison
+    team = CrashingLoopback(SHORT, algorithm, victim, at, interleave=random.Random(at))
+    world, learners, finals = team.run()
+    assert team.crashed
+    ref = run_comparison(SHORT, [algorithm], 1, 0)
+    done = {(e["trial"], e["episode"]): e for e in world.episodes_done}   # last version
+    got = [done[k] for k in sorted(done)]
+    assert np.array_equal([e["iterations"] for e in got], ref.episodes["iterations"].ravel())
+    assert np.array_equal([e["return"] for e in got], ref.episodes["return"].ravel())
+    for i in range(world.spec.n_robots):
+        assert np.array_equal(finals[i], ref.q_tables[0, world.spec.table_of_robot[i]])
+
+
+class KillOnce:
+    """Kill process ``which`` (an index into the team's commands, -1 = world_sim) with
+    ``sig`` once ``after`` episodes are done; with ``restart`` start it again by hand
+    (the same command, as a person would)."""
+
+    def __init__(self, which, after=1, sig=signal.SIGKILL, restart=False):
+        self.which, self.after, self.sig, self.restart = which, after, sig, restart
+        self.killed_at = None
+        self.episodes_at_kill = None
+
+    def __call__(self, team, monitor):
+        if self.killed_at is None and len(monitor.episodes) >= self.after:
+            k = self.which % len(team.procs)
+            team.procs[k].send_signal(self.sig)
+            team.procs[k].wait(timeout=10)
+            self.killed_at = time.monotonic()
+            self.episodes_at_kill = len(monitor.episodes)
+            if self.restart:
+                team.restart(k)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_learner_killed_and_restarted_by_hand_equals_train(tmp_path):
+    """SIGKILL of one cooperative learner mid-run; the same command starts it again; the
+    world hands it its episode-start snapshot and the team replays the episode."""
+    fault = KillOnce(1, restart=True)
+    run = run_team_processes(SHORT, "cooperative", trials=1, timeout=180,
+                             log_dir=str(tmp_path), fault=fault)
+    assert fault.killed_at is not None, "the run ended before the fault"
+    assert_matches_engine(run, SHORT, "cooperative", 1)
+    log = (tmp_path / "world_sim_3.log").read_text()
+    assert "robot 1 restarted" in log
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_respawned_learner_equals_train(tmp_path):
+    """The launcher respawns a killed shared learner (like launch's respawn)."""
+    fault = KillOnce(2)
+    run = run_team_processes(SHORT, "shared", trials=1, timeout=180, log_dir=str(tmp_path),
+                             fault=fault, respawn=1)
+    assert fault.killed_at is not None, "the run ended before the fault"
+    assert run.restarts == {"learner_2": 1}
+    assert_matches_engine(run, SHORT, "shared", 1)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_world_killed_and_respawned_resumes_into_one_bag(tmp_path):
+    """SIGKILL of the recording world_sim; respawned with the same command it resumes at
+    the learners' episode, and its bag stays one bag (two storage files) that rosbags
+    and analyze read whole."""
+    from rosbags.rosbag2 import Reader
+
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.core.trials import run_comparison
+
+    bag = tmp_path / "bag"
+    fault = KillOnce(-1)
+    run = run_team_processes(SHORT, "cooperative", trials=1, timeout=180,
+                             log_dir=str(tmp_path), fault=fault, respawn=1,
+                             world_extra={"record": str(bag), "record_metadata": "{}"})
+    assert fault.killed_at is not None, "the run ended before the fault"
+    assert run.restarts == {"world_sim_3": 1}
+    assert_matches_engine(run, SHORT, "cooperative", 1)
+    assert "resuming there" in (tmp_path / "world_sim_3.log").read_text()
+    assert sorted(os.listdir(bag)) == ["bag_0.mcap", "bag_1.mcap", "metadata.yaml"]
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["relative_file_paths"] == ["bag_0.mcap", "bag_1.mcap"]
+    with Reader(bag) as r:      # rosbags reads both files, every message
+        assert sum(1 for _ in r.messages()) == r.message_count == meta["message_count"] > 0
+    data = load_bag(str(bag))
+    ref = run_comparison(SHORT, ["cooperative"], 1, 0)
+    order = np.lexsort((data.table["episode"], data.table["trial"]))
+    assert np.array_equal(np.asarray(data.table["iterations"])[order],
+                          ref.episodes["iterations"].ravel())
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp_path, ros_env):
+    """No restart: the world names the missing robot and the tick, exits 1 within
+    give_up_after, and its bag holds the completed episodes."""
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.core.trials import run_comparison
+
+    bag = tmp_path / "bag"
+    commands = team_commands(SHORT, "cooperative", step_timeout=0.5, world_extra={
+        "record": str(bag), "record_metadata": "{}", "give_up_after": 10.0, "observers": 0},
+        learner_extra={"observers": 0})     # no monitor here
+    team = Team(commands, ros_env, str(tmp_path))
+    try:
+        log = tmp_path / "world_sim_3.log"
+        deadline = time.monotonic() + 90
+        while "trial 0 episode 0:" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        team.procs[0].kill()
+        killed = time.monotonic()
+        code = team.procs[-1].wait(timeout=60)
+        waited = time.monotonic() - killed
+    finally:
+        team.close()
+    assert code == 1 and 10.0 <= waited < 40
+    lines = [ln for ln in log.read_text().splitlines() if "giving up" in ln]
+    assert len(lines) == 1 and "robot(s) [0]" in lines[0] and "at tick" in lines[0]
+    data = load_bag(str(bag))           # closed on the way out: all of it readable
+    done = len(data.table["episode"])
+    assert done >= 1
+    ref = run_comparison(SHORT, ["cooperative"], 1, 0)
+    assert np.array_equal(np.asarray(data.table["iterations"]),
+                          ref.episodes["iterations"].ravel()[:done])
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_learner_without_world_gives_up(ros_env, tmp_path):
+    """A learner whose world is gone (here: never there) exits 1 after world_timeout with
+    one line, its checkpoint where a restart finds it."""
+    import subprocess
+
+    from boxpush_ros.nodes.launch import executable_path
+    t0 = time.monotonic()
+    r = subprocess.run([executable_path("learner"), "--ros-args", "-p", "algorithm:=single",
+                        "-p", "world_timeout:=2.0", "-p",
+                        f"checkpoint:={tmp_path / 'robot0.npz'}"],
+                       env=ros_env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and time.monotonic() - t0 < 30
+    lines = [ln for ln in r.stderr.splitlines() if "giving up" in ln]
+    assert len(lines) == 1 and "world_timeout" in lines[0]
+
+
+class StopFor:
+    """SIGSTOP process ``which`` once ``after`` episodes are done; SIGCONT ``seconds`` later."""
+
+    def __init__(self, which, seconds, after=1):
+        self.which, self.seconds, self.after = which, seconds, after
+        self.stopped_at = self.resumed_at = None
+
+    def __call__(self, team, monitor):
+        p = team.procs[self.which % len(team.procs)]
+        if self.stopped_at is None and len(monitor.episodes) >= self.after:
+            p.send_signal(signal.SIGSTOP)
+            self.stopped_at = time.monotonic()
+        elif self.resumed_at is None and self.stopped_at is not None \
+                and time.monotonic() - self.stopped_at >= self.seconds:
+            p.send_signal(signal.SIGCONT)
+            self.resumed_at = time.monotonic()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("which", [1, -1], ids=["learner", "world"])
+def test_participant_stopped_for_60_s_recovers_exactly(which, tmp_path):
+    """SIGSTOP for 60 s (longer than Fast DDS's 20 s participant lease: the peers drop it
+    from discovery and messages are lost), then SIGCONT: the re-sent step record and the
+    learners' re-sent answers restart the lockstep; the run equals the engine's."""
+    stall = StopFor(which, 60.0)
+    run = run_team_processes(SHORT, "cooperative", trials=1, timeout=400,
+                             log_dir=str(tmp_path), fault=stall)
+    assert stall.resumed_at is not None, "the run ended before the stall was over"
+    assert_matches_engine(run, SHORT, "cooperative", 1)
+
+
+class Forger:
+    """Another participant on the team's topics: for every real delta of robot 1 it sends
+    well-formed deltas of robot 1 for the next steps (before the real ones), with wrong
+    values and its own identity, and commands for robot 0 with its own identity."""
+
+    def __init__(self, context):
+        from geometry_msgs.msg import TwistStamped
+        from rclpy.node import Node
+        from std_msgs.msg import Float64MultiArray
+
+        from boxpush_ros.nodes import qos
+        from boxpush_ros.team import protocol as P
+        self.P, self.Float64MultiArray, self.TwistStamped = P, Float64MultiArray, TwistStamped
+        self.node = node = Node("forger", context=context)
+        self.delta = node.create_publisher(Float64MultiArray, P.robot_topic(1, "q_delta"),
+                                           qos.STEP_QOS)
+        self.cmd = node.create_publisher(TwistStamped, P.robot_topic(0, "cmd"), qos.STEP_QOS)
+        node.create_subscription(Float64MultiArray, P.robot_topic(1, "q_delta"), self.on_delta,
+                                 qos.STEP_QOS)
+        node.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step, qos.STEP_QOS)
+        self.identity = P.new_identity()
+        self.sent = 0
+
+    def on_delta(self, msg):
+        P = self.P
+        f = dict(zip(P.DELTA_FIELDS, msg.data))
+        if f["sender"] == self.identity:
+            return
+        for ahead in (3, 6):      # robot 1's next turns (cooperative: every 3rd step)
+            forged = dict(f, step=f["step"] + ahead, value=f["value"] + 1000.0,
+                          sender=self.identity)
+            self.delta.publish(self.Float64MultiArray(data=P.pack(P.DELTA_FIELDS, forged)))
+            self.sent += 1
+
+    def on_step(self, msg):
+        P = self.P
+        f = dict(zip(P.STEP_FIELDS, msg.data))
+        if f["acting_robot"] != 0:
+            return
+        cmd = self.TwistStamped()
+        cmd.header.frame_id = "robot_0"
+        cmd.header.stamp.sec, cmd.header.stamp.nanosec = int(f["stamp_sec"]), int(f["stamp_nanosec"])
+        cmd.twist.linear.x = -10.0          # a valid action (0's effect), a foreign identity
+        cmd.twist.linear.z = float(self.identity)
+        self.cmd.publish(cmd)
+
+    def __getattr__(self, name):            # the launcher treats it as a node
+        return getattr(self.node, name)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_forged_deltas_and_commands_change_nothing():
+    """Well-formed deltas and commands of another participant, sent before the real ones,
+    are dropped as foreign; the run equals the engine's."""
+    from boxpush_ros.nodes.launch import run_team_in_process
+    forgers = []
+
+    def make(context):
+        forgers.append(Forger(context))
+        return forgers[-1].node
+    run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180, extra_nodes=[make])
+    assert_matches_engine(run, SHORT, "cooperative", 1)
+    assert forgers[0].sent > 50
+    foreign = sum(d.get("foreign", 0) for k, d in run.dropped.items() if k != "world_sim")
+    assert foreign >= forgers[0].sent        # learners 0 and 2 each drop every forgery
+    assert run.dropped["world_sim"].get("foreign", 0) > 20
+
+
+def _child_with(parent_pid: int, needle: str):
+    """PID of a child process of ``parent_pid`` whose command line contains ``needle``."""
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if ppid == parent_pid and needle in cmd:
+            return int(pid)
+    return None
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_experiment_respawns_a_killed_learner_and_equals_train(tmp_path, ros_env):
+    """``experiment`` (the CLI, as a user runs it): one of its learners is SIGKILLed from
+    outside; it is respawned, the team replays, and episodes.csv equals train's."""
+    import json
+    import subprocess
+    import sys
+
+    from boxpush_ros.core.trials import run_comparison
+    from boxpush_ros.results import read_episodes_csv
+    out = tmp_path / "ros"
+    p = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", "--algorithm",
+                          "cooperative", "--episodes", "3", "--max-iterations", "250",
+                          "--quiet", "--out", str(out)],
+                         env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "logs" / "cooperative" / "world_sim_3.log"
+    end = time.monotonic() + 180
+    while time.monotonic() < end and p.poll() is None and not (
+            log.exists() and "episode 0:" in log.read_text(errors="replace")):
+        time.sleep(0.1)
+    victim = _child_with(p.pid, "__node:=learner_1")
+    assert victim is not None, p.communicate()[1][-2000:]
+    os.kill(victim, signal.SIGKILL)
+    _, err = p.communicate(timeout=240)
+    assert p.returncode == 0, err[-2000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "ok" and run["restarts"] == {"cooperative": {"learner_1": 1}}
+    table = read_episodes_csv(out / "episodes.csv")
+    ref = run_comparison(SHORT, ["cooperative"], 1, 0)
+    order = np.argsort(table["episode"], kind="stable")
+    assert np.array_equal(table["iterations"][order], ref.episodes["iterations"][0])
+    assert np.array_equal(table["return"][order], ref.episodes["return"][0])
