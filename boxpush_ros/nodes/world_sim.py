@@ -123,6 +123,8 @@ class WorldSimNode(Node):
         self.identity = {}
         self.progress = {}
         self.snapshots = {}
+        self.restarted = set()      # robots restarted whose replay waits for their readers
+        self.handed_back = {}       # robot -> snapshot bytes sent on its restore topic
         self.last_step_data = None
         self._create_publishers()
         self._create_subscriptions()
@@ -176,7 +178,8 @@ class WorldSimNode(Node):
         self.ready_robots.add(robot)
         self.last_progress = time.monotonic()
         if self.started and known is not None and known != identity:
-            self.replay_for_restarted(robot)
+            self.restarted.add(robot)
+            self.replay_for_restarted()
         self.try_start()
 
     def on_progress(self, robot: int, data: bytes):
@@ -206,9 +209,17 @@ class WorldSimNode(Node):
             return
         self.snapshots[robot] = (header, data)
 
-    def replay_for_restarted(self, robot: int):
-        """A learner came back (new identity): hand it its episode-start snapshot and
-        replay, for the whole team, the episode that snapshot starts."""
+    def replay_for_restarted(self):
+        """A learner came back (new identity): once its readers are matched here too
+        (its ``ready`` says it sees our writers, not that ours see its readers), hand it
+        its episode-start snapshot and replay, for the whole team, the episode that
+        snapshot starts."""
+        if not self.restarted or self.step_pub.get_subscription_count() < self.n_robots \
+                or any(self.restore_pubs[r].get_subscription_count() < 1
+                       for r in self.restarted):
+            return
+        robot = min(self.restarted)
+        self.restarted.discard(robot)
         kept = self.snapshots.get(robot)
         target = (self.world.first_trial, 0) if kept is None else \
             self.world.episode_after(int(kept[0]["trial"]), int(kept[0]["episode"]))
@@ -216,6 +227,7 @@ class WorldSimNode(Node):
             return
         if kept is not None:
             self.restore_pubs[robot].publish(kept[1])
+            self.handed_back[robot] = kept[1]
         self.get_logger().warn(f"robot {robot} restarted (new identity): replaying trial "
                                f"{target[0]} episode {target[1]} from its start")
         self.world.rewind_to(*target, self.world.tick + 1)   # a fresh stamp
@@ -261,6 +273,7 @@ class WorldSimNode(Node):
                                    throttle_duration_sec=5.0)
             return
         self.last_progress = time.monotonic()
+        self.handed_back.pop(robot, None)   # it is running: no more hand-backs
         if self.world.ready():
             self.step_world()
 
@@ -276,6 +289,7 @@ class WorldSimNode(Node):
         self.finished.set_result(1)
 
     def on_timer(self):
+        self.replay_for_restarted()
         stalled = time.monotonic() - self.last_progress
         if not self.started:
             if stalled >= self.config.give_up_after:
@@ -300,6 +314,9 @@ class WorldSimNode(Node):
         # Lost messages never deadlock: the learners answer a re-sent step record by
         # sending their command and recent deltas again (idempotent by stamp).
         self.step_pub.publish(self.last_step_data)
+        for robot in missing:       # a restarted learner may still wait for its snapshot
+            if robot in self.handed_back:
+                self.restore_pubs[robot].publish(self.handed_back[robot])
         self.last_publish = time.monotonic()
 
     # --- stepping -----------------------------------------------------------------
