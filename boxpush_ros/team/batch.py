@@ -27,7 +27,7 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 from . import protocol as P
-from .learner import Command, Delta, LearnerCore, Snapshot
+from .learner import Command, Delta, LearnerCore, Snapshot, introduce
 from .world_sim import WorldSim
 
 
@@ -150,7 +150,10 @@ class BatchLearnerCore:
     """One robot's K trials (see the module docstring)."""
 
     def __init__(self, params, algorithm, robot_id: int, trials: int, base_seed: int = 0):
-        self.cores = [LearnerCore(params, algorithm, robot_id, base_seed) for _ in range(trials)]
+        # one identity for the robot's learner (msg_docs/recovery.md), shared by its cores
+        self.identity = P.new_identity()
+        self.cores = [LearnerCore(params, algorithm, robot_id, base_seed, self.identity)
+                      for _ in range(trials)]
         self.robot_id = robot_id
         self.k = trials
         self.spec = self.cores[0].spec
@@ -158,6 +161,10 @@ class BatchLearnerCore:
         self._records = deque()      # batched step records not yet fed to the cores
         self._current = None         # (row ticks, per-core outputs) of the tick in progress
         self.dropped = _SummedCounts(self.cores)
+
+    def set_peer_identity(self, robot: int, identity: float) -> None:
+        for core in self.cores:
+            core.set_peer_identity(robot, identity)
 
     @property
     def done(self) -> bool:
@@ -244,6 +251,7 @@ class BatchLoopback:
         n = self.world.spec.n_robots
         self.learners = [BatchLearnerCore(params, algorithm, i, trials, base_seed)
                          for i in range(n)]
+        introduce(self.learners)
         self.queue = deque()
         self.episodes = []
         self.finals = {}
