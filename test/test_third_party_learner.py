@@ -428,9 +428,10 @@ def _check(res, algorithm, episodes=3, max_iterations=100):
         # every tick processed: moves + one episode_over per episode + done
         assert lr.processed == total_moves + (episodes + 1) + 1
     # the world warns "dropped robot i's command" for each command it rejects, and its
-    # final line counts every dropped message ("dropped: none" when there were none)
+    # final line mentions drops only when there were some (nodes/status.py)
     assert "dropped robot" not in stderr, f"world dropped commands:\n{tail}"
-    assert "dropped: none" in stderr, f"world's final line counts drops:\n{tail}"
+    done = [ln for ln in stderr.splitlines() if "done: " in ln]
+    assert done and "dropped" not in done[-1], f"world's final line counts drops:\n{tail}"
 
 
 def test_third_party_single(ros_env, tmp_path):
