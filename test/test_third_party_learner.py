@@ -75,7 +75,7 @@ DELTA_LABEL = (
     "stamp_sec,stamp_nanosec,trial,episode,step,robot,state,action,next_state,"
     "reward,terminal,value,sender"
 )
-PROGRESS_LABEL = "identity,trial,episode,tick"   # progress.md
+PROGRESS_LABEL = "identity,trial,episode,tick"   # recovery.md
 EPISODE_FIELDS = (
     "trial,episode,phase,iterations,rounds,reached_goal,return,collisions,"
     "layout_seed,learning_seed"
@@ -167,7 +167,7 @@ class ThirdPartyLearner(Node):
         self.table_pub = self.create_publisher(
             Float64MultiArray, f"{base}/q_table", LATCHED_QOS)
         self.ready_pub = self.create_publisher(Header, f"{base}/ready", LATCHED_QOS)
-        # progress.md: the identity at once; trial/episode/tick -1 (this learner does not
+        # recovery.md (progress): the identity at once; trial/episode/tick -1 (this learner does not
         # keep episode starts, so a restarted world starts it afresh)
         self.progress_pub = self.create_publisher(Float64MultiArray, f"{base}/progress",
                                                   LATCHED_QOS)
@@ -428,10 +428,9 @@ def _check(res, algorithm, episodes=3, max_iterations=100):
         # every tick processed: moves + one episode_over per episode + done
         assert lr.processed == total_moves + (episodes + 1) + 1
     # the world warns "dropped robot i's command" for each command it rejects, and its
-    # final line mentions drops only when there were some (nodes/status.py)
+    # final line counts every dropped message ("dropped: none" when there were none)
     assert "dropped robot" not in stderr, f"world dropped commands:\n{tail}"
-    done = [ln for ln in stderr.splitlines() if "done: " in ln]
-    assert done and "dropped" not in done[-1], f"world's final line counts drops:\n{tail}"
+    assert "dropped: none" in stderr, f"world's final line counts drops:\n{tail}"
 
 
 def test_third_party_single(ros_env, tmp_path):

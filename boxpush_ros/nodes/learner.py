@@ -239,7 +239,7 @@ class LearnerNode(Node):
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from world_sim for {waited:.0f} s "
             f"(world_timeout), giving up at trial {self.core.trial} episode {self.core.episode}"
-            f"{where}{self.drop_report.close()}")
+            f"{where}; dropped: {self.drop_report.close()}")
         self.finished.set_result(1)
 
     def on_delta(self, robot, data: bytes):

@@ -284,8 +284,8 @@ class WorldSimNode(Node):
         self.get_logger().error(
             f"giving up at tick {self.world.tick} (trial {self.world.trial} episode "
             f"{self.world.episode}): no progress for {waited:.0f} s (give_up_after), waiting "
-            f"for robot(s) {missing}; {len(self.world.episodes_done)} episodes completed"
-            f"{self.drop_report.close()}")
+            f"for robot(s) {missing}; {len(self.world.episodes_done)} episodes completed; "
+            f"dropped: {self.drop_report.close()}")
         self.finished.set_result(1)
 
     def on_timer(self):
