@@ -6,7 +6,8 @@
   which one learner, then (another run) world_sim, is SIGKILLed after the first episode
   and respawned by the launcher.  Reported: seconds from the kill to the moment the
   world publishes the replay's first observation (the world's log line), and the run's
-  wall time against a fault-free run's.
+  wall time against a fault-free run's (the whole cost: respawn, matching, the replayed
+  part of the episode).
 * Fault-free rate: with ``--baseline COMMIT``, the same fault-free team (bench_ros's
   workload: cooperative, 20 episodes of at most 500 moves) alternately from a checkout
   of COMMIT (``git archive`` into a temporary directory, first on PYTHONPATH) and from
@@ -53,8 +54,9 @@ def team_rate(pythonpath, episodes, iters) -> float:
     return float(m.group(1))
 
 
-def recovery_time(which: int, episodes: int, iters: int, needle: str):
-    """(seconds from SIGKILL to the replay's first observation, run wall time)."""
+def recovery_time(which, episodes: int, iters: int, needle: str):
+    """(seconds from SIGKILL to the replay's first observation, run wall time); ``which``
+    None: a fault-free run (wall time only)."""
     from boxpush_ros.core.params import ModelParams
     from boxpush_ros.nodes.launch import run_team_processes
     params = ModelParams().with_overrides({"episodes": str(episodes),
@@ -62,7 +64,7 @@ def recovery_time(which: int, episodes: int, iters: int, needle: str):
     killed = []
 
     def fault(team, monitor):
-        if not killed and len(monitor.episodes) >= 1:
+        if which is not None and not killed and len(monitor.episodes) >= 1:
             team.procs[which].send_signal(signal.SIGKILL)
             killed.append(time.time())
 
@@ -70,6 +72,8 @@ def recovery_time(which: int, episodes: int, iters: int, needle: str):
         run = run_team_processes(params, "cooperative", timeout=1800, log_dir=logs,
                                  fault=fault, respawn=1)
         world_log = open(os.path.join(logs, "world_sim_3.log")).read()
+    if which is None:
+        return None, run.wall_time
     times = [float(m.group(1)) for m in LOG_TIME.finditer(world_log) if needle in m.group(2)]
     if not killed or not times:
         raise RuntimeError("no fault or no recovery seen")
@@ -85,13 +89,18 @@ def main():
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
           f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC")
+    clean = statistics.median(recovery_time(None, 3, 250, "")[1] for _ in range(a.repeat))
+    print(f"fault-free run (cooperative, 4 episodes of at most 250 moves): wall time "
+          f"{clean:.1f} s (median of {a.repeat})")
     for name, which, needle in (("learner 1", 1, "restarted"), ("world_sim", -1, "resuming")):
         costs = [recovery_time(which, 3, 250, needle) for _ in range(a.repeat)]
         secs = [c[0] for c in costs]
-        print(f"SIGKILL of {name} after episode 0, respawned: team running again "
+        walls = [c[1] for c in costs]
+        print(f"SIGKILL of {name} after episode 0, respawned: replay published "
               f"{statistics.median(secs):.1f} s after the kill (median of {a.repeat}; "
-              f"min {min(secs):.1f}, max {max(secs):.1f}); run wall times "
-              f"{', '.join(f'{c[1]:.1f}' for c in costs)} s")
+              f"min {min(secs):.1f}, max {max(secs):.1f}); run wall time median "
+              f"{statistics.median(walls):.1f} s = {statistics.median(walls) - clean:+.1f} s "
+              f"against the fault-free run")
     if a.baseline:
         with tempfile.TemporaryDirectory() as base:
             subprocess.run(f"git -C {ROOT} archive {a.baseline} boxpush_ros | tar -x -C {base}",

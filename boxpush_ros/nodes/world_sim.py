@@ -43,6 +43,11 @@ DESCRIPTION = "Simulation authority: box, obstacles, goal, lockstep episodes for
 # on_timeout: only "wait". "skip" (apply a step without the missing robots) was removed:
 # its results silently differed from the reference results (issue 9 s2).
 TIMEOUT_RULES = ("wait",)
+# In a replayed or resumed episode, a step that waits this long is re-sent (not only
+# after step_timeout): a restarted member's endpoints may not be matched everywhere yet
+# (a dead member's reader still counts until its DDS lease ends, and its peers may
+# learn its new identity after its first delta).
+REJOIN_RESEND_S = 0.5
 
 
 def labelled_array(label: str, values) -> Float64MultiArray:
@@ -125,6 +130,7 @@ class WorldSimNode(Node):
         self.snapshots = {}
         self.restarted = set()      # robots restarted whose replay waits for their readers
         self.handed_back = {}       # robot -> snapshot bytes sent on its restore topic
+        self.rejoining = False      # in a replayed or resumed episode (fast re-sends)
         self.last_step_data = None
         self._create_publishers()
         self._create_subscriptions()
@@ -231,6 +237,7 @@ class WorldSimNode(Node):
         self.get_logger().warn(f"robot {robot} restarted (new identity): replaying trial "
                                f"{target[0]} episode {target[1]} from its start")
         self.world.rewind_to(*target, self.world.tick + 1)   # a fresh stamp
+        self.rejoining = True
         self.publish_observation(self.world.observation())
 
     def try_start(self):
@@ -249,6 +256,7 @@ class WorldSimNode(Node):
             self.get_logger().warn(f"the learners are at trial {resume[0]} episode "
                                    f"{resume[1]}: resuming there (tick {resume[2]})")
             self.world.rewind_to(*resume)
+            self.rejoining = True
         self.publish_observation(self.world.observation())
 
     def on_cmd(self, robot: int, data: bytes):
@@ -303,6 +311,9 @@ class WorldSimNode(Node):
             self.give_up(self.world.missing(), stalled)
             return
         waited = time.monotonic() - self.last_publish
+        if self.rejoining and waited >= REJOIN_RESEND_S:
+            self.resend(self.world.missing())   # a replay's first record may precede
+            return                              # the match of a new reader here
         if waited < self.config.step_timeout:
             return
         missing = self.world.missing()
@@ -311,8 +322,11 @@ class WorldSimNode(Node):
                                f"({stalled:.1f} s; re-sending the step record); dropped so "
                                f"far: {dropped_text(self.dropped)}",
                                throttle_duration_sec=self.config.step_timeout)
-        # Lost messages never deadlock: the learners answer a re-sent step record by
-        # sending their command and recent deltas again (idempotent by stamp).
+        self.resend(missing)
+
+    def resend(self, missing):
+        """Lost messages never deadlock: the learners answer a re-sent step record by
+        sending their command and recent deltas again (idempotent by stamp)."""
         self.step_pub.publish(self.last_step_data)
         for robot in missing:       # a restarted learner may still wait for its snapshot
             if robot in self.handed_back:
@@ -362,6 +376,7 @@ class WorldSimNode(Node):
     def publish_episode(self, summary: dict):
         self._send(self.episode_pub, P.EPISODE_TOPIC, labelled_array(
             ",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary)))
+        self.rejoining = False
         if self.bag is not None:
             # the episode's records on disk now: a killed world loses no completed
             # episode, and its restart (which resumes at the learners' episode) needs none
