@@ -5,7 +5,11 @@
 Each repetition runs a cooperative team across processes (world + 3 learners, forked
 nodes) once with one trial (today's protocol) and once with K trials per tick
 (``batch=True``), right after each other, and prints box moves per second between the
-first and the last episode end (start-up excluded) and the whole run's wall time.
+first and the last episode end (start-up excluded) and the whole run's wall time; then
+the raw-bytes echo (bench/echo.py --raw: one publisher, three responders, serialized
+bytes both ways) carrying the K = 30 team's payload per tick (a batched step record out,
+a batched command back), whose steps/s x K is the most moves/s this lockstep layout
+gives in Python.
 """
 
 from __future__ import annotations
@@ -18,9 +22,13 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "bench"))
 
 from boxpush_ros.core.params import ModelParams  # noqa: E402
+from boxpush_ros.core.algorithms import get_spec  # noqa: E402
 from boxpush_ros.nodes.launch import run_team_processes  # noqa: E402
+from boxpush_ros.team import protocol as P  # noqa: E402
+from bench_ros import echo_rate  # noqa: E402
 
 
 def main():
@@ -51,6 +59,12 @@ def main():
                   f"{time.monotonic() - t0:.1f} s with start-up; load {os.getloadavg()[0]:.1f})",
                   flush=True)
         ratios.append(rates[a.trials] / rates[1])
+        n = get_spec(a.algorithm).n_robots
+        sizes = (a.trials * P.step_length(n), a.trials * len(P.BATCH_COMMAND_FIELDS))
+        echo = echo_rate(2000, in_process=False, raw=True, sizes=sizes)
+        print(f"[{k + 1}/{a.repeat}] raw echo with the K = {a.trials} payload ({sizes[0]} / "
+              f"{sizes[1]} values): {echo:,.0f} steps/s = {echo * a.trials:,.0f} trial-steps/s; "
+              f"team / echo {rates[a.trials] / (echo * a.trials):.2f}", flush=True)
     print(f"K = {a.trials} / K = 1 moves/s: median {statistics.median(ratios):.1f}x "
           f"({', '.join(f'{r:.1f}' for r in ratios)})")
 

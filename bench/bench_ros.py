@@ -28,18 +28,21 @@ from boxpush_ros.core.params import ModelParams  # noqa: E402
 from boxpush_ros.nodes.launch import DomainLease, run_team_processes  # noqa: E402
 
 
-def echo_rate(steps: int, in_process: bool, raw: bool = False) -> float:
+def echo_rate(steps: int, in_process: bool, raw: bool = False, sizes=()) -> float:
+    """Steps/s of bench/echo.py; ``sizes``: (ping, pong) values per message."""
     script = os.path.join(ROOT, "bench", "echo.py")
+    size_args = ["--ping-size", str(sizes[0]), "--pong-size", str(sizes[1])] if sizes else []
     with DomainLease() as lease:
         env = dict(os.environ, ROS_DOMAIN_ID=str(lease.domain_id),
                    ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         responders = [] if in_process else [
             subprocess.Popen([sys.executable, script, "responder", "--index", str(i),
-                              *(["--raw"] if raw else [])], env=env)
+                              *(["--raw"] if raw else []), *size_args], env=env)
             for i in range(3)]
         try:
             out = subprocess.run([sys.executable, script, "inprocess" if in_process else "leader",
-                                  "--steps", str(steps), *(["--raw"] if raw else [])], env=env, capture_output=True, text=True,
+                                  "--steps", str(steps), *(["--raw"] if raw else []), *size_args],
+                                 env=env, capture_output=True, text=True,
                                  timeout=600).stdout
         finally:
             for p in responders:

@@ -27,8 +27,17 @@ from boxpush_ros.team import cdr  # noqa: E402
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
 
-PING = cdr.Float64ArrayEncoder([], 13)
-PONG = cdr.Float64ArrayEncoder([], 6)
+# payload sizes (values): a step record and a command of a K = 1 team by default;
+# --ping-size/--pong-size carry a trial-batched team's (bench/bench_batch.py)
+SIZES = {"ping": 13, "pong": 6}
+PING = cdr.Float64ArrayEncoder([], SIZES["ping"])
+PONG = cdr.Float64ArrayEncoder([], SIZES["pong"])
+
+
+def set_sizes(ping: int, pong: int):
+    global PING, PONG
+    SIZES.update(ping=ping, pong=pong)
+    PING, PONG = cdr.Float64ArrayEncoder([], ping), cdr.Float64ArrayEncoder([], pong)
 
 
 class Leader(Node):
@@ -52,7 +61,7 @@ class Leader(Node):
 
     def send(self):
         self.got = set()
-        values = [float(self.tick)] * 13
+        values = [float(self.tick)] * SIZES["ping"]
         self.pub.publish(PING.encode(values) if self.raw else Float64MultiArray(data=values))
 
     def on_pong(self, i, msg):
@@ -77,10 +86,10 @@ class Responder(Node):
                                  self.on_raw_ping if raw else self.on_ping, QOS, raw=raw)
 
     def on_ping(self, msg):
-        self.pub.publish(Float64MultiArray(data=list(msg.data[:6])))
+        self.pub.publish(Float64MultiArray(data=list(msg.data[:SIZES["pong"]])))
 
     def on_raw_ping(self, data):
-        self.pub.publish(PONG.encode(cdr.float64_array_values(data)[:6]))
+        self.pub.publish(PONG.encode(cdr.float64_array_values(data)[:SIZES["pong"]]))
 
 
 def spin_until(ex, future, timeout):
@@ -97,7 +106,12 @@ def main():
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--executor", default="events")
     ap.add_argument("--raw", action="store_true", help="raw subscriptions, serialized bytes")
+    ap.add_argument("--ping-size", type=int, default=13, help="values per ping (default 13)")
+    ap.add_argument("--pong-size", type=int, default=6, help="values per pong, <= ping size")
     a = ap.parse_args()
+    if not 1 <= a.pong_size <= a.ping_size:
+        ap.error("--pong-size must be in 1..--ping-size")
+    set_sizes(a.ping_size, a.pong_size)
     rclpy.init()
     ex = make_executor(a.executor)
     if a.role == "responder":
