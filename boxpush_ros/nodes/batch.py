@@ -123,7 +123,7 @@ class BatchWorldSimNode(Node):
             self.world.step(self)
             if self.world.done:
                 self.get_logger().info(f"done: {self.world.k} trials"
-                                       f"{self.drop_report.close()}")
+                                       f"; dropped: {self.drop_report.close()}")
                 for pub in (self.episode_pub, self.step_pub):
                     pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
@@ -173,6 +173,17 @@ class BatchLearnerNode(Node):
         self.peer_subs = [self.create_subscription(
             Float64MultiArray, P.robot_topic(j, "q_delta"),
             lambda data, j=j: self.on_delta(j, data), qos.STEP_QOS, raw=True) for j in self.peers]
+        # identities (msg_docs/recovery.md): a peer's deltas count only with the identity it
+        # announced on its latched progress topic; one identity for a robot's K learners
+        self.progress_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "progress"),
+                                                  qos.LATCHED_QOS)
+        for j in self.peers:
+            self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
+                                     lambda msg, j=j: self.on_progress(j, msg), qos.LATCHED_QOS)
+        self.progress_pub.publish(labelled_array(",".join(P.PROGRESS_FIELDS), P.pack(
+            P.PROGRESS_FIELDS, {"identity": self.core.identity, "trial": -1, "episode": -1,
+                                "tick": -1})))
+        self.known_peers = set()
         n_cmd, n_delta = len(P.BATCH_COMMAND_FIELDS), len(P.DELTA_FIELDS)
         self.cmd_encoder = cdr.Float64ArrayEncoder(
             P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * n_cmd)
@@ -190,6 +201,7 @@ class BatchLearnerNode(Node):
                 and self.cmd_pub.get_subscription_count() >= 1
                 and self.delta_pub.get_subscription_count() >= len(self.peers)
                 and all(s.get_publisher_count() >= 1 for s in self.peer_subs)
+                and self.known_peers >= set(self.peers)
                 and self.table_pub.get_subscription_count() >= self.cfg.observers):
             msg = Header(frame_id=P.robot_frame(self.robot_id))
             msg.stamp = self.get_clock().now().to_msg()
@@ -197,6 +209,14 @@ class BatchLearnerNode(Node):
             self.ready_sent = True
             self.ready_timer.cancel()
             self.get_logger().info(f"robot {self.robot_id} ready")
+
+    def on_progress(self, robot, msg):
+        try:
+            identity = P.unpack(P.PROGRESS_FIELDS, msg.data, "progress")["identity"]
+        except P.MessageError:
+            return
+        self.core.set_peer_identity(robot, identity)
+        self.known_peers.add(robot)
 
     def on_step(self, data: bytes):
         values = cdr.float64_array_values(data)
@@ -222,7 +242,8 @@ class BatchLearnerNode(Node):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
         if self.core.done and not self.finished.done():
             self.table_pub.wait_for_all_acked(Duration(seconds=5))
-            self.get_logger().info(f"robot {self.robot_id} done{self.drop_report.close()}")
+            self.get_logger().info(f"robot {self.robot_id} done; "
+                                   f"dropped: {self.drop_report.close()}")
             self.finished.set_result(0)
 
 
