@@ -56,10 +56,12 @@ def test_sigterm_stops_experiment_with_143_and_keeps_episodes(tmp_path, ros_env)
                          stderr=subprocess.PIPE, text=True)
     log_dir = out / "logs" / "single"
     end = time.monotonic() + 180
-    # wait until world_sim has logged a finished episode, then stop the whole run
+    # wait until world_sim has logged its 5th finished episode (episode index 4), then
+    # stop the whole run: the launcher's monitor receives the summaries over DDS a little
+    # later than the world logs them, and the test needs at least 2 of them there
     while time.monotonic() < end and p.poll() is None:
         logs = list(log_dir.glob("world_sim_*.log")) if log_dir.exists() else []
-        if logs and re.search(r"episode [1-9]\d*:", logs[0].read_text(errors="replace")):
+        if logs and re.search(r"episode ([4-9]|[1-9]\d+):", logs[0].read_text(errors="replace")):
             break
         time.sleep(0.2)
     assert p.poll() is None, p.communicate()[1][-2000:]
@@ -94,9 +96,13 @@ def _stop_after(cmd, env, sig, wait_for=None, delay=0.0):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_train_interrupted_exits_128_plus_signal(sig, tmp_path, ros_env):
+    # its first progress line, printed at the first chunk (no start delay); 200 trials
+    # take several seconds (about 1 GB of tables) even on a quiet machine with warm numba caches (60 trials
+    # could end in under the default 2 s delay, before any progress line)
+    env = dict(ros_env, BOXPUSH_PROGRESS_DELAY="0")
     rc, err = _stop_after([sys.executable, "-m", "boxpush_ros", "train", "--algorithm", "all",
-                           "--trials", "60", "--out", str(tmp_path / "t")], ros_env, sig,
-                          wait_for="episodes")   # its first progress line
+                           "--trials", "200", "--out", str(tmp_path / "t")], env, sig,
+                          wait_for="episodes")
     assert rc == 128 + sig and "interrupted" in err and "Traceback" not in err, err[-1500:]
 
 
