@@ -559,3 +559,27 @@ def test_chunked_writer_is_byte_identical_to_mcap_writer(compression):
     feed(ChunkedMcapWriter(mine, 4096, compression))
     assert len(mine.getvalue()) > 50_000
     assert mine.getvalue() == theirs.getvalue()
+
+
+def test_appended_file_numbers_its_channels_afresh(tmp_path):
+    """A restarted writer (append=True) registers its topics in its own order, so channel
+    id 1 names a different topic in each storage file; every message keeps its topic."""
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    path = tmp_path / "run"
+    with BagWriter(path) as w:
+        w.add_topic("/a", "std_msgs/msg/String")
+        w.add_topic("/b", "std_msgs/msg/String")
+        w.write("/a", serialize_message(String(data="a0")), 10)
+        w.write("/b", serialize_message(String(data="b0")), 20)
+    with BagWriter(path, append=True) as w:
+        w.add_topic("/b", "std_msgs/msg/String")     # channel 1 is /b in this file
+        w.add_topic("/a", "std_msgs/msg/String")
+        w.write("/b", serialize_message(String(data="b1")), 30)
+        w.write("/a", serialize_message(String(data="a1")), 40)
+    with BagReader(path) as r:
+        assert len(r.files) == 2
+        got = [(m.topic, deserialize(m.type_name, m.data).data) for m in r.messages()]
+        assert got == [("/a", "a0"), ("/b", "b0"), ("/b", "b1"), ("/a", "a1")]
+        assert [m.topic for m in r.messages(topics="/a")] == ["/a", "/a"]

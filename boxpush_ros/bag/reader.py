@@ -49,6 +49,12 @@ class BagMessage(NamedTuple):
     log_time_ns: int
 
 
+def _with_topics(raw, cmap):
+    """(log_time, (topic, type) or None, data) of one file's raw messages."""
+    for log_time, _k, cid, data in raw:
+        yield log_time, cmap.get(cid), data
+
+
 class BagReader:
     """Read a rosbag2 MCAP bag directory or a bare ``.mcap`` file.
 
@@ -187,22 +193,18 @@ class BagReader:
         log-time order; ``topics`` filters by topic name, ``start_ns``/``end_ns``
         bound log time (inclusive / exclusive)."""
         want = None if topics is None else ({topics} if isinstance(topics, str) else set(topics))
+        # Channel ids are per file (a restarted writer numbers its channels afresh), so
+        # each message is looked up in the map of the file it came from.
         iters = []
         for f, cmap in zip(self._files, self._chan_maps):
             wanted = None if want is None else {c for c, (t, _ty) in cmap.items() if t in want}
-            iters.append(f.iter_raw(wanted))
+            iters.append(_with_topics(f.iter_raw(wanted), cmap))
         stream = iters[0] if len(iters) == 1 else heapq.merge(*iters, key=lambda m: m[0])
-        maps = self._chan_maps
-        single = maps[0] if len(maps) == 1 else None
-        for log_time, _k, cid, data in stream:
+        for log_time, info, data in stream:
             if start_ns is not None and log_time < start_ns:
                 continue
             if end_ns is not None and log_time >= end_ns:
                 break
-            if single is not None:
-                info = single.get(cid)
-            else:
-                info = next((m[cid] for m in maps if cid in m), None)
             if info is None:
                 # message on a channel never declared: unusable, skip it
                 continue
