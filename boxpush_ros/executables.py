@@ -12,6 +12,9 @@ EXECUTABLES = {
     "train": "boxpush_ros.cli.train:main",
     "world_sim": "boxpush_ros.nodes.world_sim:main",
     "learner": "boxpush_ros.nodes.learner:main",
+    # trial-batched teams: K trials per lockstep tick (msg_docs/step_protocol.md s11)
+    "batch_world_sim": "boxpush_ros.nodes.batch:world_main",
+    "batch_learner": "boxpush_ros.nodes.batch:learner_main",
     "experiment": "boxpush_ros.cli.experiment:main",
     "analyze": "boxpush_ros.cli.analyze:main",
     "report": "boxpush_ros.cli.report:main",

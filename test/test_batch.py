@@ -78,25 +78,85 @@ def test_batched_team_over_dds_equals_the_engine(algorithm):
                           ref.episodes["return"])
 
 
-@pytest.mark.ros
-@pytest.mark.slow
-def test_batched_experiment_csv_equals_train_across_processes(tmp_path, ros_env):
-    """experiment --batch (forked node processes, one team per algorithm, K = 3 per
-    tick) writes train's episodes.csv byte for byte."""
+def _cli(args, env, timeout=600):
     import subprocess
     import sys
-    base = ["--algorithm", "single,cooperative", "--trials", "3", "--episodes", "2",
-            "--max-iterations", "40", "--quiet"]
-    exp = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", *base, "--batch",
-                          "--out", str(tmp_path / "ros")], env=ros_env, capture_output=True,
-                         text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "boxpush_ros", *args], env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["processes", "in-process"])
+def test_experiment_batches_its_trials_and_equals_train(tmp_path, ros_env, where):
+    """experiment --trials 3 runs each algorithm's 3 trials in one team (K = 3 per tick;
+    forked node processes, or every node in one process) and writes train's episodes.csv
+    byte for byte, for every algorithm."""
+    import json
+    base = ["--algorithm", "all", "--trials", "3", "--episodes", "2", "--max-iterations", "40",
+            "--quiet"]
+    exp = _cli(["experiment", *base, *(["--in-process"] if where == "in-process" else []),
+                "--out", str(tmp_path / "ros")], ros_env)
     assert exp.returncode == 0, exp.stderr[-2000:]
-    tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base,
-                         "--out", str(tmp_path / "headless")], env=ros_env, capture_output=True,
-                        text=True, timeout=300)
+    assert json.loads((tmp_path / "ros" / "run.json").read_text())["trials_per_tick"] == 3
+    tr = _cli(["train", *base, "--out", str(tmp_path / "headless")], ros_env)
     assert tr.returncode == 0, tr.stderr[-2000:]
     assert (tmp_path / "ros" / "episodes.csv").read_bytes() == \
         (tmp_path / "headless" / "episodes.csv").read_bytes()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_batched_experiment_records_with_executables_and_analyze_reads_it(tmp_path, ros_env):
+    """BOXPUSH_SPAWN=exec: the team runs as the batch_learner / batch_world_sim
+    executables (ros2 run's programs); experiment --record writes one bag per algorithm
+    whose table is episodes.csv, and analyze works on the bags."""
+    import json
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.results import write_episodes_csv
+    out = tmp_path / "ros"
+    exp = _cli(["experiment", "--algorithm", "single,shared", "--trials", "3", "--episodes", "2",
+                "--max-iterations", "40", "--quiet", "--record", "--out", str(out)],
+               dict(ros_env, BOXPUSH_SPAWN="exec"))
+    assert exp.returncode == 0, exp.stderr[-2000:]
+    assert json.loads((out / "run.json").read_text())["trials_per_tick"] == 3
+    logs = sorted(p.name for p in (out / "logs" / "shared").iterdir())
+    assert logs == ["batch_learner_0.log", "batch_learner_1.log", "batch_learner_2.log",
+                    "batch_world_sim_3.log"]
+    for alg in ("single", "shared"):
+        run = load_bag(out / "bags" / alg)
+        assert run.trials_per_tick == 3 and run.warnings == []
+        write_episodes_csv(tmp_path / f"{alg}.csv", run.table)
+    csv = (out / "episodes.csv").read_text().splitlines()
+    assert csv[0] + "\n" + "\n".join(
+        line for alg in ("single", "shared")
+        for line in (tmp_path / f"{alg}.csv").read_text().splitlines()[1:]) == "\n".join(csv)
+    an = _cli(["analyze", str(out / "bags"), "--out", str(tmp_path / "analysis")], ros_env)
+    assert an.returncode == 0, an.stderr[-2000:]
+    assert any((tmp_path / "analysis").iterdir())
+
+
+@pytest.mark.parametrize("args, batch, line", [
+    (["--trials", "3"], True, False),
+    (["--trials", "3", "--batch"], True, False),
+    (["--trials", "3", "--no-batch"], False, False),
+    (["--trials", "1"], False, False),
+    (["--trials", "3", "--respawn", "0"], True, False),
+    (["--trials", "3", "--respawn", "2"], False, True),     # recovery: K = 1, a line says so
+    (["--trials", "1", "--respawn", "2"], False, False),
+])
+def test_experiment_chooses_the_batched_team_unless_told(args, batch, line, capsys):
+    from boxpush_ros.cli.experiment import build_parser, choose_batch
+    assert choose_batch(build_parser().parse_args(args)) is batch
+    err = capsys.readouterr().err
+    assert ("K = 1" in err and "no recovery" in err) if line else err == ""
+
+
+def test_experiment_refuses_batch_with_respawn(tmp_path):
+    from boxpush_ros.cli.common import CliError
+    from boxpush_ros.cli.experiment import build_parser, choose_batch
+    with pytest.raises(CliError, match="no recovery"):
+        choose_batch(build_parser().parse_args(["--trials", "3", "--batch", "--respawn", "1"]))
 
 
 @pytest.mark.ros
@@ -107,3 +167,68 @@ def test_batched_team_reports_its_drops_on_status():
     run = run_team_in_process(SHORT, "separate", trials=2, timeout=180, batch=True)
     assert set(run.dropped) == {"world_sim", "learner_0", "learner_1", "learner_2"}
     assert not any(run.dropped.values())
+
+
+def _recorded_batch(tmp_path, algorithm, k, **extra):
+    """A K-trial batched team that records (one process), its bag and the engine's run."""
+    from boxpush_ros.cli.experiment import bag_metadata
+    from boxpush_ros.nodes.launch import run_team_in_process
+    bag = tmp_path / "bag"
+    run = run_team_in_process(SHORT, algorithm, trials=k, timeout=180, batch=True, world_extra={
+        "record": str(bag), "record_metadata": bag_metadata(SHORT, algorithm, k, 0), **extra})
+    return run, bag, run_comparison(SHORT, [algorithm], k, 0, record_paths=True)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm", ["single", "cooperative"])
+def test_batched_world_records_one_bag_that_analysis_reads(tmp_path, algorithm):
+    """record:= on the batched world: one bag whose table is train's episodes.csv byte for
+    byte, with every (trial, episode)'s path, each trial's obstacles and final Q-tables;
+    the step records carry the "trials" dim, the deltas and commands are in it."""
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.bag import BagReader
+    from boxpush_ros.core.algorithms import get_spec
+    from boxpush_ros.core.trials import trial_seeds
+    from boxpush_ros.core.world import generate_obstacles
+    from boxpush_ros.results import table_from_batch, write_episodes_csv
+    k = 3
+    run, bag, ref = _recorded_batch(tmp_path, algorithm, k)
+    data = load_bag(bag)
+    assert data.trials_per_tick == k and data.algorithm == algorithm and data.warnings == []
+    write_episodes_csv(tmp_path / "bag.csv", data.table)
+    write_episodes_csv(tmp_path / "train.csv", table_from_batch(ref, list(range(k))))
+    assert (tmp_path / "bag.csv").read_bytes() == (tmp_path / "train.csv").read_bytes()
+    steps = ref.episodes["iterations"]        # box moves (iteration_unit=move)
+    assert sorted(data.paths) == [(t, e) for t in range(k) for e in range(steps.shape[1])]
+    for (t, e), path in data.paths.items():
+        want = ref.paths[t, e, :path.shape[0]]
+        assert path.shape[0] == steps[t, e] + 1
+        assert np.array_equal(path[:, :2], want[:, :2])
+        assert np.allclose(path[:, 2], want[:, 2])
+    spec = get_spec(algorithm)
+    for t in range(k):
+        assert np.array_equal(data.obstacles[t], generate_obstacles(SHORT, trial_seeds(0, t)[0]))
+        for i in range(spec.n_robots):
+            assert np.array_equal(data.trial_q_tables[(i, t)], ref.q_tables[t, spec.table_of_robot[i]])
+    counts = {topic.name: topic.count for topic in BagReader(str(bag)).topics}
+    assert counts[P.STEP_TOPIC] == run.ticks + 1       # the first record, then one per tick
+    assert counts[P.EPISODE_TOPIC] == k * (SHORT.episodes + 1)
+    for i in range(spec.n_robots):
+        assert counts[P.robot_topic(i, "q_table")] == k * (SHORT.episodes + 1)
+        assert counts[P.robot_topic(i, "cmd_batch")] > 0 and counts[P.robot_topic(i, "q_delta")] > 0
+    assert not any(run.dropped.values())
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_batched_bag_keeps_the_snapshots_record_tables_says(tmp_path):
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.bag import BagReader
+    run, bag, ref = _recorded_batch(tmp_path, "separate", 2, record_tables="last")
+    counts = {topic.name: topic.count for topic in BagReader(str(bag)).topics}
+    assert all(counts[P.robot_topic(i, "q_table")] == 2 for i in range(3))
+    data = load_bag(bag)
+    for (i, t), table in data.trial_q_tables.items():
+        assert np.array_equal(table, ref.q_tables[t, i])
+    assert sorted(data.trial_q_tables) == [(i, t) for i in range(3) for t in range(2)]

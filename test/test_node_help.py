@@ -5,23 +5,42 @@ import importlib
 
 import pytest
 
-NODES = {"world_sim": "WorldSimNode", "learner": "LearnerNode", "recorder": "RecorderNode",
-         "foxglove_bridge": "FoxgloveBridgeNode"}
+# executable -> (module in boxpush_ros.nodes, node class, main function, parameter list)
+NODES = {"world_sim": ("world_sim", "WorldSimNode", "main", "PARAMETERS"),
+         "learner": ("learner", "LearnerNode", "main", "PARAMETERS"),
+         "recorder": ("recorder", "RecorderNode", "main", "PARAMETERS"),
+         "foxglove_bridge": ("foxglove_bridge", "FoxgloveBridgeNode", "main", "PARAMETERS"),
+         "batch_world_sim": ("batch", "BatchWorldSimNode", "world_main", "WORLD_PARAMETERS"),
+         "batch_learner": ("batch", "BatchLearnerNode", "learner_main", "LEARNER_PARAMETERS")}
+
+
+def _node(name):
+    """(module, node class, main, parameters) of executable ``name``."""
+    module_name, cls_name, main_name, params_name = NODES[name]
+    module = importlib.import_module(f"boxpush_ros.nodes.{module_name}")
+    return (module, getattr(module, cls_name), getattr(module, main_name),
+            getattr(module, params_name))
 
 
 def help_text(name, capsys):
-    module = importlib.import_module(f"boxpush_ros.nodes.{name}")
-    assert module.main(["--help"]) == 0
-    return capsys.readouterr().out, module
+    _module, _cls, main, params = _node(name)
+    assert main(["--help"]) == 0
+    return capsys.readouterr().out, params
+
+
+def test_every_node_executable_is_listed():
+    from boxpush_ros.executables import EXECUTABLES
+    for name, (module, _cls, main, _params) in NODES.items():
+        assert EXECUTABLES[name] == f"boxpush_ros.nodes.{module}:{main}"
 
 
 @pytest.mark.parametrize("name", sorted(NODES))
 def test_help_lists_every_parameter_with_default_and_description(name, capsys):
-    out, module = help_text(name, capsys)
+    out, params = help_text(name, capsys)
     assert "--executor {events,single}" in out
     listed = [line.strip() for line in out.splitlines() if line.startswith("  ") and " (" in line
               and "default" in line]
-    for p in module.PARAMETERS:
+    for p in params:
         line = next((entry for entry in listed if entry.startswith(f"{p.name} (")), None)
         assert line is not None, f"{p.name} missing from {name} --help"
         assert "default" in line and p.doc in line, line
@@ -52,15 +71,15 @@ def test_help_lists_exactly_what_the_nodes_declare(ros_env, tmp_path, monkeypatc
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
     try:
-        for name, cls_name in NODES.items():
-            module = importlib.import_module(f"boxpush_ros.nodes.{name}")
+        for name in NODES:
+            _module, cls, _main, params = _node(name)
             overrides = {"recorder": [Parameter("output", value=str(tmp_path / "bag"))],
                          "foxglove_bridge": [Parameter("port", value=0)]}.get(name, [])
-            node = getattr(module, cls_name)(context=context, parameter_overrides=overrides)
+            node = cls(context=context, parameter_overrides=overrides)
             try:
                 declared = set(node._parameters) - {"use_sim_time", "start_type_description_service"}
-                assert declared == {p.name for p in module.PARAMETERS}, name
-                for p in module.PARAMETERS:
+                assert declared == {p.name for p in params}, name
+                for p in params:
                     if p.name not in ("output", "port"):
                         assert node.get_parameter(p.name).value == p.default, p.name
                     assert node.describe_parameter(p.name).description == p.doc

@@ -73,8 +73,7 @@ def test_forkable_nodes_run_the_console_scripts_main():
     from boxpush_ros.executables import EXECUTABLES
     from boxpush_ros.nodes.zygote import FORKABLE
     for name, target in FORKABLE.items():
-        if not name.startswith("batch_"):
-            assert EXECUTABLES[name] == f"boxpush_ros.nodes.{target}"
+        assert EXECUTABLES[name] == f"boxpush_ros.nodes.{target}"
 
 
 def _wait_for(path, text, proc, seconds=60):

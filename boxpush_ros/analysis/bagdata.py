@@ -6,6 +6,8 @@
     run.paths[(0, 80)]         # (iterations+1, 3) x, y, phi of trial 0's episode 80
     run.obstacles[0], run.goal # trial 0's obstacle centres; (goal_x, goal_y, goal_radius)
     run.q_tables[1]            # robot 1's last Q-table snapshot, (8192, 6)
+    run.trial_q_tables[(1, 4)] # robot 1's last snapshot in trial 4
+    run.trials_per_tick        # K of a trial-batched team's records (1: one world per tick)
 
 No matplotlib here.  The large arrays are decoded without per-element Python:
 step records (Float64MultiArray, one per tick) whose CDR prefix (layout) is
@@ -24,6 +26,7 @@ then derives the table, paths, scene, Q-tables and algorithm, one function each.
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 from dataclasses import dataclass, field
@@ -36,7 +39,7 @@ from ..core.algorithms import get_spec
 from ..core.params import ALGORITHMS, ModelParams
 from ..core.schedule import EPISODE_MEASURES, iterations_of, rounds_of, takes_turns
 from ..team import protocol as P
-from ..team.cdr import float64_array_layout, float64_array_padding
+from ..team.cdr import float64_array_head, float64_array_layout, float64_array_padding
 from ..util import one_line
 
 __all__ = ["BagRun", "load_bag", "decode_float64_arrays", "decode_float64_matrix", "is_bag_path"]
@@ -58,13 +61,17 @@ class BagRun:
     paths: Dict[Tuple[int, int], np.ndarray]   # (trial, episode) -> (n, 3) x, y, phi
     obstacles: Dict[int, np.ndarray]       # trial -> (k, 2) obstacle centres
     goal: Optional[Tuple[float, float, float]]  # (x, y, radius)
-    q_tables: Dict[int, np.ndarray]        # robot -> (8192, 6) last snapshot
+    q_tables: Dict[int, np.ndarray]        # robot -> (8192, 6) last snapshot (of the last trial)
     q_table_headers: Dict[int, dict]       # robot -> snapshot header (trial, episode, ...)
     n_robots: int
-    n_steps: int
+    n_steps: int                           # step records (rows: one per world and tick)
     train_episodes: Optional[int]
     truncated: bool = False
     warnings: List[str] = field(default_factory=list)
+    # (robot, trial) -> that trial's last snapshot of the robot's table, and its header
+    trial_q_tables: Dict[Tuple[int, int], np.ndarray] = field(default_factory=dict)
+    trial_q_table_headers: Dict[Tuple[int, int], dict] = field(default_factory=dict)
+    trials_per_tick: int = 1               # K: the "trials" dim of the step records' layout
 
     @property
     def max_iterations(self) -> Optional[int]:
@@ -247,7 +254,8 @@ class BagContent:
     step_times: List[int] = field(default_factory=list)
     episode_blobs: List[bytes] = field(default_factory=list)
     scene_msgs: List[Tuple[int, str, bytes]] = field(default_factory=list)  # (t, type, data)
-    last_table: Dict[int, bytes] = field(default_factory=dict)              # robot -> snapshot
+    # (robot, trial) -> the last snapshot of that trial
+    last_table: Dict[Tuple[int, int], bytes] = field(default_factory=dict)
     truncated: bool = False
 
 
@@ -258,6 +266,7 @@ class StepRecords:
     rec: np.ndarray
     times_ns: np.ndarray             # each record's log time
     legacy: bool                     # 13-value records: the pose comes from box_pose
+    k: int = 1                       # rows per record (trial-batched: K worlds per tick)
 
     @property
     def n(self) -> int:
@@ -287,7 +296,10 @@ def _load(path: str) -> BagRun:
     summaries = _decode_episodes(content.episode_blobs, warnings, path)
     if not summaries.size and (steps is None or steps.n == 0):
         raise BagError(f"{path}: bag has boxpush topics but no readable step or episode records")
-    q_tables, q_headers = _q_tables(content.last_table, warnings, path)
+    trial_tables, trial_headers = _q_tables(content.last_table, warnings, path)
+    q_tables, q_headers = {}, {}
+    for (robot, _trial), table in sorted(trial_tables.items()):    # the last trial's
+        q_tables[robot], q_headers[robot] = table, trial_headers[(robot, _trial)]
     n_robots = len(content.robots) if content.robots else (len(q_tables) or 0)
     alg, source = _algorithm(content.custom, n_robots, steps, q_tables, q_headers, warnings, path)
     # episode table: the summaries, and completed episodes without one from the steps
@@ -307,7 +319,9 @@ def _load(path: str) -> BagRun:
                   paths=paths, obstacles=obstacles, goal=goal, q_tables=q_tables,
                   q_table_headers=q_headers, n_robots=n_robots,
                   n_steps=steps.n if steps is not None else 0,
-                  train_episodes=train_eps, truncated=content.truncated, warnings=warnings)
+                  train_episodes=train_eps, truncated=content.truncated, warnings=warnings,
+                  trial_q_tables=trial_tables, trial_q_table_headers=trial_headers,
+                  trials_per_tick=steps.k if steps is not None else 1)
 
 
 def _read(reader: BagReader, path: str) -> BagContent:
@@ -333,14 +347,16 @@ def _read(reader: BagReader, path: str) -> BagContent:
         elif topic == P.SCENE_TOPIC:
             c.scene_msgs.append((t_ns, type_name, data))
         else:
-            c.last_table[table_topics[topic]] = data
+            head = float64_array_head(data, len(P.SNAPSHOT_HEADER))
+            trial = head[0] if head and math.isfinite(head[0]) else -1
+            c.last_table[(table_topics[topic], int(trial))] = data
     return c
 
 
-def _q_tables(last_table: Dict[int, bytes], warnings, path):
-    """robot -> its last Q-table snapshot's table, and -> the snapshot header."""
+def _q_tables(last_table: Dict[Tuple[int, int], bytes], warnings, path):
+    """(robot, trial) -> the last Q-table snapshot's table, and -> the snapshot header."""
     q_tables, q_headers = {}, {}
-    for robot, blob in sorted(last_table.items()):
+    for (robot, trial), blob in sorted(last_table.items()):
         arr = decode_float64_arrays([blob])[0]
         if arr is None:
             warnings.append(f"{path}: robot {robot}'s last Q-table snapshot is undecodable")
@@ -350,8 +366,8 @@ def _q_tables(last_table: Dict[int, bytes], warnings, path):
         except P.MessageError as e:
             warnings.append(f"{path}: robot {robot}'s last Q-table snapshot dropped ({e})")
             continue
-        q_tables[robot] = tables[0]
-        q_headers[robot] = header
+        q_tables[(robot, trial)] = tables[0]
+        q_headers[(robot, trial)] = header
     return q_tables, q_headers
 
 
@@ -382,41 +398,54 @@ def _scene_from_params(params, table, paths, obstacles) -> None:
                 obstacles[t] = generate_obstacles(params, int(seeds[0]))
 
 
-def _step_widths():
-    """The step record lengths, most likely first: 3, 1, 2 robots' ranges, then the two
-    older layouts (17 values: no ranges; 13: no pose either)."""
-    return (*(P.step_length(k) for k in (3, 1, 2)), len(P.STEP_FIELDS), _LEGACY_STEP_LEN)
+def _step_widths(k: int = 1):
+    """The step record lengths, most likely first: 3, 1, 2 robots' ranges (K rows of
+    them in a trial-batched record), then the two older layouts (17 values: no ranges;
+    13: no pose either)."""
+    return (*(k * P.step_length(n) for n in (3, 1, 2)),
+            *((len(P.STEP_FIELDS), _LEGACY_STEP_LEN) if k == 1 else ()))
 
 
-def _best_width(blobs, groups):
+def _best_width(blobs, groups, k: int = 1):
     """(width, keep mask, matrix) of the step record length most records have."""
     best = None
-    for width in _step_widths():
+    for width in _step_widths(k):
         keep, m = decode_float64_matrix(blobs, width, groups)
         if best is None or keep.sum() > best[1].sum():
             best = (width, keep, m)
     return best
 
 
+def _trials_per_record(blob: bytes) -> int:
+    """K of a step record: its layout's "trials" dim (team.protocol.batch_size), else 1."""
+    try:
+        dims = deserialize(FLOAT64_ARRAY, blob).layout.dim
+    except Exception:  # noqa: BLE001 - undecodable: counted with the step records
+        return 1
+    return P.batch_size([(d.label, d.size, d.stride) for d in dims])
+
+
 def _decode_steps(blobs, times, warnings, path) -> Optional[StepRecords]:
     """Step records with their STEP_FIELDS columns, the width most records have; the
-    others are counted as malformed."""
+    others are counted as malformed.  A trial-batched record (K rows) gives K rows, each
+    with its own trial, episode, step and tick, at the record's log time."""
     if not blobs:
         return None
     n_full = len(P.STEP_FIELDS)
-    width, keep, m = _best_width(blobs, _decode_groups(blobs))
+    k = _trials_per_record(blobs[0])
+    width, keep, m = _best_width(blobs, _decode_groups(blobs), k)
     legacy = width == _LEGACY_STEP_LEN and bool(keep.any())
     if legacy:
         m = np.concatenate([m, np.full((m.shape[0], len(_POSE)), np.nan)], axis=1)
     elif keep.any():
-        m = m[:, :n_full]
+        m = m.reshape(m.shape[0] * k, width // k)[:, :n_full]
     else:
         m = np.zeros((0, n_full))
     bad = int((~keep).sum())
     if bad:
         warnings.append(f"{path}: {bad} step record(s) with a wrong length or undecodable, ignored")
-    return StepRecords(_as_records(m, STEP_DTYPE), np.asarray(times, dtype=np.int64)[keep],
-                       legacy)
+    return StepRecords(_as_records(m, STEP_DTYPE),
+                       np.repeat(np.asarray(times, dtype=np.int64)[keep], k), legacy, k)
 
 
 def _poses_from_box_pose(steps: StepRecords, pose_msgs, warnings, path):

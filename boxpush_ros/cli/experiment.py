@@ -5,12 +5,17 @@
 
 Every algorithm runs as its own team: world_sim and the learners as separate OS
 processes started as ``ros2 run`` starts them (or, with ``--in-process``, all nodes on
-one executor here), in a ROS domain of its own.  Writes the same episodes.csv and
-run.json as ``train``; for the same options the numbers are identical.
+one executor here), in a ROS domain of its own.  With ``--trials N`` > 1 a team runs
+its N trials together, N worlds per lockstep tick (the trial-batched nodes,
+nodes/batch.py; msg_docs/step_protocol.md section 11); ``--no-batch`` (or
+``--respawn``, which needs the single-trial team's recovery) keeps one world per tick,
+the trials in sequence.  Writes the same episodes.csv and run.json as ``train``; for
+the same options the numbers are identical.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -18,6 +23,7 @@ import time
 from dataclasses import dataclass
 
 from ..analysis.summary import format_summary, summarize
+from ..team.protocol import RECORD_TABLES
 from ..results import table_from_summaries, write_episodes_csv, write_run_json
 from .common import CliError, Parser, add_model_arguments, params_from_args, parse_algorithms, \
     run_cli
@@ -25,6 +31,7 @@ from .progress import Progress
 from .train import prepare_out_dir
 
 PROG = "experiment"
+DEFAULT_RESPAWN = 3
 
 
 def build_parser() -> Parser:
@@ -39,15 +46,23 @@ def build_parser() -> Parser:
                    help="seconds allowed per algorithm (default: 3600)")
     p.add_argument("--step-timeout", type=float, default=5.0,
                    help="world_sim's step_timeout in seconds (default: 5)")
-    p.add_argument("--respawn", type=int, default=3,
+    p.add_argument("--respawn", type=int, default=None,
                    help="times each team process (world_sim, a learner) that dies is started "
                         "again, like launch's respawn; the team replays the episode it was in "
-                        "(default: 3; 0 = a death ends the run)")
+                        f"(default: {DEFAULT_RESPAWN} in a single-trial team; 0 = a death ends "
+                        "the run). A trial-batched team has no recovery: giving --respawn "
+                        "N > 0 with --trials > 1 runs the trials one per tick (as --no-batch)")
     p.add_argument("--record", action="store_true",
-                   help="record each algorithm's run to its own bag, OUT/bags/<algorithm>")
-    p.add_argument("--batch", action="store_true",
-                   help="trial-batched lockstep: each algorithm's --trials run together in "
-                        "one team, K = --trials worlds per tick (no --record yet)")
+                   help="record each algorithm's run to its own bag, OUT/bags/<algorithm> "
+                        "(a batched team: one bag with every trial)")
+    p.add_argument("--record-tables", choices=RECORD_TABLES, default="all",
+                   help="which Q-table snapshots a batched team's bag keeps: all (every "
+                        "trial's at each episode end), last (each trial's final one), none "
+                        "(default: all; a single-trial team's bag keeps all)")
+    p.add_argument("--batch", action=argparse.BooleanOptionalAction, default=None,
+                   help="trial-batched lockstep (the default with --trials > 1): each "
+                        "algorithm's trials run together in one team, K = --trials worlds "
+                        "per tick; --no-batch: one world per tick, the trials in sequence")
     p.add_argument("--domain", type=int, metavar="ID",
                    help="ROS domain of the teams (default: ROS_DOMAIN_ID when set, else a "
                         "free one leased per team); printed for each team")
@@ -87,7 +102,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    record: bool = False, in_process: bool = False, executor: str = "events",
                    timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
                    log=None, progress=None, domain: int | None = None,
-                   batch: bool = False, respawn: int = 3) -> ExperimentResult:
+                   batch: bool = False, respawn: int = DEFAULT_RESPAWN,
+                   record_tables: str = "all") -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, one team after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``.
 
@@ -95,7 +111,9 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     :class:`.progress.Progress`, called with the episode summaries the team monitor has
     received (progress from the episode topic, not from log lines).  ``domain``: the ROS
     domain of every team (default: a free one leased per team); each team's domain is
-    printed on stderr in any case, so a user can watch the live run.
+    printed on stderr in any case, so a user can watch the live run.  ``batch``: each
+    team runs its ``trials`` together (K = trials per tick; no respawn), its bag keeping
+    the snapshots ``record_tables`` says.
 
     When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the
     episodes completed so far still go to episodes.csv, and run.json says ``status``
@@ -143,7 +161,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
 
     for alg in algorithms:
         say(f"{alg}: {trials} trial(s) through ROS 2 "
-            f"({'one process' if in_process else 'separate processes'})")
+            f"({'one process' if in_process else 'separate processes'}, "
+            f"{trials if batch else 1} world(s) per tick)")
 
         def announce(domain_id, exclusive, alg=alg):
             # always printed (--quiet too): a user can watch the live run in that domain
@@ -154,6 +173,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         # learners' through its subscriptions (a fraction of a recorder process's cost).
         extra = {"record": os.path.join(out, "bags", alg),
                  "record_metadata": bag_metadata(params, alg, trials, seed)} if record else None
+        if extra and batch:
+            extra["record_tables"] = record_tables
         bar = progress(alg) if progress else Progress(alg, mode="off")
         try:
             with bar:
@@ -170,7 +191,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                         params, alg, trials, seed, timeout, log_dir=log_dir,
                         step_timeout=step_timeout, world_extra=extra, progress=bar,
                         domain_id=domain, on_domain=announce, batch=batch,
-                        respawn=respawn)
+                        respawn=0 if batch else respawn)
         except BaseException as e:
             got = getattr(e, "team_run", None)
             if got is not None and got.episodes:
@@ -213,10 +234,9 @@ def experiment(argv=None) -> int:
     params = params_from_args(args)
     if not (args.timeout > 0 and args.step_timeout > 0):    # NaN fails too
         raise CliError("--timeout and --step-timeout must be > 0")
-    if args.batch and args.record:
-        raise CliError("--batch does not record yet: drop --record or --batch")
-    if args.respawn < 0:
+    if args.respawn is not None and args.respawn < 0:
         raise CliError("--respawn must be >= 0")
+    batch = choose_batch(args)
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
     domain = chosen_domain(args)
@@ -226,16 +246,35 @@ def experiment(argv=None) -> int:
     result = run_experiment(params, algorithms, args.trials, args.seed, out=out,
                             record=args.record, in_process=args.in_process,
                             executor=args.executor, timeout=args.timeout,
-                            step_timeout=args.step_timeout, respawn=args.respawn,
+                            step_timeout=args.step_timeout,
+                            respawn=DEFAULT_RESPAWN if args.respawn is None else args.respawn,
+                            record_tables=args.record_tables,
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),
-                            domain=domain, batch=args.batch)
+                            domain=domain, batch=batch)
     if not args.quiet:
         print(format_summary(summarize(result.table, params.max_iterations)))
         if out:
             print(f"results in {out}/episodes.csv and {out}/run.json")
     return 0
+
+
+def choose_batch(args) -> bool:
+    """Whether the teams run their trials together (K = --trials per tick): by default
+    with --trials > 1, unless --no-batch, or --respawn N > 0 (recovery is the
+    single-trial team's; a line says so).  CliError for --batch with --respawn N > 0."""
+    respawn = args.respawn is not None and args.respawn > 0
+    if args.batch and respawn:
+        raise CliError("--batch and --respawn: a trial-batched team has no recovery "
+                       "(respawn); drop one")
+    if args.trials == 1 or args.batch is False:
+        return False
+    if respawn:
+        print(f"{PROG}: --respawn {args.respawn}: the trials run one per tick (K = 1, in "
+              "sequence): a trial-batched team has no recovery", file=sys.stderr, flush=True)
+        return False
+    return True
 
 
 def bag_metadata(params, algorithm, trials: int, seed: int) -> str:

@@ -1,5 +1,10 @@
 """Trial-batched team nodes: K trials per lockstep tick over DDS (team/batch.py).
 
+    ros2 run boxpush_ros batch_learner --ros-args -p robot_id:=0 -p trials:=30 \
+        -p algorithm:=cooperative --params-file config/paper.yaml -r __node:=learner_0
+    ros2 run boxpush_ros batch_world_sim --ros-args -p trials:=30 -p algorithm:=cooperative \
+        --params-file config/paper.yaml -p record:=runs/bag
+
 ``BatchWorldSimNode`` publishes one batched step record per tick (layout dim[0]
 ``trials``) on ``/boxpush/step`` and reads each robot's batched command from
 ``/boxpush/robot_<i>/cmd_batch``; ``BatchLearnerNode`` is one robot holding its K trials'
@@ -8,10 +13,10 @@ snapshots on ``q_table``.  Episode summaries go to ``/boxpush/episode`` as in a 
 team, so the monitor and ``experiment`` read them unchanged.
 
 Scope (msg_docs/step_protocol.md section 11): dropped-message counts on /boxpush/status
-as the K = 1 nodes; no recording, no tool topics (/clock, box pose, scans, scene), no
-checkpoints or catch-up, no timeout rule but the warning; the
-launcher starts these nodes in one process (``run_team_in_process(batch=True)``) or
-forked from the warm forkserver (``run_team_processes(batch=True)``).
+and ``record:=`` (one bag: the batched records, the summaries, the per-trial snapshots,
+the batched deltas and commands) as the K = 1 nodes; no tool topics (/clock, box pose,
+/tf, scans, scene), no checkpoints, no recovery (respawn, replay, give-up), no timeout
+rule but the warning.  The start handshake is the K = 1 nodes' (nodes/handshake.py).
 """
 
 from __future__ import annotations
@@ -21,49 +26,83 @@ from dataclasses import dataclass
 
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rclpy.serialization import serialize_message
 from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray, Header
 
 from ..core.params import ModelParams
+from ..core.schedule import n_episodes
 from ..team import cdr
 from ..team import protocol as P
 from ..team.batch import BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim
 from ..team.learner import Snapshot
 from . import qos
+from . import world_sim as single_world
+from .handshake import announce_ready, endpoints_matched, learners_matched, ready_identity
+from . import learner as single_learner
 from .learner import snapshot_message
+from .recording import open_world_bag, write_record
 from .ros_params import NodeParam, read_config, team_parameters
 from .runner import spin_node
 from .status import DropReport
 from .world_sim import labelled_array
 
 CMD_LEAF = "cmd_batch"
+_SINGLE = {p.name: p for p in single_world.PARAMETERS}
+_TRIALS = NodeParam("trials", 2, "trials stepped together (K): world k runs trial k", 1, 100000)
+
+
+def table_qos(k: int) -> QoSProfile:
+    """The q_table QoS of a batched team: latched, K deep (one tick may end K trials'
+    episodes: a depth of 1 would let a newer snapshot replace one not yet delivered)."""
+    profile = QoSProfile(depth=max(1, k), history=qos.LATCHED_QOS.history,
+                         reliability=qos.LATCHED_QOS.reliability,
+                         durability=qos.LATCHED_QOS.durability)
+    return profile
+
+
+def batch_topics(n_robots: int) -> dict:
+    """name -> (type, QoS name) of what a recording batched world writes."""
+    team = P.team_topics(n_robots)
+    topics = {t: team[t] for t in (P.STEP_TOPIC, P.EPISODE_TOPIC)}
+    for i in range(n_robots):
+        topics[P.robot_topic(i, CMD_LEAF)] = ("std_msgs/msg/Float64MultiArray", "STEP_QOS")
+        for leaf in ("q_delta", "q_table", "ready"):
+            topics[P.robot_topic(i, leaf)] = team[P.robot_topic(i, leaf)]
+    return topics
 
 
 @dataclass(frozen=True)
-class BatchConfig:
+class BatchWorldConfig:
     trials: int
-    robot_id: int
-    observers: int
+    tick_period: float
     step_timeout: float
+    observers: int
+    record: str
+    record_metadata: str
+    record_tables: str
     algorithm: str
     seed: int
     params: ModelParams
 
 
-PARAMETERS = (
-    NodeParam("trials", 2, "trials stepped together (K)", 1, 100000),
-    NodeParam("robot_id", 0, "this robot's index (learner)", 0, 2),
-    NodeParam("observers", 0, "readers to wait for: the world's episode topic, a learner's "
-              "q_table besides itself", 0, 1000),
+WORLD_PARAMETERS = (
+    _TRIALS, _SINGLE["tick_period"],
     NodeParam("step_timeout", 5.0, "seconds without a tick before a warning", 0.001, 1e6),
+    _SINGLE["observers"], _SINGLE["record"], _SINGLE["record_metadata"],
+    NodeParam("record_tables", "all", "Q-table snapshots a recording world writes: all (every "
+              "trial's at each of its episode ends), last (each trial's final one), none",
+              choices=P.RECORD_TABLES),
 ) + team_parameters("base seed: trial k's layout and learning seeds derive from it")
 
 
 class BatchWorldSimNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("world_sim", **node_kwargs)
-        self.cfg = cfg = read_config(self, BatchConfig, PARAMETERS)
-        self.world = BatchWorldSim(cfg.params, cfg.algorithm, cfg.trials, base_seed=cfg.seed)
+        self.cfg = cfg = read_config(self, BatchWorldConfig, WORLD_PARAMETERS)
+        self.world = BatchWorldSim(cfg.params, cfg.algorithm, cfg.trials, base_seed=cfg.seed,
+                                   tick_ns=max(int(round(cfg.tick_period * 1e9)), 1))
         self.n_robots = self.world.spec.n_robots
         self.finished = Future()
         self.started = False
@@ -75,29 +114,31 @@ class BatchWorldSimNode(Node):
                                                  qos.EPISODE_QOS)
         self.step_encoder = cdr.Float64ArrayEncoder(self.world.layout,
                                                     cfg.trials * self.world.row_length)
-        n_cmd = len(P.BATCH_COMMAND_FIELDS)
+        self.n_cmd = len(P.BATCH_COMMAND_FIELDS)
         for i in range(self.n_robots):
             self.create_subscription(Float64MultiArray, P.robot_topic(i, CMD_LEAF),
                                      lambda data, i=i: self.on_cmd(i, data), qos.STEP_QOS,
                                      raw=True)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
                                      lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
-        self.n_cmd = n_cmd
+        self.bag = None
+        if cfg.record:
+            self._open_bag()
         self.timer = self.create_timer(0.05, self.on_timer)
         self.drop_report = DropReport(self, self.dropped)
         self.get_logger().info(f"{cfg.algorithm}: {self.n_robots} robot(s), {cfg.trials} trials "
                                "per tick, waiting for learners")
 
     def on_ready(self, robot, msg):
-        if P.parse_robot_frame(msg.frame_id) == robot:
-            self.ready_robots.add(robot)
+        self._record(P.robot_topic(robot, "ready"), msg)
+        if ready_identity(robot, msg) is None:
+            self._count("foreign")
+            return
+        self.ready_robots.add(robot)
         self.try_start()
 
     def try_start(self):
-        if self.started or len(self.ready_robots) < self.n_robots:
-            return
-        if (self.step_pub.get_subscription_count() < self.n_robots
-                or self.episode_pub.get_subscription_count() < self.cfg.observers):
+        if self.started or not learners_matched(self, self.cfg.observers):
             return
         self.started = True
         self.get_logger().info("all learners ready: starting")
@@ -107,6 +148,7 @@ class BatchWorldSimNode(Node):
         self.dropped[what] = self.dropped.get(what, 0) + 1
 
     def on_cmd(self, robot, data: bytes):
+        self._record(P.robot_topic(robot, CMD_LEAF), data)
         values = cdr.float64_array_values(data)
         if values is None or not self.started or self.world.done:
             self._count("malformed" if values is None else "stale")
@@ -124,9 +166,17 @@ class BatchWorldSimNode(Node):
             if self.world.done:
                 self.get_logger().info(f"done: {self.world.k} trials"
                                        f"; dropped: {self.drop_report.close()}")
-                for pub in (self.episode_pub, self.step_pub):
-                    pub.wait_for_all_acked(Duration(seconds=5))
-                self.finished.set_result(0)
+                if self.bag is None:
+                    self._finish()
+                else:       # the learners' last snapshots into the bag first
+                    self._finish_deadline = time.monotonic() + 5.0
+                    self.create_timer(0.05, self._finish_recording)
+
+    def _finish(self):
+        if not self.finished.done():
+            for pub in (self.episode_pub, self.step_pub):
+                pub.wait_for_all_acked(Duration(seconds=5))
+            self.finished.set_result(0)
 
     def on_timer(self):
         if not self.started:
@@ -137,21 +187,89 @@ class BatchWorldSimNode(Node):
 
     # --- the sink of BatchWorldSim.step ----------------------------------------------
     def publish_record(self, data):
-        self.step_pub.publish(self.step_encoder.encode(data))
+        data = self.step_encoder.encode(data)
+        self.step_pub.publish(data)
+        self._record(P.STEP_TOPIC, data)
         self.last_publish = time.monotonic()
 
     def publish_episode(self, summary):
-        self.episode_pub.publish(labelled_array(",".join(P.EPISODE_FIELDS),
-                                                P.pack(P.EPISODE_FIELDS, summary)))
+        msg = labelled_array(",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary))
+        if self.bag is None:
+            self.episode_pub.publish(msg)
+            return
+        data = serialize_message(msg)
+        self.episode_pub.publish(data)
+        self._record(P.EPISODE_TOPIC, data)
 
     def publish_scene(self, k):
         pass
+
+    # --- recording (nodes/recording.py) ----------------------------------------------
+    def _open_bag(self):
+        cfg = self.cfg
+        self.last_episode = n_episodes(cfg.params) - 1
+        listen = {P.robot_topic(i, "q_delta"): qos.STEP_QOS for i in range(self.n_robots)}
+        self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
+                                  batch_topics(self.n_robots), listen, self._record)
+        self.finals_recorded = {i: 0 for i in range(self.n_robots)}
+        for i in range(self.n_robots):
+            self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
+                                     lambda data, i=i: self.on_table(i, data),
+                                     table_qos(cfg.trials), raw=True)
+
+    def on_table(self, robot, data: bytes):
+        """A learner's per-trial snapshot: into the bag as ``record_tables`` says."""
+        values = cdr.float64_array_head(data, len(P.SNAPSHOT_HEADER))
+        if values is None or len(values) < len(P.SNAPSHOT_HEADER):
+            self._count("bad_table")
+            return
+        header = dict(zip(P.SNAPSHOT_HEADER, values))
+        final = header["episode"] == self.last_episode
+        if self.cfg.record_tables == "all" or (final and self.cfg.record_tables == "last"):
+            self._record(P.robot_topic(robot, "q_table"), data)
+        if final:
+            self.finals_recorded[robot] = self.finals_recorded.get(robot, 0) + 1
+
+    def _finish_recording(self):
+        """Exit once every trial's final snapshot is in (or after 5 s)."""
+        if all(n >= self.world.k for n in self.finals_recorded.values()) \
+                or time.monotonic() > self._finish_deadline:
+            self._finish()
+
+    def _record(self, topic, data):
+        if self.bag is not None:
+            write_record(self.bag, topic, data, self.world.tick * self.world.worlds[0].tick_ns)
+
+    def destroy_node(self):
+        if self.bag is not None:
+            self.bag.close()
+        super().destroy_node()
+
+
+@dataclass(frozen=True)
+class BatchLearnerConfig:
+    trials: int
+    robot_id: int
+    observers: int
+    delta_observers: int
+    algorithm: str
+    seed: int
+    params: ModelParams
+
+
+_LEARNER = {p.name: p for p in single_learner.PARAMETERS}
+LEARNER_PARAMETERS = (
+    _TRIALS, _LEARNER["robot_id"],
+    NodeParam("observers", 0, "subscribers of this robot's q_table (monitors; the world when "
+              "it records) to wait for before ready", 0, 1000),
+    _LEARNER["delta_observers"],
+) + team_parameters("base seed, as given to batch_world_sim")
 
 
 class BatchLearnerNode(Node):
     def __init__(self, name: str = "learner", **node_kwargs):
         super().__init__(name, **node_kwargs)
-        self.cfg = cfg = read_config(self, BatchConfig, PARAMETERS)
+        self.cfg = cfg = read_config(self, BatchLearnerConfig, LEARNER_PARAMETERS)
         self.robot_id = me = cfg.robot_id
         self.core = BatchLearnerCore(cfg.params, cfg.algorithm, me, cfg.trials, cfg.seed)
         spec = self.core.spec
@@ -165,7 +283,7 @@ class BatchLearnerNode(Node):
         self.delta_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_delta"),
                                                qos.STEP_QOS)
         self.table_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_table"),
-                                               qos.LATCHED_QOS)
+                                               table_qos(cfg.trials))
         self.ready_pub = self.create_publisher(Header, P.robot_topic(me, "ready"),
                                                qos.LATCHED_QOS)
         self.step_sub = self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step,
@@ -197,18 +315,15 @@ class BatchLearnerNode(Node):
     def check_ready(self):
         if self.ready_sent:
             return
-        if (self.step_sub.get_publisher_count() >= 1
-                and self.cmd_pub.get_subscription_count() >= 1
-                and self.delta_pub.get_subscription_count() >= len(self.peers)
-                and all(s.get_publisher_count() >= 1 for s in self.peer_subs)
-                and self.known_peers >= set(self.peers)
-                and self.table_pub.get_subscription_count() >= self.cfg.observers):
-            msg = Header(frame_id=P.robot_frame(self.robot_id))
-            msg.stamp = self.get_clock().now().to_msg()
-            self.ready_pub.publish(msg)
+        if endpoints_matched(
+                readers=[(self.cmd_pub, 1),
+                         (self.delta_pub, len(self.peers) + self.cfg.delta_observers),
+                         (self.table_pub, self.cfg.observers)],
+                writers=[(s, 1) for s in (self.step_sub, *self.peer_subs)]) \
+                and self.known_peers >= set(self.peers):
+            announce_ready(self, self.ready_pub, self.robot_id, self.core.identity,
+                           self.ready_timer, f"robot {self.robot_id} ({self.cfg.trials} trials)")
             self.ready_sent = True
-            self.ready_timer.cancel()
-            self.get_logger().info(f"robot {self.robot_id} ready")
 
     def on_progress(self, robot, msg):
         try:
@@ -249,9 +364,11 @@ class BatchLearnerNode(Node):
 
 def world_main(argv=None) -> int:
     return spin_node(BatchWorldSimNode, argv, "batch_world_sim",
-                     "Trial-batched simulation authority (K trials per tick).", params=PARAMETERS)
+                     "Trial-batched simulation authority: K trials (worlds) per lockstep tick.",
+                     params=WORLD_PARAMETERS)
 
 
 def learner_main(argv=None) -> int:
     return spin_node(BatchLearnerNode, argv, "batch_learner",
-                     "One robot's K trials' Q-learning in a trial-batched team.", params=PARAMETERS)
+                     "One robot's Q-learning for the K trials of a trial-batched team.",
+                     params=LEARNER_PARAMETERS)

@@ -173,14 +173,15 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
 def batch_node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
                           step_timeout: float, world_extra: dict | None) -> tuple[dict, dict]:
     """(world, learner) parameters of a trial-batched team (nodes/batch.py: K = trials
-    per tick); it neither records nor takes other world parameters."""
-    if world_extra:
-        raise ValueError(f"a trial-batched team takes no {', '.join(sorted(world_extra))} "
-                         "(it does not record yet)")
+    per tick); ``world_extra`` (record, record_metadata, record_tables, tick_period) is
+    merged into the world's."""
     model = ros_parameter_values(params)
-    common = {**model, "algorithm": algorithm, "seed": seed, "trials": trials,
-              "step_timeout": step_timeout}
-    return common, {**common, "observers": 1}
+    common = {**model, "algorithm": algorithm, "seed": seed, "trials": trials}
+    world = {**common, "step_timeout": step_timeout, **(world_extra or {})}
+    # the learners' readers besides their peers: the monitor (q_table) and, when it
+    # records, the world (q_table and q_delta)
+    records = 1 if world.get("record") else 0
+    return world, {**common, "observers": 1 + records, "delta_observers": records}
 
 
 def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
@@ -351,12 +352,12 @@ def team_commands(params: ModelParams, algorithm: str, trials: int = 1, seed: in
                   learner_extra: dict | None = None, observers: int = 0,
                   extra_commands=(), batch: bool = False) -> list:
     """The command lines of a team: one learner per robot, the extras, world_sim last
-    (``batch``: the trial-batched nodes, forked only)."""
+    (``batch``: the trial-batched executables, batch_learner and batch_world_sim)."""
     world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
         params, algorithm, trials, seed, step_timeout, world_extra)
     learner_p.update(learner_extra or {})
-    learner_exe, world_exe = ("batch_learner", "batch_world_sim") if batch else \
-        (executable_path("learner"), executable_path("world_sim"))
+    learner_exe, world_exe = (executable_path(f"{'batch_' if batch else ''}{name}")
+                              for name in ("learner", "world_sim"))
     commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i}),
                  "-r", f"__node:=learner_{i}"] for i in range(get_spec(algorithm).n_robots)]
     commands += [list(c) for c in extra_commands]
@@ -390,7 +391,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     executables from a warm forkserver (:mod:`.zygote`: ~0.9 CPU-s less per process,
     same ``main(argv)``), ``exec`` starts every command as a new program; wrapped
     commands and other programs are always started as programs.  ``batch``: the trials
-    run together, K = ``trials`` per tick (nodes/batch.py; forked nodes only).
+    run together, K = ``trials`` per tick (nodes/batch.py: batch_learner, batch_world_sim).
     ``respawn``: like launch's ``respawn``, a team process (world_sim, a learner) that
     dies (non-zero exit or signal) is started again with the same command, up to that
     many times each; the team then recovers (msg_docs/recovery.md; not for ``batch``).
@@ -403,8 +404,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
 
     spec = get_spec(algorithm)
     expected = trials * n_episodes(params)
-    if batch and (wrap is not None or (spawn or os.environ.get("BOXPUSH_SPAWN")) == "exec"):
-        raise ValueError("a trial-batched team runs forked nodes only (no executables yet)")
+    if batch and respawn:
+        raise ValueError("a trial-batched team has no recovery: respawn must be 0")
     commands = team_commands(params, algorithm, trials, seed, step_timeout, world_extra,
                              learner_extra, observers, extra_commands, batch)
     with (DomainLease(exact=domain_id) if domain_id is not None else DomainLease()) as lease:
@@ -412,9 +413,6 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                    ROS_DOMAIN_ID=str(lease.domain_id), PYTHONUNBUFFERED="1")
         names = [os.path.basename(c[0]) for c in commands]
         forkable = _forkable(commands, names, spawn, wrap)
-        if batch:
-            forkable[:spec.n_robots] = [True] * spec.n_robots
-            forkable[-1] = True
         if any(forkable):
             from .zygote import start_server
             start_server()     # preloads while this process starts its monitor

@@ -32,6 +32,7 @@ from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from ..util import atomic_path
 from . import qos
+from .handshake import announce_ready, endpoints_matched
 from .ros_params import NodeParam, output_file_parameter, read_config, team_parameters
 from .runner import spin_node
 from .status import DropReport
@@ -177,22 +178,15 @@ class LearnerNode(Node):
         # restart), shared peers, and the observers.
         table_readers = 2 + (len(self.peers) if self.core.shared else 0) \
             + self.config.observers
-        matched = (all(s.get_publisher_count() >= 1 for s in self.world_subs)
-                   and self.cmd_pub.get_subscription_count() >= 1
-                   and self.delta_pub.get_subscription_count()
-                   >= len(self.peers) + self.config.delta_observers
-                   and all(s.get_publisher_count() >= 1 for s in self.peer_subs)
-                   and self.restore_sub.get_publisher_count() >= 1
-                   and all(j in self.core.peer_identity for j in self.peers)
-                   and self.table_pub.get_subscription_count() >= table_readers)
-        if matched:
-            # the stamp is this learner's identity (msg_docs/ready.md)
-            msg = Header(frame_id=P.robot_frame(self.robot_id))
-            msg.stamp.sec, msg.stamp.nanosec = P.split_stamp(self.core.identity)
-            self.ready_pub.publish(msg)
+        matched = endpoints_matched(
+            readers=[(self.cmd_pub, 1),
+                     (self.delta_pub, len(self.peers) + self.config.delta_observers),
+                     (self.table_pub, table_readers)],
+            writers=[(s, 1) for s in (*self.world_subs, *self.peer_subs, self.restore_sub)])
+        if matched and all(j in self.core.peer_identity for j in self.peers):
+            announce_ready(self, self.ready_pub, self.robot_id, self.core.identity,
+                           self.ready_timer, f"robot {self.robot_id} ({self.core.algorithm})")
             self.ready_sent = True
-            self.ready_timer.cancel()
-            self.get_logger().info(f"robot {self.robot_id} ({self.core.algorithm}) ready")
 
     # --- inputs -----------------------------------------------------------------------
     def _values(self, data: bytes):

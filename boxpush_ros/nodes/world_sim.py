@@ -12,7 +12,6 @@ repeat; an episode summary at each episode end.
 from __future__ import annotations
 
 import array
-import json
 import math
 import time
 from collections import Counter
@@ -28,13 +27,14 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
-from ..bag import BagError, BagWriter
 from ..core.params import ModelParams
 from ..core.state import N_SECTORS
 from ..team import cdr, frames
 from ..team import protocol as P
 from ..team.world_sim import WorldSim
 from . import qos, scene
+from .recording import open_world_bag, write_record
+from .handshake import learners_matched, ready_identity
 from .ros_params import NodeParam, read_config, team_parameters
 from .runner import spin_node
 from .status import DropReport, dropped_text
@@ -175,12 +175,12 @@ class WorldSimNode(Node):
     # --- callbacks ----------------------------------------------------------------
     def on_ready(self, robot: int, msg: Header):
         self._record(P.robot_topic(robot, "ready"), msg)
-        identity = P.stamp_ns(msg.stamp.sec, msg.stamp.nanosec)
-        if P.parse_robot_frame(msg.frame_id) != robot or not P.valid_identity(identity):
+        identity = ready_identity(robot, msg)
+        if identity is None:
             self.dropped["foreign"] += 1
             return
         known = self.identity.get(robot)
-        self.identity[robot] = float(identity)
+        self.identity[robot] = identity
         self.ready_robots.add(robot)
         self.last_progress = time.monotonic()
         if self.started and known is not None and known != identity:
@@ -242,11 +242,8 @@ class WorldSimNode(Node):
 
     def try_start(self):
         """Start once every learner is ready and every world publisher sees its readers."""
-        if self.started or len(self.ready_robots) < self.n_robots \
-                or len(self.progress) < self.n_robots:
-            return
-        if (self.step_pub.get_subscription_count() < self.n_robots
-                or self.episode_pub.get_subscription_count() < self.config.observers):
+        if self.started or len(self.progress) < self.n_robots \
+                or not learners_matched(self, self.config.observers):
             return
         self.started = True
         resume = self.world.resume_point(list(self.progress.values()))
@@ -410,36 +407,19 @@ class WorldSimNode(Node):
 
     # --- recording: serialise once, publish the bytes, write the same bytes ------------
     def _open_bag(self, path, metadata):
-        try:
-            custom = json.loads(metadata)
-            if not isinstance(custom, dict):
-                raise ValueError
-        except ValueError:
-            raise ValueError("parameter 'record_metadata' must be a JSON object") from None
-        try:
-            # append: a restarted world (same record path) continues the same bag
-            self.bag = BagWriter(path, append=True, custom_data={
-                k: v if isinstance(v, str) else json.dumps(v) for k, v in custom.items()})
-        except (BagError, OSError) as e:
-            raise ValueError(f"parameter 'record': {e}") from None
-        for topic, (type_name, qos_name) in P.team_topics(self.n_robots).items():
-            self.bag.add_topic(topic, type_name, getattr(qos, qos_name))
-        self.bag.add_topic(P.TF_TOPIC, "tf2_msgs/msg/TFMessage", qos.STEP_QOS)
+        topics = {**P.team_topics(self.n_robots), P.TF_TOPIC: ("tf2_msgs/msg/TFMessage",
+                                                                "STEP_QOS")}
+        # (q_table: on_table records it)
+        deltas = {P.robot_topic(i, "q_delta"): qos.STEP_QOS for i in range(self.n_robots)}
+        self.bag = open_world_bag(self, path, metadata, topics, deltas, self._record)
         self.tables_recorded = {}
-        for i in range(self.n_robots):   # (q_table: on_table records it)
-            topic = P.robot_topic(i, "q_delta")
-            self.create_subscription(Float64MultiArray, topic,
-                                     lambda data, topic=topic: self._record(topic, data),
-                                     qos.STEP_QOS, raw=True)
 
     def _record(self, topic, data):
         """Serialized bytes (received or sent) into the bag.  One time base: log and
         publish time are the simulated time of the current tick (the stamp of its
         /clock), for the world's own messages and for those it receives."""
         if self.bag is not None:
-            now = self.world.tick * self.world.tick_ns
-            self.bag.write(topic, data if isinstance(data, bytes) else serialize_message(data),
-                           now, now)
+            write_record(self.bag, topic, data, self.world.tick * self.world.tick_ns)
 
     def _send(self, pub, topic, msg):
         if self.bag is None:

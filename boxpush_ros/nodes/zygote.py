@@ -31,7 +31,7 @@ import sys
 # the console script runs (boxpush_ros.executables; test_startup checks they agree)
 FORKABLE = {"world_sim": "world_sim:main", "learner": "learner:main",
             "recorder": "recorder:main",
-            # trial-batched teams (nodes/batch.py): forked only, no executable yet
+            # trial-batched teams (nodes/batch.py)
             "batch_world_sim": "batch:world_main", "batch_learner": "batch:learner_main"}
 
 

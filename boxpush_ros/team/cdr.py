@@ -102,6 +102,16 @@ def float64_array_values(buf: bytes) -> Optional[tuple]:
     return struct.unpack_from(f"{order}{count}d", buf, start)
 
 
+def float64_array_head(buf: bytes, n: int) -> Optional[tuple]:
+    """The first ``n`` values (fewer if it has fewer) of a serialized Float64MultiArray,
+    or None: a snapshot's header without decoding its tables."""
+    walked = _walk_float64_array(buf)
+    if walked is None:
+        return None
+    _, start, count, _, order = walked
+    return struct.unpack_from(f"{order}{min(n, count)}d", buf, start)
+
+
 def float64_array_prefix(dims, count: int) -> bytes:
     """The bytes before ``data[0]`` of a Float64MultiArray with layout ``dims``
     ((label, size, stride), ...), ``data_offset`` 0 and ``count`` values."""

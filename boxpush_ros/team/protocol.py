@@ -138,6 +138,9 @@ TRIALS_LABEL = "trials"
 # a batched command: one row per trial; action NO_ACTION where the robot does not act
 BATCH_COMMAND_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "action")
 NO_ACTION = -1
+# which Q-table snapshots a recording batched world writes (its record_tables parameter):
+# every trial's at each of its episode ends, each trial's final one, or none
+RECORD_TABLES = ("all", "last", "none")
 
 
 def batched_layout(layout, k: int) -> list:
