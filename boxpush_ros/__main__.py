@@ -50,11 +50,18 @@ def main(argv=None):
         print("%s: unknown executable %r (known: %s)"
               % (PROG, name, ", ".join(sorted(EXECUTABLES))), file=sys.stderr)
         return 2
+    import atexit
+
+    from boxpush_ros.util import startup_mark
+    startup_mark(f"{name}: interpreter up")
+    atexit.register(startup_mark, f"{name}: exit handlers run")   # registered first: runs last
     func = resolve(name)
+    startup_mark(f"{name}: imported")
     # argparse derives its prog from argv[0]: make usage name the executable,
     # as it does when run as a console script / via `ros2 run`.
     sys.argv = [name] + rest
     rc = func(rest)
+    startup_mark(f"{name}: returned")
     return 0 if rc is None else rc
 
 

@@ -17,7 +17,7 @@ import contextlib
 import os
 from typing import IO, Iterator
 
-__all__ = ["atomic_open", "atomic_path", "one_line", "write_text"]
+__all__ = ["atomic_open", "atomic_path", "one_line", "startup_mark", "write_text"]
 
 
 @contextlib.contextmanager
@@ -54,3 +54,19 @@ def write_text(path: "os.PathLike[str] | str", text: str) -> None:
 def one_line(error: BaseException) -> str:
     """An exception's message on one line (its type name when it has none)."""
     return " ".join((str(error) or type(error).__name__).split())
+
+
+STARTUP_TRACE = "BOXPUSH_STARTUP_TRACE"
+
+
+def startup_mark(label: str) -> None:
+    """Append ``<wall-clock s> <pid> <CPU s of this process> <label>`` to the file named by
+    ``$BOXPUSH_STARTUP_TRACE`` (bench/bench_startup.py splits a run's start-up and
+    teardown with it); nothing when it is unset."""
+    path = os.environ.get(STARTUP_TRACE)
+    if not path:
+        return
+    import time
+    cpu = sum(os.times()[:2])
+    with open(path, "a") as f:      # one short line per write: appends do not interleave
+        f.write(f"{time.time():.6f} {os.getpid()} {cpu:.3f} {label}\n")

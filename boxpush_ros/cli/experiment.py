@@ -240,6 +240,9 @@ def experiment(argv=None) -> int:
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
     domain = chosen_domain(args)
+    if not args.in_process:     # the nodes fork from it: its preload overlaps what follows
+        from ..nodes.zygote import start_early
+        start_early()
     out = prepare_out_dir(args.out, args.force)
     log = None if args.quiet else (lambda line: print(f"{PROG}: {line}", file=sys.stderr,
                                                       flush=True))

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from .engine import BatchResult, run_batch
 from .params import ModelParams, check_algorithm
+
+if TYPE_CHECKING:
+    from .engine import BatchResult
 
 # The one range of a base seed, for every front end (train, experiment, report, the
 # nodes' ``seed`` parameter): ROS 2 integer parameters are int64, but a C++ peer would
@@ -38,6 +42,7 @@ def trial_seeds(base_seed: int, trial: int) -> tuple[int, int]:
 def run_comparison(params: ModelParams, algorithms, n_trials: int, base_seed: int = 0,
                    progress=None, record_paths=False) -> BatchResult:
     """Every algorithm on trials 0..n_trials-1, as one batch (runs algorithm-major)."""
+    from .engine import run_batch      # not at import: check_seed's users need no engine
     algorithms = [check_algorithm(a) for a in algorithms]
     if n_trials < 1:
         raise ValueError(f"number of trials must be >= 1, got {n_trials}")

@@ -10,7 +10,12 @@ The same call gives Fast DDS a default writer profile (unless the user names a p
 file of their own) whose heartbeat period is 50 ms instead of 3 s: a reliable writer's
 ``wait_for_all_acked`` -- how a node makes sure its last messages arrived before it
 exits -- otherwise waits up to 3 s for the heartbeat that makes its readers acknowledge
-(2.9 s of a tiny team run's teardown; bench/bench_startup.py).
+(2.9 s of a tiny team run's teardown; bench/bench_startup.py), and a default participant
+profile that announces a new participant 20 times at 50 ms (Fast DDS: 5 at 100 ms) and
+then every 0.5 s (3 s): a team's processes start within a second of each other, and a
+participant that had finished its initial announcements before a peer existed was found
+by that peer only at its next periodic announcement, which delayed the team's first tick
+by 1.3-2.9 s (0.07-0.9 s with this profile, same load; BENCHMARKS.md, start-up).
 """
 
 from __future__ import annotations
@@ -25,9 +30,27 @@ DEFAULT_RANGE = "LOCALHOST"
 # Fast DDS 2.x reads the first, 3.x either
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 HEARTBEAT_PERIOD_NS = 50_000_000
+# participant discovery (PDP): a new participant announces itself this many times at this
+# period, then every ANNOUNCEMENT_PERIOD_NS (Fast DDS: 5 x 100 ms, then 3 s)
+INITIAL_ANNOUNCEMENTS = 20
+INITIAL_ANNOUNCEMENT_PERIOD_NS = 50_000_000
+ANNOUNCEMENT_PERIOD_NS = 500_000_000
 FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8"?>
-<!-- boxpush_ros: default DataWriter profile (nodes/discovery.py) -->
+<!-- boxpush_ros: default participant and DataWriter profiles (nodes/discovery.py) -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="boxpush_default_participant" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <initialAnnouncements>
+            <count>{INITIAL_ANNOUNCEMENTS}</count>
+            <period><sec>0</sec><nanosec>{INITIAL_ANNOUNCEMENT_PERIOD_NS}</nanosec></period>
+          </initialAnnouncements>
+          <leaseAnnouncement><sec>0</sec><nanosec>{ANNOUNCEMENT_PERIOD_NS}</nanosec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
+    </rtps>
+  </participant>
   <data_writer profile_name="boxpush_default_writer" is_default_profile="true">
     <times>
       <heartbeatPeriod><sec>0</sec><nanosec>{HEARTBEAT_PERIOD_NS}</nanosec></heartbeatPeriod>

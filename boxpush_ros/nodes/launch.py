@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from ..core.algorithms import get_spec
 from ..core.params import ModelParams, _tuple_to_str
 from ..core.schedule import n_episodes
+from ..util import startup_mark
 from .discovery import apply_discovery_defaults, discovery_env
 
 DOMAIN_RANGE = range(1, 102)
@@ -416,11 +417,13 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         if any(forkable):
             from .zygote import start_server
             start_server()     # preloads while this process starts its monitor
+            startup_mark("launcher: forkserver requested")
         if wrap is not None:
             commands = [list(wrap(k, c)) for k, c in enumerate(commands)]
         apply_discovery_defaults(os.environ)   # the monitor here, as the children
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=lease.domain_id)
+        startup_mark("launcher: rclpy.init")
         team = monitor = None
         t0 = time.monotonic()
         phases = {"start": time.time()}
@@ -431,8 +434,10 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             t0 = time.monotonic()
             if on_domain:
                 on_domain(lease.domain_id, lease.exclusive)
+            startup_mark("launcher: monitor up")
             team = Team(commands, env, log_dir, names, forkable)
             phases["spawned"] = time.time()
+            startup_mark("launcher: team spawned")
             last = len(commands) - 1       # world_sim
             team_members = set(range(spec.n_robots)) | {last}
             while time.monotonic() - t0 < timeout:
@@ -460,16 +465,19 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                 raise RuntimeError(f"world_sim exited with code {world.returncode} "
                                    f"(logs: {log_dir or 'not kept'})")
             phases["world_exited"] = time.time()
+            startup_mark("launcher: world exited")
             deadline = time.monotonic() + 15.0
             while not _collected(monitor, spec.n_robots, expected) and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
             phases["collected"] = time.time()
+            startup_mark("launcher: tables collected")
             # the members' final dropped-message counts (/boxpush/status) follow their
             # last snapshots: a short wait for them
             deadline = time.monotonic() + 3.0
             while monitor.finals() < spec.n_robots + 1 and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
             phases["finals"] = time.time()
+            startup_mark("launcher: final reports")
             wall = time.monotonic() - t0
             return TeamRun(list(monitor.episodes), dict(monitor.tables), wall, -1,
                            monitor.steady_rate(), monitor.dropped_counts(),
@@ -482,7 +490,9 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         finally:
             if team is not None:
                 team.close()
+            startup_mark("launcher: team closed")
             if monitor is not None:
                 monitor.destroy_node()
             rclpy.try_shutdown(context=context)
             phases["stopped"] = time.time()
+            startup_mark("launcher: rclpy shut down")

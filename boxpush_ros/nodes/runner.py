@@ -17,7 +17,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
     ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from ..util import one_line
+from ..util import one_line, startup_mark
 
 # Raised while a node reads its parameters: a bad value stops it with one line.
 PARAMETER_ERRORS = (ValueError, ParameterException, InvalidParameterTypeException,
@@ -167,6 +167,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
             return 2
         if signals and signals.received:
             return signals.exit_code(finite)
+        startup_mark(f"{prog}: node created")
         executor = make_executor(executor_kind)
         executor.add_node(node)
         # EventsExecutor busy-waits without ever running callbacks when
@@ -174,6 +175,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         while rclpy.ok() and not node.finished.done():
             executor.spin_until_future_complete(node.finished, timeout_sec=1.0)
         if node.finished.done():
+            startup_mark(f"{prog}: finished")
             return int(node.finished.result() or 0)
         return signals.exit_code(finite) if signals else 0
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -192,3 +194,4 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        startup_mark(f"{prog}: rclpy shut down")

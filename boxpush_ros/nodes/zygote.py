@@ -45,13 +45,42 @@ def warm_kernels() -> None:
         run_loopback(params, algorithm)
 
 
+def warm_node_creation() -> None:
+    """What every node's construction would otherwise pay once per process (~0.13 CPU-s):
+    the type support libraries of the messages and services a node uses (its parameter
+    and type-description services, /parameter_events, the package's topics), and the
+    module table of ``inspect`` that rclpy's logger fills on a process's first log call
+    (it resolves the caller's module: ~0.1 CPU-s with numba's ~900 modules loaded)."""
+    import inspect
+    import re
+
+    import rclpy.type_description_service  # noqa: F401 - the service every node has
+    interface = re.compile(r"[\w.]+\.(msg|srv|action)\._\w+$")
+    for name, module in list(sys.modules.items()):
+        if module is None or not interface.match(name):
+            continue
+        for value in list(vars(module).values()):
+            meta = type(value)
+            if isinstance(value, type) and value.__module__ == name \
+                    and getattr(meta, "_TYPE_SUPPORT", False) is None:
+                meta.__import_type_support__()
+    inspect.getframeinfo(sys._getframe())
+
+
 def preload() -> None:
     """What the forkserver does once (boxpush_ros.nodes.zygote_preload imports it)."""
+    from ..util import startup_mark
+    startup_mark("forkserver: preload")
     import rclpy  # noqa: F401
     import rclpy.node  # noqa: F401
+    startup_mark("forkserver: rclpy imported")
     for name in FORKABLE:
         _main(name)
+    startup_mark("forkserver: node modules imported")
     warm_kernels()
+    startup_mark("forkserver: kernels loaded")
+    warm_node_creation()
+    startup_mark("forkserver: node creation warm")
 
 
 def _main(name: str):
@@ -63,6 +92,8 @@ def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
     """In the forked child: environment, output, then the executable's main(argv)."""
     os.environ.clear()
     os.environ.update(env)
+    from ..util import startup_mark
+    startup_mark(f"{name}: forked")
     # append: a respawned node (nodes.launch.Team.restart) continues its log
     fd = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     for std in (1, 2):
@@ -88,6 +119,16 @@ def _forkserver():
         _context = multiprocessing.get_context("forkserver")
         _context.set_forkserver_preload([f"{__package__}.zygote_preload"])
     return _context
+
+
+def start_early(environ=os.environ) -> bool:
+    """Start the forkserver now if the team's nodes will be forked from it
+    (``BOXPUSH_SPAWN`` unset or ``fork``), so that its preload (~1 CPU-s) runs while the
+    caller is still importing and setting up; True when started."""
+    if (environ.get("BOXPUSH_SPAWN") or "fork") != "fork":
+        return False
+    start_server()
+    return True
 
 
 def start_server() -> None:
