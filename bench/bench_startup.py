@@ -11,6 +11,15 @@ interpreter (median wall and CPU seconds): the interpreter with and without the 
 wheels' re-exec (their .pth sets LD_LIBRARY_PATH and exec()s Python again), rclpy,
 numba, a node module, and numba's cache loads of the kernels (the first in-memory team).
 
+With ``BOXPUSH_STARTUP_TRACE`` (``util.startup_mark``) the processes of this tree also
+mark their own phases -- the command's interpreter up and its imports done, the
+forkserver's preload (rclpy, the node modules, numba and the kernels' cache loads, node
+construction), each fork, the launcher's monitor, the world's exit seen, the team closed,
+the command's exit handlers -- each with that process's CPU seconds; the bench prints
+their medians.  CPU time is counted for every process of the run (the command, the
+forkserver and the nodes forked from it, multiprocessing's resource tracker): the bench
+is their subreaper (``PR_SET_CHILD_SUBREAPER``) and reaps them.
+
 ``--baseline DIR``: a source tree of another version (e.g. ``git archive <commit> | tar
 -x -C DIR``), run with ``PYTHONPATH=DIR`` in the same venv, alternating with this tree
 in every repetition, so that both see the same load; the figures are medians.
@@ -35,14 +44,37 @@ LOG_LINE = re.compile(r"\[\w+\] \[(\d+\.\d+)\] \[(\w+)\]: (.*)")
 TINY = ["--algorithm", "cooperative", "--episodes", "1", "--max-iterations", "5", "--quiet"]
 
 
+def become_subreaper() -> bool:
+    """Orphaned descendants (the forkserver outlives the command by a moment) are
+    re-parented to this process, so their CPU time reaches RUSAGE_CHILDREN once reaped."""
+    import ctypes
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0) == 0  # PR_SET_CHILD_SUBREAPER
+    except (OSError, AttributeError):
+        return False
+
+
+def reap_orphans(seconds: float = 10.0) -> None:
+    """Wait (bounded) for every descendant re-parented to this process."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            pid, _ = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            time.sleep(0.01)
+
+
 def timed(cmd, env) -> tuple[float, float, subprocess.CompletedProcess]:
-    """(wall s, CPU s of the process and the children it waited for, result)."""
+    """(wall s, CPU s of the process and all its descendants, result)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
     # cwd: not a source tree ('' heads sys.path), so PYTHONPATH picks the version
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600,
                        cwd=tempfile.gettempdir())
     wall = time.monotonic() - t0
+    reap_orphans()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return wall, cpu, r
@@ -51,12 +83,14 @@ def timed(cmd, env) -> tuple[float, float, subprocess.CompletedProcess]:
 def experiment_phases(env) -> dict:
     """One tiny experiment: seconds from the command's start to each phase."""
     out = tempfile.mkdtemp(prefix="bench_startup_")
+    trace = os.path.join(out, "trace.txt")
     try:
         t0 = time.time()
         wall, cpu, r = timed([sys.executable, "-m", "boxpush_ros", "experiment", *TINY,
-                              "--out", out], env)
+                              "--out", out], dict(env, BOXPUSH_STARTUP_TRACE=trace))
         if r.returncode != 0:
             raise RuntimeError(f"experiment failed ({r.returncode}): {r.stderr[-2000:]}")
+        marks, cpu_of = read_trace(trace, t0)
         stamps = {}
         for path in glob.glob(os.path.join(out, "logs", "*", "*.log")):
             for line in open(path):
@@ -72,9 +106,25 @@ def experiment_phases(env) -> dict:
         return {"first node up": min(up), "all nodes up": max(up),
                 "learners matched": max(first(v, " ready") for v in learners),
                 "first tick": first(world, "starting"), "world done": first(world, "done:"),
-                "command exit": wall, "_cpu": cpu}
+                "command exit": wall, "_cpu": cpu, "_marks": marks, "_cpu_of": cpu_of}
     finally:
         shutil.rmtree(out, ignore_errors=True)
+
+
+def read_trace(path, t0) -> tuple[dict, dict]:
+    """({mark: s from the command (the first of that label)}, {process kind: CPU s at
+    its last mark}) from a BOXPUSH_STARTUP_TRACE file (none from a tree without it)."""
+    marks, last = {}, {}
+    if not os.path.exists(path):
+        return marks, {}
+    for line in open(path):
+        stamp, pid, cpu, label = line.rstrip("\n").split(" ", 3)
+        marks.setdefault(label, float(stamp) - t0)
+        last[pid] = (label.split(":")[0], float(cpu))
+    cpu_of = {}
+    for kind, cpu in last.values():
+        cpu_of.setdefault(kind, []).append(cpu)
+    return marks, {kind: sum(v) / len(v) for kind, v in cpu_of.items()}
 
 
 PIECES = [
@@ -82,6 +132,9 @@ PIECES = [
     ("interpreter, re-exec skipped (guard set)", "pass", True),
     ("import rclpy, rclpy.node", "import rclpy, rclpy.node", True),
     ("import numba", "import numba", True),
+    ("import the experiment command (numba not loaded)",
+     "import sys, boxpush_ros.cli.experiment, boxpush_ros.nodes.launch, "
+     "boxpush_ros.nodes.monitor; assert 'numba' not in sys.modules", True),
     ("import the learner node module", "import boxpush_ros.nodes.learner", True),
     ("import the world_sim node module", "import boxpush_ros.nodes.world_sim", True),
     ("import + numba cache loads (first in-memory team)",
@@ -107,6 +160,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--baseline", metavar="DIR", help="source tree of the version to compare")
     a = ap.parse_args()
+    counted = become_subreaper()
     if a.repeat < 1:
         ap.error("--repeat must be >= 1")
     if a.baseline and not os.path.isfile(os.path.join(a.baseline, "boxpush_ros", "__init__.py")):
@@ -133,7 +187,8 @@ def main():
             parts[name].append(pieces(venv, dict(venv, **guard)))
             r = runs[name][-1]
             print(f"[{k + 1}/{a.repeat}] {name}: first tick {r['first tick']:.2f} s, exit "
-                  f"{r['command exit']:.2f} s (load {os.getloadavg()[0]:.1f})", flush=True)
+                  f"{r['command exit']:.2f} s, CPU {r['_cpu']:.2f} s "
+                  f"(load {os.getloadavg()[0]:.1f})", flush=True)
     for name in variants:
         print(f"\n{name}: tiny experiment (1 episode + 1 evaluation episode of 5 moves), "
               f"seconds from the command (median of {a.repeat})")
@@ -142,8 +197,22 @@ def main():
             print(f"  {key:<22} {median([r[key] for r in runs[name]]):6.2f}")
         done = [r["command exit"] - r["world done"] for r in runs[name]]
         print(f"  {'teardown (done->exit)':<22} {median(done):6.2f}")
-        print(f"  CPU s of the command and its waited-for children: "
-              f"{median([r['_cpu'] for r in runs[name]]):.2f} (forkserver children not counted)")
+        print(f"  CPU s of the command and all its descendants: "
+              f"{median([r['_cpu'] for r in runs[name]]):.2f}"
+              + ("" if counted else " (no subreaper: forkserver and nodes not counted)"))
+        labels = list(dict.fromkeys(k for r in runs[name] for k in r["_marks"]))
+        if labels:
+            print(f"{name}: the processes' own marks (BOXPUSH_STARTUP_TRACE), s from the "
+                  f"command, median")
+            at = {k: median([r["_marks"][k] for r in runs[name] if k in r["_marks"]])
+                  for k in labels}
+            for label in sorted(labels, key=at.get):
+                print(f"  {label:<44} {at[label]:6.2f}")
+            kinds = list(dict.fromkeys(k for r in runs[name] for k in r["_cpu_of"]))
+            print(f"{name}: CPU s per process at its last mark (median; nodes: per node)")
+            for kind in kinds:
+                print(f"  {kind:<44} "
+                      f"{median([r['_cpu_of'][kind] for r in runs[name] if kind in r['_cpu_of']]):6.2f}")
         print(f"{name}: pieces in a fresh interpreter, median wall s / CPU s")
         for label, _, _ in PIECES:
             w = median([p[label][0] for p in parts[name]])
@@ -154,8 +223,10 @@ def main():
                                                                    runs["this tree"])]
         ratio_end = [b["command exit"] / t["command exit"] for b, t in zip(runs["baseline"],
                                                                           runs["this tree"])]
+        ratio_cpu = [b["_cpu"] / t["_cpu"] for b, t in zip(runs["baseline"], runs["this tree"])]
         print(f"\nbaseline / this tree, per repetition (median): first tick "
-              f"{median(ratio):.2f}x, command exit {median(ratio_end):.2f}x")
+              f"{median(ratio):.2f}x, command exit {median(ratio_end):.2f}x, CPU "
+              f"{median(ratio_cpu):.2f}x")
 
 
 if __name__ == "__main__":

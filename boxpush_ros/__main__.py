@@ -10,6 +10,8 @@ import sys
 from boxpush_ros.executables import EXECUTABLES
 
 PROG = "python -m boxpush_ros"
+# executables whose run forks a team's nodes (nodes/zygote.py)
+FORKING = ("experiment",)
 
 
 def usage():
@@ -52,9 +54,15 @@ def main(argv=None):
         return 2
     import atexit
 
-    from boxpush_ros.util import startup_mark
+    from boxpush_ros.util import STARTUP_TRACE, startup_mark
     startup_mark(f"{name}: interpreter up")
-    atexit.register(startup_mark, f"{name}: exit handlers run")   # registered first: runs last
+    if os.environ.get(STARTUP_TRACE):     # registered first: runs last
+        atexit.register(startup_mark, f"{name}: exit handlers run")
+    if name in FORKING and not {"-h", "--help", "--in-process"} & set(rest):
+        # the team's nodes fork from the forkserver: its preload (~1 CPU-s) overlaps the
+        # import of the command (the command starts it too, for its console script)
+        from boxpush_ros.nodes.zygote import start_early
+        start_early()
     func = resolve(name)
     startup_mark(f"{name}: imported")
     # argparse derives its prog from argv[0]: make usage name the executable,

@@ -4,6 +4,8 @@ nodes forked from the warm forkserver (nodes/zygote.py)."""
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import time
 import xml.etree.ElementTree as ET
 
@@ -40,6 +42,47 @@ def test_numba_uses_the_keyed_cache_dir():
     assert jit.sources_hash() in numba.config.CACHE_DIR
 
 
+def _fresh(code: str, **env) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter (this environment, plus ``env``)."""
+    return subprocess.run([sys.executable, "-c", code], env=dict(os.environ, **env),
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_the_experiment_command_and_the_launcher_do_not_load_numba():
+    r = _fresh("import sys\n"
+               "import boxpush_ros.cli.experiment, boxpush_ros.cli.analyze\n"
+               "import boxpush_ros.nodes.launch, boxpush_ros.nodes.monitor\n"
+               "import boxpush_ros.core.engine, boxpush_ros.team.protocol\n"
+               "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+               "('numba', 'llvmlite', 'matplotlib', 'dask')))")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
+@pytest.mark.skipif(jit.numba is None, reason="numba not in use (BOXPUSH_NO_JIT)")
+def test_deferred_kernels_become_numba_dispatchers_on_first_call():
+    """The first call of any compiled function compiles (loads) them all and puts numba's
+    dispatchers (and its prange) in place of the stand-ins, where compiled callers look
+    their callees up; the results are the compiled ones."""
+    r = _fresh("from boxpush_ros.core import engine, jit, schedule, world\n"
+               "from boxpush_ros.core.world import step_world\n"
+               "assert isinstance(world.step_world, jit._Deferred)\n"
+               "assert isinstance(engine.prange, jit._DeferredPrange)\n"
+               "import sys; assert 'numba' not in sys.modules\n"
+               "assert schedule.rounds_of(7, True, 3) == 3\n"
+               "import numba\n"
+               "from numba.core.registry import CPUDispatcher\n"
+               "assert isinstance(world.step_world, CPUDispatcher)\n"
+               "assert isinstance(engine.run_episode, CPUDispatcher)\n"
+               "assert engine.prange is numba.prange and jit.prange is numba.prange\n"
+               "assert schedule.rounds_of.signatures\n"      # ran compiled
+               "assert step_world(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, __import__('numpy')"
+               ".zeros((0, 2)), engine.constants(engine.ModelParams())) is not None\n"
+               "print('ok')")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "ok"
+
+
 def test_fastdds_profile_is_set_unless_the_user_has_one(tmp_path):
     env = {}
     discovery.apply_discovery_defaults(env)
@@ -47,6 +90,13 @@ def test_fastdds_profile_is_set_unless_the_user_has_one(tmp_path):
     root = ET.parse(path).getroot()         # well-formed, and says what it sets
     period = root.find(".//{*}heartbeatPeriod/{*}nanosec")
     assert int(period.text) == discovery.HEARTBEAT_PERIOD_NS
+    announcements = root.find(".//{*}participant//{*}initialAnnouncements")
+    assert int(announcements.find("{*}count").text) == discovery.INITIAL_ANNOUNCEMENTS
+    assert int(announcements.find("{*}period/{*}nanosec").text) \
+        == discovery.INITIAL_ANNOUNCEMENT_PERIOD_NS
+    lease = root.find(".//{*}participant//{*}leaseAnnouncement/{*}nanosec")
+    assert int(lease.text) == discovery.ANNOUNCEMENT_PERIOD_NS
+    assert root.find(".//{*}participant").get("is_default_profile") == "true"
     own = {"FASTDDS_DEFAULT_PROFILES_FILE": str(tmp_path / "mine.xml")}
     discovery.apply_discovery_defaults(own)
     assert discovery.PROFILE_VARS[0] not in own
@@ -115,3 +165,30 @@ def test_forked_node_rejects_a_bad_parameter_in_one_line(ros_env, tmp_path):
     assert p.wait(timeout=60) == 2
     lines = [l for l in log.read_text().splitlines() if l.strip()]
     assert len(lines) == 1 and "trials" in lines[0], lines
+
+
+def test_an_unused_early_forkserver_is_stopped_at_exit():
+    """experiment starts the forkserver before it checks its arguments; a command that
+    then fails (exit 2) does not leave it running its preload."""
+    r = _fresh("import os, sys\n"
+               "from multiprocessing import forkserver\n"
+               "from boxpush_ros.nodes.zygote import start_early\n"
+               "assert start_early()\n"
+               "print(forkserver._forkserver._forkserver_pid, flush=True)\n"
+               "sys.exit(2)", BOXPUSH_SPAWN="fork")
+    assert r.returncode == 2, r.stderr
+    pid = int(r.stdout.split()[0])
+    end = time.monotonic() + 30
+    while time.monotonic() < end and _alive(pid):
+        time.sleep(0.05)
+    assert not _alive(pid)
+    assert _fresh("from boxpush_ros.nodes.zygote import start_early; "
+                  "assert not start_early()", BOXPUSH_SPAWN="exec").returncode == 0
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

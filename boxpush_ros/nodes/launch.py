@@ -441,7 +441,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             last = len(commands) - 1       # world_sim
             team_members = set(range(spec.n_robots)) | {last}
             while time.monotonic() - t0 < timeout:
-                ex.spin_once(timeout_sec=0.1)
+                # once every episode is in, the world's exit is near: look more often
+                ex.spin_once(timeout_sec=0.02 if len(monitor.episodes) >= expected else 0.1)
                 if fault is not None:
                     fault(team, monitor)
                 if team.procs[last].poll() == 0:

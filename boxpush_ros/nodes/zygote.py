@@ -121,14 +121,29 @@ def _forkserver():
     return _context
 
 
+_forked = False            # a node was forked from this process's server
+
+
 def start_early(environ=os.environ) -> bool:
     """Start the forkserver now if the team's nodes will be forked from it
     (``BOXPUSH_SPAWN`` unset or ``fork``), so that its preload (~1 CPU-s) runs while the
-    caller is still importing and setting up; True when started."""
+    caller is still importing and setting up; True when started.  A server that has
+    forked nothing by the time this process exits (bad arguments, an error before the
+    team) is stopped then, rather than left to finish its preload."""
     if (environ.get("BOXPUSH_SPAWN") or "fork") != "fork":
         return False
     start_server()
+    import atexit
+    atexit.register(_stop_if_unused)
     return True
+
+
+def _stop_if_unused() -> None:
+    from multiprocessing import forkserver
+    pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
+    if pid and not _forked:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
 
 
 def start_server() -> None:
@@ -184,6 +199,8 @@ class ForkedProcess:
         self._proc = _forkserver().Process(target=run_node, args=(name, list(argv), dict(env),
                                                                    log_path), name=name)
         start_server()
+        global _forked
+        _forked = True
         with _without_main_module():
             self._proc.start()
         self.pid = self._proc.pid
