@@ -20,6 +20,10 @@ their medians.  CPU time is counted for every process of the run (the command, t
 forkserver and the nodes forked from it, multiprocessing's resource tracker): the bench
 is their subreaper (``PR_SET_CHILD_SUBREAPER``) and reaps them.
 
+``--discovery-defaults``: also this tree with Fast DDS's participant discovery defaults
+(a profiles file with the writer profile only), alternating, to measure what the
+participant profile of ``nodes/discovery.py`` changes (node up -> first tick).
+
 ``--baseline DIR``: a source tree of another version (e.g. ``git archive <commit> | tar
 -x -C DIR``), run with ``PYTHONPATH=DIR`` in the same venv, alternating with this tree
 in every repetition, so that both see the same load; the figures are medians.
@@ -151,6 +155,21 @@ def pieces(env, guard_env) -> dict:
     return out
 
 
+def writer_only_profile() -> str:
+    """A Fast DDS profiles file with nodes/discovery.py's writer profile and no
+    participant profile (Fast DDS's discovery defaults)."""
+    sys.path.insert(0, ROOT)
+    from boxpush_ros.nodes import discovery
+    text = re.sub(r"\s*<participant .*?</participant>", "", discovery.FASTDDS_PROFILE,
+                  flags=re.S)
+    if "<participant" in text or "<data_writer" not in text:
+        raise RuntimeError("cannot take the participant profile out of FASTDDS_PROFILE")
+    path = os.path.join(tempfile.gettempdir(), "bench_startup_writer_only.xml")
+    with open(path, "w") as f:
+        f.write(text)
+    return path
+
+
 def median(values):
     return statistics.median(values) if values else float("nan")
 
@@ -159,6 +178,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--baseline", metavar="DIR", help="source tree of the version to compare")
+    ap.add_argument("--discovery-defaults", action="store_true",
+                    help="also run this tree with Fast DDS's participant discovery defaults")
     a = ap.parse_args()
     counted = become_subreaper()
     if a.repeat < 1:
@@ -171,6 +192,9 @@ def main():
     variants = {"this tree": dict(env, PYTHONPATH=ROOT)}
     if a.baseline:
         variants = {"baseline": dict(env, PYTHONPATH=os.path.abspath(a.baseline)), **variants}
+    if a.discovery_defaults:
+        variants["discovery defaults"] = dict(variants["this tree"],
+                                              FASTRTPS_DEFAULT_PROFILES_FILE=writer_only_profile())
     # what the wheels' .pth bootstrapper puts in the environment before it re-execs
     probe = subprocess.run([sys.executable, "-c", "import os; print(os.environ.get("
                             "'LD_LIBRARY_PATH', ''))"], env=env, capture_output=True, text=True)
@@ -195,6 +219,9 @@ def main():
         keys = [k for k in runs[name][0] if not k.startswith("_")]
         for key in keys:
             print(f"  {key:<22} {median([r[key] for r in runs[name]]):6.2f}")
+        matching = [r["first tick"] - r["all nodes up"] for r in runs[name]]
+        print(f"  {'last node up->tick':<22} {median(matching):6.2f}  (discovery and matching; "
+              f"each: {', '.join(f'{m:.2f}' for m in matching)})")
         done = [r["command exit"] - r["world done"] for r in runs[name]]
         print(f"  {'teardown (done->exit)':<22} {median(done):6.2f}")
         print(f"  CPU s of the command and all its descendants: "

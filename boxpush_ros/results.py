@@ -12,6 +12,7 @@ import math
 import os
 import platform
 import sys
+import threading
 
 import numpy as np
 
@@ -131,9 +132,29 @@ def rclpy_version() -> str | None:
     return xml or (wheel[1] if wheel else None)
 
 
+_versions = None
+_versions_lock = threading.Lock()
+
+
+def prefetch_versions() -> None:
+    """Look :func:`versions` up in a background thread now (importlib.metadata and the
+    look-ups cost ~0.1 CPU-s), while the caller mostly waits (``experiment`` waits for
+    its team), rather than when it writes run.json at the end."""
+    threading.Thread(target=versions, name="versions", daemon=True).start()
+
+
 def versions() -> dict:
     """Versions of Python, the numeric libraries, rclpy, mcap, matplotlib and boxpush_ros
-    (installed ones; read from the package metadata, nothing is imported)."""
+    (installed ones; read from the package metadata, nothing is imported); looked up once
+    per process."""
+    global _versions
+    with _versions_lock:
+        if _versions is None:
+            _versions = _look_up_versions()
+        return dict(_versions)
+
+
+def _look_up_versions() -> dict:
     out = {"python": sys.version.split()[0], "platform": platform.platform(),
            "machine": platform.machine(), "cpu_count": os.cpu_count()}
     for mod in ("numpy", "numba", "rclpy", "mcap", "matplotlib"):

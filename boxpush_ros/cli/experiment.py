@@ -24,7 +24,8 @@ from dataclasses import dataclass
 
 from ..analysis.summary import format_summary, summarize
 from ..team.protocol import RECORD_TABLES
-from ..results import table_from_summaries, write_episodes_csv, write_run_json
+from ..results import prefetch_versions, table_from_summaries, write_episodes_csv, \
+    write_run_json
 from .common import CliError, Parser, add_model_arguments, params_from_args, parse_algorithms, \
     run_cli
 from .progress import Progress
@@ -122,6 +123,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     from ..nodes.launch import run_team_in_process, run_team_processes
 
     say = log or (lambda _line: None)
+    prefetch_versions()         # for run.json, while the team starts
     apply_discovery_defaults(os.environ)
     if record:
         taken = [a for a in algorithms if os.path.exists(os.path.join(out, "bags", a))]
