@@ -131,6 +131,120 @@ def test_path_cells_and_move_stats():
     assert d == pytest.approx(45 / 4) and still == pytest.approx(1 / 4)
 
 
+# -- the report's statistics come from the bags ---------------------------------------------
+
+TINY = {"episodes": "4", "max_iterations": "60"}
+
+
+def tiny_ros_dir(path, trials=2, changed=None):
+    """An ``experiment --record --out`` directory without DDS: the loopback team's bags
+    (testing.team_bag), episodes.csv and run.json.  ``changed``: {algorithm: overrides}
+    whose bag is recorded with other parameters (a run that is not the engine's)."""
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.core.params import ModelParams
+    from boxpush_ros.results import write_episodes_csv, write_run_json
+    from boxpush_ros.testing.team_bag import record_team_bag
+
+    params = ModelParams().with_overrides(TINY)
+    os.makedirs(path / "bags")
+    tables = []
+    for alg in ALGS:
+        p = params.with_overrides((changed or {}).get(alg, {}))
+        record_team_bag(path / "bags" / alg, p, alg, trials=trials, base_seed=0)
+        tables.append(load_bag(path / "bags" / alg).table)
+    write_episodes_csv(path / "episodes.csv",
+                       {c: np.concatenate([t[c] for t in tables]) for c in tables[0]})
+    write_run_json(path / "run.json", params, command=["experiment", "--record"],
+                   mode="loopback", algorithms=list(ALGS), trials=trials, base_seed=0,
+                   wall_time_s=1.0, wall_time_per_algorithm_s={a: 0.25 for a in ALGS})
+    return path
+
+
+def tiny_report(tmp_path, ros_dir, trials):
+    """``report --ros-dir`` with tiny episodes, trials, ablation levels and explore design."""
+    import json
+
+    from boxpush_ros.cli.report import report
+
+    design = tmp_path / "design.yaml"
+    design.write_text("combine: [mean, sum]\n")
+    out = tmp_path / "out"
+    assert report(["--ros-dir", str(ros_dir), "--episodes", TINY["episodes"],
+                   "--max-iterations", TINY["max_iterations"], "--trials", str(trials),
+                   "--ablation-trials", "2", "--ablation-levels", "first",
+                   "--explore-design", str(design), "--explore-workers", "0",
+                   "--out", str(out)]) == 0
+    load = lambda name: json.loads((out / name).read_text())
+    return out, (out / "report.md").read_text(), load("claims.json"), \
+        load("study/claims.json"), load("equivalence.json")
+
+
+def bag_claims(ros_dir):
+    """The claims computed here from the bags (load_bag -> study_from_bags -> metrics)."""
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.analysis.bagstudy import study_from_bags
+    from boxpush_ros.core.params import ModelParams
+
+    runs = {a: load_bag(ros_dir / "bags" / a) for a in ALGS}
+    study = study_from_bags(runs, ModelParams().with_overrides(TINY))
+    return {c["id"]: c["measured"] for c in evaluate_claims(study.metrics())}, study
+
+
+@pytest.mark.slow   # bags, a tiny report with figures
+@pytest.mark.timeout(600)
+def test_report_on_equivalent_bags_takes_its_claims_from_them(tmp_path):
+    ros_dir = tiny_ros_dir(tmp_path / "ros", trials=2)
+    # the headless study has one trial more than the bags: the claims still come from
+    # the bags' two trials, the headless verdicts (3 trials) are shown beside them
+    out, text, claims, headless, eq = tiny_report(tmp_path, ros_dir, trials=3)
+    assert eq["equal"] and eq["episodes_compared"] == 4 * 2 * 5, eq["summary"]
+    assert "**every episode equal: all 40 recorded episodes" in text
+    assert "**Source of the statistics**: the bags of the ROS 2 run" in text
+    assert "not the reference" not in text
+    measured, study = bag_claims(ros_dir)
+    assert claims["source"] == "bags" and claims["trials"] == 2 == study.n_trials
+    assert {c["id"]: c["measured"] for c in claims["claims"]} == measured
+    # the headless study of 3 trials measures other numbers: the table is the bags'
+    assert {c["id"]: c["measured"] for c in headless} != measured
+    assert "| measured (the ROS 2 bags, 2 trials) |" in text
+    assert "| headless study, 3 trials | verdict |" in text
+    for c in claims["claims"]:
+        assert c["measured"] in text
+    assert (out / "figures" / "study_comparison.png").is_file()
+    assert (out / "ros_analysis" / "all_paths.png").is_file()
+    assert re.search(r"read into the episode table and path statistics in [\d.]+ s", text)
+
+
+@pytest.mark.slow   # bags, a tiny report with figures
+@pytest.mark.timeout(600)
+def test_report_on_bags_that_differ_from_the_engine_flags_them(tmp_path):
+    ros_dir = tiny_ros_dir(tmp_path / "ros", trials=2,
+                           changed={"cooperative": {"step_length": "12"}})
+    out, text, claims, headless, eq = tiny_report(tmp_path, ros_dir, trials=2)
+    assert not eq["equal"]
+    differing = {(d["algorithm"], d["trial"], d["episode"]) for d in eq["differences"]}
+    assert differing and {a for a, _t, _e in differing} == {"cooperative"}
+    assert "NOT equivalent: " in text and "The ROS 2 results are not the reference." in text
+    d = eq["differences"][0]
+    assert f"> * cooperative trial {d['trial']} episode {d['episode']}: " in text
+    # the claims are the bags' (with the changed cooperative run), not the engine's
+    measured, _study = bag_claims(ros_dir)
+    assert {c["id"]: c["measured"] for c in claims["claims"]} == measured
+    assert {c["id"]: c["measured"] for c in headless} != measured
+    assert "| headless study, 2 trials | verdict |" in text
+
+
+def test_report_refuses_more_ros_trials_than_trials_and_skip_ros_with_a_ros_dir(tmp_path,
+                                                                                 capsys):
+    from boxpush_ros.cli.report import main
+
+    assert main(["--trials", "2", "--ros-trials", "3", "--out", str(tmp_path / "a")]) == 2
+    assert "--ros-trials (3) must be at most --trials (2)" in capsys.readouterr().err
+    assert main(["--skip-ros", "--ros-dir", str(tmp_path), "--out", str(tmp_path / "b")]) == 2
+    assert "--skip-ros runs no ROS 2" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
 # -- end to end ---------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -23,8 +23,8 @@ from ..core.engine import run_batch
 from ..core.params import ALGORITHMS, ModelParams
 from ..core.trials import trial_seeds
 from ..results import table_from_batch
-from .claims import CELL_SIZE, compact_paths, evaluate_claims, move_stats, path_cells, \
-    trial_metrics
+from .claims import CELL_SIZE, compact_paths, evaluate_claims, table_states, \
+    trial_metrics, trial_path_stats
 
 CHUNK_TRIALS = 30
 
@@ -94,12 +94,9 @@ def run_study(params: ModelParams, n_trials: int, base_seed: int = 0, algorithms
         tables.append(table_from_batch(res, trials))
         n_train = res.train_episodes
         for r, (alg, k) in enumerate(zip(names, trials)):
-            train_paths = compact_paths(res.paths[r, :n_train])
-            per["cells"][alg][k] = path_cells(train_paths, cell)
-            d, s = move_stats(train_paths)
-            per["disp"][alg][k], per["still"][alg][k] = d, s
-            q = res.q_tables[r, :res.n_tables[r]]
-            per["states"][alg][k] = float(np.any(q != 0, axis=2).sum(axis=1).mean())
+            c, d, s = trial_path_stats(compact_paths(res.paths[r, :n_train]), cell)
+            per["cells"][alg][k], per["disp"][alg][k], per["still"][alg][k] = c, d, s
+            per["states"][alg][k] = table_states(res.q_tables[r, :res.n_tables[r]])
         del res
         if progress:
             progress(min(start + chunk, n_trials), n_trials)

@@ -329,28 +329,6 @@ def evaluate_claims(m: dict) -> list:
     return rows
 
 
-def point_values(m: dict) -> dict:
-    """For a single trial (the ROS 2 run): the measured value of each claim's quantities."""
-    out = {}
-    g = lambda a, k: float(m[a][k][0]) if a in m and k in m[a] and len(m[a][k]) else math.nan
-    out[1] = f"settle {g('single', 'settle'):.0f}; first {g('single', 'first'):.0f}, last " \
-             f"{g('single', 'last'):.0f}; early peak {g('single', 'peak_early'):.0f}"
-    out[2] = f"separate late drop {g('separate', 'late_drop'):.0f}, settle " \
-             f"{g('separate', 'settle'):.0f}; last {g('separate', 'last'):.0f} vs single " \
-             f"{g('single', 'last'):.0f}"
-    out[3] = f"shared settle {g('shared', 'settle'):.0f}; all {g('shared', 'all'):.0f} vs " \
-             f"separate {g('separate', 'all'):.0f}"
-    out[4] = "all: " + ", ".join(f"{a} {g(a, 'all'):.0f}" for a in
-                                 ("cooperative", "single", "separate", "shared")) + \
-             "; settle: " + ", ".join(f"{a} {g(a, 'settle'):.0f}" for a in
-                                      ("cooperative", "single", "separate", "shared"))
-    out[5] = f"all: single {g('single', 'all'):.0f}, separate {g('separate', 'all'):.0f}, " \
-             f"shared {g('shared', 'all'):.0f}"
-    out[6] = "cells: " + ", ".join(f"{a} {g(a, 'cells'):.0f}" for a in
-                                   ("single", "separate", "shared", "cooperative"))
-    return out
-
-
 # -- exploration and movement from paths ------------------------------------------------
 
 def path_cells(paths, cell: float = CELL_SIZE) -> int:
@@ -378,8 +356,31 @@ def compact_paths(paths: np.ndarray):
     n = valid.sum(axis=1)
     if not np.array_equal(valid, np.arange(p.shape[1])[None, :] < n[:, None]):
         return p                               # poses not a prefix of each episode: as is
-    sep = np.full((1, p.shape[-1]), np.nan)
-    return [np.concatenate([x for e in range(p.shape[0]) for x in (p[e, :n[e]], sep)])]
+    return join_paths([p[e, :n[e]] for e in range(p.shape[0])])
+
+
+def join_paths(episodes) -> list:
+    """Episodes' poses (a list of (n, 3) arrays, in episode order) in the form of
+    :func:`compact_paths`: [one array, each episode followed by one NaN row]."""
+    eps = [np.asarray(e, dtype=np.float64).reshape(len(e), -1) for e in episodes]
+    if not eps:
+        return []
+    sep = np.full((1, eps[0].shape[-1]), np.nan)
+    return [np.concatenate([x for e in eps for x in (e, sep)])]
+
+
+def trial_path_stats(train_paths, cell: float = CELL_SIZE) -> tuple[int, float, float]:
+    """(cells, displacement, still) of one trial's training episodes (:func:`compact_paths`
+    or :func:`join_paths` form): the study's and the bags' path statistics, one rule."""
+    d, s = move_stats(train_paths)
+    return path_cells(train_paths, cell), d, s
+
+
+def table_states(tables) -> float:
+    """Visited states per Q-table (a state with any nonzero value), averaged over the
+    distinct tables of a trial ((n_tables, 8192, 6))."""
+    q = np.asarray(tables)
+    return float(np.any(q != 0, axis=2).sum(axis=1).mean())
 
 
 def move_stats(paths) -> tuple[float, float]:

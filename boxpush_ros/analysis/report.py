@@ -18,8 +18,7 @@ import numpy as np
 
 from ..core.params import ALGORITHMS as ALGS
 from ..core.params import ModelParams
-from .claims import (CLAIMS, PAPER_FIGURES, evaluate_claims, move_stats, path_cells,
-                     point_values, rules_text, trial_metrics)
+from .claims import CLAIMS, PAPER_FIGURES, evaluate_claims, rules_text
 from .stats import format_ci, mean_ci
 from .summary import SETTLING_DEFINITION
 
@@ -29,15 +28,26 @@ MARK = {"holds": "**holds**", "partly": "**partly**", "does not hold": "**does n
 
 @dataclass
 class RosResult:
-    """The recorded ROS 2 run (one trial per algorithm) as the report uses it."""
+    """The recorded ROS 2 run (the study's trials, or ``--ros-trials`` of them, for each
+    algorithm) as the report uses it."""
     run: dict                       # run.json of the experiment
     command: list                   # the experiment's command line
     wall_time_s: float              # with start-up and recording
-    table: dict | None = None       # its episode table
-    points: dict = field(default_factory=dict)   # claim id -> point values (trial 0)
+    study: object = None            # analysis.ablation.Study read from its bags
+    equivalence: object = None      # analysis.bagstudy.Equivalence with the headless study
     figures: list = field(default_factory=list)  # [(path relative to OUT, what)]
-    equivalence: str = "not checked"
+    bag_bytes: dict = field(default_factory=dict)   # algorithm -> bytes of its bag
+    read_s: float = math.nan        # reading the bags into the study, seconds
+    analysis_s: float = math.nan    # its claims, figures and bag figures, seconds
     reused: str | None = None       # the directory of an earlier run, when reused
+
+    @property
+    def trials(self) -> int:
+        return self.study.n_trials if self.study is not None else 0
+
+    @property
+    def trials_per_tick(self) -> int:
+        return int(self.run.get("trials_per_tick", 1) or 1)
 
 
 @dataclass
@@ -53,38 +63,20 @@ class Reproduction:
     machine: str                    # platform, CPUs, CPU model
     versions: dict
     params: ModelParams
-    study: object                   # analysis.ablation.Study
+    study: object                   # analysis.ablation.Study the statistics come from:
+                                    # the bags' (ros.study) or, without ROS 2, the headless
     ablations: list                 # rows of analysis.ablation.run_ablations
     metrics: dict                   # study.metrics()
     claims: list                    # claims.evaluate_claims(metrics)
     figures: list                   # study figures [(path relative to OUT, what)]
     walls: dict                     # step -> seconds ("study", "ablations", "total", ...)
+    headless: object = None         # the headless Study (the reference), when not `study`
+    headless_claims: list = field(default_factory=list)   # its claims
     ros: RosResult | None = None
+    skip_ros: bool = False          # --skip-ros: no ROS 2 run asked for
     exploration: object = None      # analysis.explore.Exploration of the explore step
     explore_dir: str = "explore"    # its outputs, relative to OUT
     explore_design: str = ""        # its design file
-
-
-def ros_metrics(table: dict, runs: dict, params: ModelParams) -> dict:
-    """Claims metrics (incl. cells and movement from the recorded paths) of the ROS 2 run:
-    ``table`` its episode table, ``runs`` algorithm -> bag data."""
-    cells, disp, still = {}, {}, {}
-    for alg in ALGS:
-        run = runs.get(alg)
-        if run is None:
-            continue
-        n_train = run.train_episodes if run.train_episodes is not None else params.episodes
-        paths = [p for (t, e), p in sorted(run.paths.items()) if e < n_train]
-        cells[alg] = np.array([path_cells(paths)])
-        d, s = move_stats(paths)
-        disp[alg], still[alg] = np.array([d]), np.array([s])
-    return trial_metrics(table, explore=cells, extra={"displacement": disp, "still": still},
-                         max_iterations=params.max_iterations)
-
-
-def ros_points(table: dict, runs: dict, params: ModelParams) -> dict:
-    """Claim id -> the ROS 2 run's point values (its one trial)."""
-    return point_values(ros_metrics(table, runs, params))
 
 
 def claims_records(claims: list) -> list:
@@ -321,28 +313,86 @@ def explore_lines(exploration, explore_dir: str) -> list:
     return [("#" + line if line.startswith("## ") else line) for line in md[1:]]
 
 
-def equivalence_text(ros_table: dict, study_table: dict) -> str:
-    """Does the ROS 2 run equal the headless study's trial 0, episode by episode?"""
-    bad = []
-    for alg in ALGS:
-        r = ros_table["algorithm"] == alg
-        s = (study_table["algorithm"] == alg) & (study_table["trial"] == 0)
-        a = ros_table["iterations"][r][np.argsort(ros_table["episode"][r], kind="stable")]
-        b = study_table["iterations"][s][np.argsort(study_table["episode"][s], kind="stable")]
-        if a.shape != b.shape or not np.array_equal(a, b):
-            bad.append(alg)
-    if bad:
-        return f"the ROS 2 episodes differ from headless trial 0 for {', '.join(bad)}"
-    return ("every episode's iteration count of all four ROS 2 runs equals the headless "
-            "study's trial 0")
+def source_lines(rep: "Reproduction") -> list:
+    """Where the statistics come from, and the equivalence check, as report lines."""
+    ros, n = rep.ros, rep.study.n_trials
+    if ros is None or ros.study is None:
+        return [f"**Source of the statistics**: the headless study ({n} trials x 4 "
+                f"algorithms, `study/`){': no ROS 2 run (`--skip-ros`)' if rep.skip_ros else ''}"
+                f". The claims, figures and CIs below are the headless engine's.", ""]
+    eq = ros.equivalence
+    k = ros.trials_per_tick
+    bags = f"{ros.reused}/bags" if ros.reused else "ros/bags"
+    L = [f"**Source of the statistics**: the bags of the ROS 2 run (`{bags}/`, {n} trials "
+         f"x 4 algorithms through the ROS 2 graph, "
+         + (f"one trial-batched team per algorithm, K = {k} trials per tick"
+            if k > 1 else "one team per algorithm, the trials one after another")
+         + f"{', reused: not rerun by this report' if ros.reused else ''}); the claims table, "
+           f"figures and CIs below are computed from the episodes and paths read back from "
+           f"those bags. The headless engine reran the same trials as the check: "
+           f"**{eq.summary()}**."]
+    if not eq.equal:
+        L += ["", "> **The ROS 2 results are not the reference.** The headless engine is "
+              "(`study/`): every distributed run must equal it bit for bit, and this one "
+              "does not, so the verdicts below (from the bags) are not the reproduction's "
+              "result; the headless study's verdicts are in the last column of the claims "
+              "table. What differs:", ">"] + [f"> * {x}" for x in eq.lines()]
+    return L + [""]
+
+
+def _mb(n: float) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+def ros_lines(ros: RosResult, walls: dict) -> list:
+    """'Exactly what was run': the ROS 2 run, its bags and the equivalence check."""
+    per = ros.run.get("wall_time_per_algorithm_s", {})
+    t = ros.study.table
+    moves = {a: int(t["iterations"][t["algorithm"] == a].sum()) for a in ALGS}
+    k = ros.trials_per_tick
+    total = sum(ros.bag_bytes.values())
+    L = [f"* ROS 2 run: {ros.run.get('mode')}, {ros.trials} trials x 4 algorithms, "
+         + (f"one trial-batched team per algorithm (K = {k} trials per tick)" if k > 1 else
+            "K = 1 teams (one trial after another)") + "; "
+         + ", ".join(f"{a} {moves[a]} box moves in {per.get(a, math.nan):.0f} s" for a in ALGS)
+         + f"; {ros.wall_time_s:.0f} s in total with start-up and recording"
+         + (f" (reused from `{ros.reused}`, not rerun by this report)" if ros.reused else "")
+         + ".",
+         f"* ROS 2 command: `{' '.join(shlex.quote(c) for c in ros.command)}`",
+         f"* Bags: {_mb(total)} in total (" + ", ".join(
+             f"{a} {_mb(b)}" for a, b in ros.bag_bytes.items()) + "; MCAP, zstd chunks); "
+         f"read into the episode table and path statistics in {ros.read_s:.1f} s, claims, "
+         f"figures and bag figures from them in {ros.analysis_s:.1f} s.",
+         f"* Equivalence with the headless engine: {ros.equivalence.summary()} "
+         f"(`equivalence.json`)."]
+    return L
+
+
+def timing_lines(walls: dict, ros) -> list:
+    """The wall times of the report's steps (seconds, this machine)."""
+    names = (("ros", "ROS 2 run"), ("study", "headless study"),
+             ("bags", "reading and analysing the bags"), ("ablations", "ablations"),
+             ("explore", "explore"), ("figures", "figures and report"))
+    parts = [f"{label} {walls[k]:.0f} s" for k, label in names if k in walls]
+    return [f"* Wall time of this report: {walls['total']:.0f} s"
+            + (f" ({walls['reproduce']:.0f} s for scripts/reproduce including set-up)"
+               if walls.get("reproduce") else "")
+            + (f": {', '.join(parts)}" if parts else "") + "."]
 
 
 def report_markdown(rep: Reproduction) -> str:
     """The Markdown of ``report.md``."""
     L = []
     params, study, claims, ros = rep.params, rep.study, rep.claims, rep.ros
+    hs = rep.headless or study
     n = study.n_trials
     walls = rep.walls
+    from_bags = ros is not None and ros.study is study
+    # the headless verdicts beside the bags' when they may differ (not equivalent, or
+    # fewer ROS 2 trials than the headless study)
+    hl = rep.headless
+    show_headless = from_bags and hl is not None and bool(rep.headless_claims) and (
+        not ros.equivalence.equal or hl.n_trials != n)
     w = rep.metrics["_windows"]
     diag_lines, notes = diagnostics(rep.metrics, dict(w, cap=params.max_iterations))
     counts = {v: sum(1 for c in claims if c["verdict"] == v) for v in
@@ -352,14 +402,16 @@ def report_markdown(rep: Reproduction) -> str:
           "Learning Algorithms for Multi-robot Box Pushing*: the paper's four algorithms "
           "(single-agent, multi-agent with separate Q-tables, with a shared Q-table, "
           "cooperative with frequent updates) on the paper's task, " +
-          ("through the ROS 2 graph (one trial, as in the paper) and " if ros else "") +
-          f"headless over {n} trials with 95% confidence intervals, plus an ablation of every "
-          "modelling choice the paper leaves open.", "",
+          (f"{n} trials through the ROS 2 graph, recorded, with 95% confidence intervals "
+           f"computed from the bags and the headless engine rerunning the same trials as the "
+           f"check of equivalence, " if from_bags else
+           f"headless over {n} trials with 95% confidence intervals, ") +
+          "plus an ablation of every modelling choice the paper leaves open.", "",
           f"**Verdicts** ({rep.mode} run, {params.episodes} episodes, cap "
           f"{params.max_iterations}, {n} trials): " +
           ", ".join(f"{k} {v}" for k, v in counts.items() if v) + ". "
           "Nothing was tuned: the paper's parameters and our documented defaults "
-          "(docs/MODEL.md), with the numbers as they came out.", ""]
+          "(docs/MODEL.md), with the numbers as they came out.", ""] + source_lines(rep)
     readings = reading_verdicts(rep.ablations, rep.exploration)
     where = where_claims_hold(claims, readings, rep.exploration)
     L += ["**Where each claim holds**: " + "; ".join(f"claim {cid} {where[cid]}"
@@ -368,22 +420,26 @@ def report_markdown(rep: Reproduction) -> str:
         L += ["> This is a `--quick` smoke run (few episodes, trials and ablation levels); its "
               "verdicts say nothing about the paper. The reference run is "
               "`docs/reference/report.md`.", ""]
+    source = "the ROS 2 bags" if from_bags else "the headless study"
     L += ["## The paper's claims", "",
-          f"Measured = the headless study, mean [95% CI] over {n} trials (per-trial values; "
-          f"differences paired by trial). ROS 2 run = the one recorded trial (seed "
-          f"{rep.seed}, trial 0), point values. Iterations are box moves. Under each reading = "
+          f"Measured = {source}, mean [95% CI] over {n} trials (per-trial values; "
+          f"differences paired by trial). Iterations are box moves. Under each reading = "
           f"the claim's verdict at each level of every reading that changes it, one reading "
-          f"changed at a time ({rep.ablation_trials}-trial studies: the ablation below, and "
-          f"the explore design's other parameters with the whole design's counts); the last "
-          f"column is the verdict under our defaults.", "",
-          "| # | claim (paper) | the paper's numbers | measured (study) | ROS 2 run, trial 0 | "
-          "conditions | verdict under each reading | verdict |",
-          "|---|---|---|---|---|---|---|---|"]
+          f"changed at a time ({rep.ablation_trials}-trial headless studies: the ablation "
+          f"below, and the explore design's other parameters with the whole design's counts); "
+          f"the last column is the verdict under our defaults"
+          + (f", from {source}; the column before it the headless study's "
+             f"({hl.n_trials} trials), the reference" if show_headless else "") + ".", "",
+          f"| # | claim (paper) | the paper's numbers | measured ({source}, {n} trials) | "
+          "conditions | verdict under each reading | "
+          + (f"headless study, {hl.n_trials} trials | " if show_headless else "") + "verdict |",
+          "|---|---|---|---|---|---|---|" + ("---|" if show_headless else "")]
+    h_verdict = {c["id"]: c["verdict"] for c in rep.headless_claims}
     for c in claims:
-        rv = ros.points.get(c["id"], "") if ros else "not run"
+        hv = f"{h_verdict.get(c['id'], 'n/a')} | " if show_headless else ""
         L.append(f"| {c['id']} | {c['claim']} ({c['source']}) | {PAPER_FIGURES[c['id']]} | "
-                 f"{c['measured']} | {rv} | {_cond_text(c['conditions'])} | "
-                 f"{reading_cell(readings[c['id']])} | {MARK[c['verdict']]} |")
+                 f"{c['measured']} | {_cond_text(c['conditions'])} | "
+                 f"{reading_cell(readings[c['id']])} | {hv}{MARK[c['verdict']]} |")
     if rep.exploration is not None:
         L += ["", "### The closest reading beside the paper's figures", ""] + \
             closest_reading_lines(rep.exploration)
@@ -391,13 +447,16 @@ def report_markdown(rep: Reproduction) -> str:
          [f"* {SETTLING_DEFINITION}", ""]
     L += ["### Why: what the data shows", "",
           f"Per algorithm, mean [95% CI] over {n} trials (training episodes unless "
-          f"'greedy'; displacement and cells from the recorded poses):", ""] + diag_lines + [""]
+          f"'greedy'; displacement and cells from the {'recorded' if from_bags else 'simulated'} "
+          f"poses, states from the {'recorded last Q-table snapshot' if from_bags else 'final Q-table'} "
+          f"of each trial; {source}):", ""] + diag_lines + [""]
     L += [f"* {x}" for x in notes] + [""]
     if ros:
-        L += ["## Figures from the ROS 2 bags (paper Figs. 3-8, one trial)", ""]
+        L += ["## Figures from the ROS 2 bags (paper Figs. 3-8; paths of trial "
+              f"{min(ros.study.table['trial'].tolist()) if ros.study is not None else 0})", ""]
         for f, what in ros.figures:
             L += [f"**{what}** (`{f}`)", "", f"![{what}]({f})", ""]
-    L += ["## Figures from the study (mean and 95% CI)", ""]
+    L += [f"## Figures from {source} (mean and 95% CI over {n} trials)", ""]
     for f, what in rep.figures:
         L += [f"**{what}** (`{f}`)", "", f"![{what}]({f})", ""]
     L += ["## Ablation: which claims survive which choice", "",
@@ -424,11 +483,14 @@ def report_markdown(rep: Reproduction) -> str:
           f"; all values in `study/run.json`" + (" and `ros/run.json`" if ros else "") + ".",
           f"* Seeds: base seed {rep.seed}; trial k uses (layout_seed, learning_seed) = "
           f"`trial_seeds({rep.seed}, k)` (numpy SeedSequence({rep.seed}, spawn_key=(k,))), "
-          f"shared by all four algorithms; trial 0 = "
-          f"{study.seeds[0]}" + (", the trial of the ROS 2 run" if ros else "") + ".",
-          f"* Study: {n} trials x 4 algorithms, {study.env_steps} box moves, "
-          f"{walls['study']:.1f} s; ablations: {len(rep.ablations)} levels x "
-          f"{rep.ablation_trials} trials, {walls['ablations']:.1f} s."]
+          f"shared by all four algorithms (in the ROS 2 run and the headless study alike); "
+          f"trial 0 = {hs.seeds[0]}.",
+          f"* Headless study: {hs.n_trials} trials x 4 algorithms, {hs.env_steps} box moves, "
+          f"{walls['study']:.1f} s"
+          + (" (the statistics' source)" if not from_bags else
+             " (the check of equivalence and the reference)") +
+          f"; ablations: {len(rep.ablations)} levels x {rep.ablation_trials} trials, "
+          f"{walls['ablations']:.1f} s."]
     if rep.exploration is not None:
         ex = rep.exploration
         L += [f"* Explore: {len(ex.configs)} configurations x {ex.n_trials} trials "
@@ -440,34 +502,29 @@ def report_markdown(rep: Reproduction) -> str:
               f"{params.max_iterations} --out {rep.out}/{rep.explore_dir}` reruns it (from its "
               f"cache)."]
     if ros:
-        per = ros.run.get("wall_time_per_algorithm_s", {})
-        moves = {a: int(ros.table["iterations"][ros.table["algorithm"] == a].sum())
-                 for a in ALGS}
-        L += [f"* ROS 2 run: {ros.run.get('mode')}, "
-              + ", ".join(f"{a} {moves[a]} box moves in {per.get(a, math.nan):.0f} s" for a in ALGS)
-              + f"; {ros.wall_time_s:.0f} s in total with start-up and recording. "
-              f"Equivalence with the headless engine: {ros.equivalence}."
-              + (f" (Reused from `{ros.reused}`, not rerun by this report.)"
-                 if ros.reused else ""),
-              f"* ROS 2 command: `{' '.join(shlex.quote(c) for c in ros.command)}`"]
-    L += [f"* Wall time of this report: {walls['total']:.0f} s"
-          + (f" ({walls['reproduce']:.0f} s for scripts/reproduce including set-up)"
-             if walls.get("reproduce") else ""), "",
+        L += ros_lines(ros, walls)
+    L += timing_lines(walls, ros) + ["",
+          
           "Rerun:", "", "```",
           f"scripts/reproduce{' --quick' if rep.mode == 'quick' else ''}",
-          f"python -m boxpush_ros train --algorithm all --trials {n} --seed {rep.seed} "
-          f"--episodes {params.episodes} --max-iterations {params.max_iterations}"
-          f"   # the study's episode table",
-          f"python -m boxpush_ros analyze {rep.out}/ros --out {rep.out}/ros_analysis"
+          f"python -m boxpush_ros train --algorithm all --trials {hs.n_trials} --seed "
+          f"{rep.seed} --episodes {params.episodes} --max-iterations {params.max_iterations}"
+          f"   # the headless study's episode table",
+          f"python -m boxpush_ros analyze {(ros.reused if ros and ros.reused else rep.out + '/ros')}"
+          f" --out {rep.out}/ros_analysis"
           f"   # bag figures", "```", "",
           "## Files", "",
-          "* `study/episodes.csv`, `study/run.json`, `study/claims.json` -- the study;",
+          "* `study/episodes.csv`, `study/run.json`, `study/claims.json` -- the headless "
+          "study and its claims;" + (" `claims.json` -- the claims of the report (from the "
+                                    "bags)" if from_bags else ""),
           "* `ablations.json` -- every ablation level's verdicts and numbers;"]
     if rep.exploration is not None:
         L += [f"* `{rep.explore_dir}/` -- the explore map (explore.csv, explore.md, explore.png, "
               f"explore_run.json, cache/);"]
     if ros:
         L += ["* `ros/bags/<algorithm>/` (MCAP), `ros/episodes.csv`, `ros/run.json`, `ros/logs/` "
-              "-- the ROS 2 run; `ros_analysis/` -- its figures, summary.md and summary.csv."]
+              "-- the ROS 2 run; `equivalence.json` -- its episode-by-episode comparison "
+              "with the headless study; `ros_analysis/` -- its bag figures, summary.md and "
+              "summary.csv."]
     L.append("")
     return "\n".join(L)

@@ -229,16 +229,19 @@ class Analysis:
 
 
 def run_analysis(inputs: list, out: str, *, force: bool = False, max_iterations=None,
-                 box_every: int = 10) -> Analysis:
+                 box_every: int = 10, sources: list | None = None) -> Analysis:
     """Read and check every input, then write the figures, summary.csv and summary.md to
-    ``out``; return the values they came from."""
+    ``out``; return the values they came from.  ``sources``: inputs already read
+    (:func:`load_sources`), analysed besides ``inputs``."""
     if box_every < 1:
         raise CliError(f"--box-every must be >= 1, got {box_every}")
     if max_iterations is not None and max_iterations < 1:
         raise CliError(f"--max-iterations must be >= 1, got {max_iterations}")
     check_out(out, force)
     notes = []
-    sources = load_sources(inputs, notes)
+    sources = list(sources or []) + (load_sources(inputs, notes) if inputs else [])
+    if not sources:
+        raise CliError("nothing to analyze")
     table = merge_tables([s.table for s in sources])
     caps = max_iterations_of(sources, max_iterations, notes)
 

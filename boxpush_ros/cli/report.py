@@ -1,22 +1,30 @@
-"""``report``: the main job -- the paper's comparison over ROS 2, the statistical study, the
-ablation of our choices, and ``report.md`` with the claims table.  ``scripts/reproduce``
-runs it.
+"""``report``: the main job -- the paper's comparison over ROS 2, its statistics from the
+bags, the headless engine's check of equivalence, the ablation of our choices, and
+``report.md`` with the claims table.  ``scripts/reproduce`` runs it.
 
     python -m boxpush_ros report                    # -> runs/<UTC timestamp>/report.md
     python -m boxpush_ros report --quick --out /tmp/r
 
 1. The paper's protocol (80 episodes, cap 2000, config/paper.yaml values) for all four
-   algorithms through the ROS 2 graph (``experiment --record``: world_sim + one learner
-   process per robot), one trial, seed 0 -- one bag per algorithm in OUT/ros/bags/.
-2. The statistical study, headless: ``--trials`` trials of base seed ``--seed`` (each
-   trial's layout and learning seed shared by all four algorithms).
-3. Ablations: every *our choice* that could change a conclusion, each level a
-   ``--ablation-trials`` study (:data:`analysis.ablation.ABLATIONS`).
+   algorithms through the ROS 2 graph, recorded (``experiment --trials N --batch
+   --record``: one trial-batched team per algorithm, world_sim + one learner process per
+   robot, K = N trials per tick), N = ``--ros-trials`` (default: the study's ``--trials``)
+   -- one bag per algorithm in OUT/ros/bags/.  ``--ros-dir`` reuses an earlier run,
+   ``--skip-ros`` runs none.
+2. The headless study of ``--trials`` trials of base seed ``--seed`` (each trial's layout
+   and learning seed shared by all four algorithms): the reference.
+3. The bags read back (:func:`analysis.bagdata.load_bag`) into a Study
+   (:func:`analysis.bagstudy.study_from_bags`) and compared with the headless study
+   episode by episode (:func:`analysis.bagstudy.compare_studies`).  The claims, figures
+   and CIs of the report come from the bags' Study (the headless study's with
+   ``--skip-ros``), by the functions the headless study uses.
+4. Ablations: every *our choice* that could change a conclusion, each level a
+   ``--ablation-trials`` headless study (:data:`analysis.ablation.ABLATIONS`).
    Explore: the claims over a factorial design of readings (``--ablation-trials`` trials
    per configuration; the reduced design config/explore_reduced.yaml, or
    ``--explore-full``: config/explore.yaml), in OUT/explore/ (:mod:`analysis.explore`).
-4. Figures (paper Figs. 3-8 from the bags; mean + 95% CI from the study), claims
-   (:mod:`analysis.claims`), and OUT/report.md.
+5. Figures (paper Figs. 3-8 from the bags; mean + 95% CI from the statistics' study),
+   claims (:mod:`analysis.claims`), and OUT/report.md.
 """
 
 from __future__ import annotations
@@ -49,16 +57,23 @@ def build_parser() -> Parser:
     p.add_argument("--episodes", type=int, help="training episodes (default 80; quick 10)")
     p.add_argument("--max-iterations", type=int, help="iteration cap (default 2000; quick 500)")
     add_trials_argument(p, None, "trials of the study (default 30; quick 5)")
+    p.add_argument("--ros-trials", type=int, metavar="N",
+                   help="trials through ROS 2 (default: --trials; at most --trials): the "
+                        "report's statistics come from their bags")
+    p.add_argument("--ros-unbatched", action="store_true",
+                   help="run the ROS 2 trials one after another in K = 1 teams instead of one "
+                        "trial-batched team per algorithm (slow: for comparison)")
     p.add_argument("--ablation-trials", type=int, help="trials per ablation level (default 30; "
                    "quick 5)")
     p.add_argument("--ablation-levels", choices=("all", "first"),
                    help="all levels, or only the first non-default one (default all; quick first)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--skip-ros", action="store_true",
-                   help="no ROS 2 run (the report then has no bag figures)")
+                   help="no ROS 2 run: the statistics come from the headless study (and the "
+                        "report says so; no bag figures)")
     p.add_argument("--ros-dir", metavar="DIR",
                    help="use an earlier `experiment --record --out DIR` run instead of running "
-                        "ROS 2 again (its episodes/cap must match)")
+                        "ROS 2 again (its episodes/cap must match; its bags are read)")
     p.add_argument("--explore-full", action="store_true",
                    help="explore the full default design (config/explore.yaml) instead of the "
                         "reduced one (config/explore_reduced.yaml)")
@@ -76,50 +91,86 @@ def log(msg: str) -> None:
 
 # -- 1. the ROS 2 run -------------------------------------------------------------------
 
-def run_ros(out: str, params, seed: int, timeout: float):
-    """The paper's protocol through ROS 2, recorded: an :class:`analysis.report.RosResult`."""
+def run_ros(out: str, params, trials: int, seed: int, timeout: float, batch: bool):
+    """The paper's protocol through ROS 2, recorded: an :class:`analysis.report.RosResult`
+    (its bags not read yet: :func:`read_ros`)."""
     from ..analysis.report import RosResult
     from .experiment import run_experiment
     from .train import prepare_out_dir
 
+    batch = batch and trials > 1
     argv = ["--algorithm", "all", "--episodes", str(params.episodes), "--max-iterations",
-            str(params.max_iterations), "--trials", "1", "--seed", str(seed), "--record",
-            "--timeout", str(timeout), "--out", out]
-    log(f"step 1/4: the paper's protocol through ROS 2 ({params.episodes} episodes, cap "
-        f"{params.max_iterations}, seed {seed}, all four algorithms one after another, recorded)")
+            str(params.max_iterations), "--trials", str(trials), "--seed", str(seed),
+            *(["--batch"] if batch else []), "--record", "--timeout", str(timeout),
+            "--out", out]
+    log(f"step 1/5: the paper's protocol through ROS 2 ({params.episodes} episodes, cap "
+        f"{params.max_iterations}, {trials} trial(s) of seed {seed}, "
+        + (f"one trial-batched team per algorithm, K = {trials}" if batch else
+           "K = 1 teams, trial after trial") + ", the four algorithms one after another, "
+        "recorded)")
     log("  $ " + " ".join(shlex.quote(c) for c in ["python", "-m", "boxpush_ros",
                                                     "experiment", *argv]))
     t0 = time.monotonic()
-    result = run_experiment(params, list(ALGS), 1, seed, out=prepare_out_dir(out, False),
+    result = run_experiment(params, list(ALGS), trials, seed, out=prepare_out_dir(out, False),
                             record=True, timeout=timeout, command=["experiment", *argv],
-                            log=lambda line: log(f"ros2 {line}"),
+                            log=lambda line: log(f"ros2 {line}"), batch=batch,
                             progress=lambda alg: Progress(f"[reproduce] ros2 {alg}",
                                                           unit="episodes"))
     wall = time.monotonic() - t0
     log(f"  ROS 2 run done in {wall:.0f} s")
     return RosResult(run=result.run_json, command=["python", "-m", "boxpush_ros", "experiment",
-                                                   *argv], wall_time_s=wall, table=result.table)
+                                                   *argv], wall_time_s=wall)
 
 
 def reuse_ros(ros_dir: str, params):
     """An earlier ``experiment --record --out ROS_DIR`` run (its episodes/cap must match)."""
     from ..analysis.report import RosResult
-    from ..results import read_episodes_csv
 
     try:
         with open(os.path.join(ros_dir, "run.json")) as f:
             run = json.load(f)
-        table = read_episodes_csv(os.path.join(ros_dir, "episodes.csv"))
     except (OSError, ValueError) as e:
         raise CliError(f"--ros-dir {ros_dir}: {e}") from None
-    pr = run.get("parameters", {})
+    pr = run.get("parameters", {}) if isinstance(run, dict) else {}
     if int(pr.get("episodes", -1)) != params.episodes or \
             int(pr.get("max_iterations", -1)) != params.max_iterations:
         raise CliError(f"--ros-dir {ros_dir}: episodes/max_iterations differ from this report")
-    log(f"step 1/4: reusing the ROS 2 run in {ros_dir}")
+    missing = [a for a in ALGS if not os.path.isdir(os.path.join(ros_dir, "bags", a))]
+    if missing:
+        raise CliError(f"--ros-dir {ros_dir}: no bag for {', '.join(missing)} in "
+                       f"{os.path.join(ros_dir, 'bags')} (run `experiment --record`)")
     return RosResult(run=run, command=["python", "-m", "boxpush_ros", *run.get("command", [])],
-                     wall_time_s=float(run.get("wall_time_s", math.nan)), table=table,
-                     reused=ros_dir)
+                     wall_time_s=float(run.get("wall_time_s", math.nan)), reused=ros_dir)
+
+
+def read_ros(ros, ros_dir: str, params, seed: int, max_trials: int):
+    """Read the run's bags (one per algorithm) into ``ros.study``; the bags' sizes.
+    Returns the loaded :class:`cli.analyze.Source` list (for the bag figures)."""
+    from ..analysis.bagstudy import study_from_bags
+    from .analyze import load_sources
+
+    t0 = time.monotonic()
+    notes = []
+    sources = load_sources([os.path.join(ros_dir, "bags", a) for a in ALGS], notes)
+    runs = {s.run.algorithm: s.run for s in sources}
+    missing = [a for a in ALGS if a not in runs]
+    if missing:
+        raise CliError(f"{ros_dir}: the bags hold no {', '.join(missing)} run")
+    ros.study = study_from_bags(runs, params, seed)
+    ros.read_s = time.monotonic() - t0
+    if ros.study.n_trials > max_trials:
+        raise CliError(f"{ros_dir}: its bags hold {ros.study.n_trials} trials, more than the "
+                       f"headless study's --trials {max_trials}")
+    for a in ALGS:
+        d = os.path.join(ros_dir, "bags", a)
+        ros.bag_bytes[a] = sum(os.path.getsize(os.path.join(d, f)) for f in os.listdir(d)
+                               if os.path.isfile(os.path.join(d, f)))
+    for n in notes:
+        log(f"  note: {n}")
+    log(f"  bags read: {ros.study.n_trials} trial(s) x 4 algorithms, "
+        f"{len(ros.study.table['episode'])} episodes, "
+        f"{sum(ros.bag_bytes.values()) / 1e6:.1f} MB in {ros.read_s:.1f} s")
+    return sources
 
 
 # -- what was run ---------------------------------------------------------------------
@@ -156,9 +207,15 @@ def report(argv=None) -> int:
     episodes = positive_argument(args.episodes, "--episodes", 10 if q else 80)
     cap = positive_argument(args.max_iterations, "--max-iterations", 500 if q else 2000)
     trials = positive_argument(args.trials, "--trials", 5 if q else 30)
+    ros_trials = positive_argument(args.ros_trials, "--ros-trials", trials)
     ab_trials = positive_argument(args.ablation_trials, "--ablation-trials", 5 if q else 30)
     levels = args.ablation_levels or ("first" if q else "all")
     seed_argument(args.seed)
+    if ros_trials > trials:
+        raise CliError(f"--ros-trials ({ros_trials}) must be at most --trials ({trials}): the "
+                       f"headless study reruns the ROS 2 trials as the check")
+    if args.skip_ros and (args.ros_dir or args.ros_trials is not None):
+        raise CliError("--skip-ros runs no ROS 2: drop --ros-dir / --ros-trials")
     if not (args.ros_timeout > 0):
         raise CliError(f"--ros-timeout must be > 0, got {args.ros_timeout}")
     if args.ros_dir:
@@ -181,9 +238,9 @@ def report(argv=None) -> int:
 
     from ..analysis import figures as F
     from ..analysis.ablation import ABLATIONS, run_ablations, run_study
+    from ..analysis.bagstudy import compare_studies
     from ..analysis.claims import evaluate_claims
-    from ..analysis.report import (Reproduction, ablation_records, claims_records,
-                                   equivalence_text, report_markdown, ros_points)
+    from ..analysis.report import Reproduction, ablation_records, claims_records, report_markdown
     from ..results import versions, write_episodes_csv, write_run_json, write_text
 
     from ..analysis import explore as X
@@ -198,10 +255,15 @@ def report(argv=None) -> int:
     walls = {}
     ros_dir = args.ros_dir or os.path.join(out, "ros")
     if not args.ros_dir and not args.skip_ros:
-        ros = run_ros(ros_dir, params, args.seed, args.ros_timeout)
+        ros = run_ros(ros_dir, params, ros_trials, args.seed, args.ros_timeout,
+                      batch=not args.ros_unbatched)
         walls["ros"] = ros.wall_time_s
+    elif ros is not None:
+        log(f"step 1/5: reusing the ROS 2 run in {ros_dir}")
+    else:
+        log("step 1/5: no ROS 2 run (--skip-ros): the statistics come from the headless study")
 
-    log(f"step 2/4: headless study, {trials} trials x 4 algorithms")
+    log(f"step 2/5: headless study, {trials} trials x 4 algorithms (the reference)")
     t0 = time.monotonic()
     with Progress("[reproduce]   study", unit="trials", delay=0.0) as progress:
         study = run_study(params, trials, args.seed, progress=progress)
@@ -213,8 +275,23 @@ def report(argv=None) -> int:
                    env_steps=study.env_steps, wall_time_s=walls["study"])
     log(f"  study done: {study.env_steps} box moves in {walls['study']:.1f} s")
 
+    main_study, sources = study, []
+    if ros is not None:
+        log(f"step 3/5: reading the bags of {ros_dir} and comparing them with the headless "
+            f"study episode by episode")
+        sources = read_ros(ros, ros_dir, params, args.seed, trials)
+        t0 = time.monotonic()
+        ros.equivalence = compare_studies(ros.study, study)
+        write_text(os.path.join(out, "equivalence.json"),
+                   json.dumps(equivalence_record(ros.equivalence), indent=2))
+        log(f"  equivalence: {ros.equivalence.summary()}")
+        for line in ros.equivalence.lines(5):
+            log(f"    {line}")
+        main_study = ros.study
+        ros.analysis_s = time.monotonic() - t0
+
     n_levels = sum(len(l) if levels == "all" else 2 for _p, _w, l in ABLATIONS)
-    log(f"step 3/4: ablations, {n_levels} levels x {ab_trials} trials")
+    log(f"step 4/5: ablations, {n_levels} levels x {ab_trials} trials (headless)")
     t0 = time.monotonic()
     ab = run_ablations(params, ab_trials, args.seed, ABLATIONS,
                        baseline=study if ab_trials == trials else None,
@@ -222,8 +299,8 @@ def report(argv=None) -> int:
     walls["ablations"] = time.monotonic() - t0
 
     n_cfg = len(X.configurations(design))
-    log(f"step 3/4: explore {os.path.relpath(design_path)}, {n_cfg} configurations x "
-        f"{ab_trials} trials")
+    log(f"step 4/5: explore {os.path.relpath(design_path)}, {n_cfg} configurations x "
+        f"{ab_trials} trials (headless)")
     t0 = time.monotonic()
     client, engine, threads = None, "in this process (no Dask)", None
     if args.explore_workers != 0:
@@ -245,16 +322,24 @@ def report(argv=None) -> int:
     log(f"  explore done: {exploration.record['units_run']} algorithm-studies in "
         f"{walls['explore']:.1f} s")
 
-    log("step 4/4: analysis, figures, report")
-    m = study.metrics()
+    log("step 5/5: claims, figures, report "
+        + ("(from the bags)" if ros is not None else "(from the headless study)"))
+    t0 = time.monotonic()
+    m = main_study.metrics()
     claims = evaluate_claims(m)
-    if ros:
+    headless_claims = evaluate_claims(study.metrics()) if main_study is not study else claims
+    if ros is not None:
         from .analyze import run_analysis
-        analysis = run_analysis([ros_dir], os.path.join(out, "ros_analysis"))
+        t1 = time.monotonic()
+        analysis = run_analysis([], os.path.join(out, "ros_analysis"), sources=sources)
         ros.figures = [(f"ros_analysis/{name}", what) for name, what in analysis.figures]
-        ros.points = ros_points(ros.table, analysis.bag_runs, params)
-        ros.equivalence = equivalence_text(ros.table, study.table)
-    study_figs = F.study_figures(os.path.join(out, "figures"), study, ab)
+        ros.analysis_s += time.monotonic() - t1
+    t1 = time.monotonic()
+    study_figs = F.study_figures(os.path.join(out, "figures"), main_study, ab)
+    if ros is not None:
+        ros.analysis_s += time.monotonic() - t1
+        walls["bags"] = ros.read_s + ros.analysis_s
+    walls["figures"] = time.monotonic() - t0
     walls["total"] = time.monotonic() - t_start
     t_rep = os.environ.get("BOXPUSH_REPRODUCE_T0")
     if t_rep:
@@ -270,19 +355,41 @@ def report(argv=None) -> int:
         commit=git_commit(os.path.dirname(os.path.dirname(os.path.dirname(
             os.path.abspath(__file__))))),
         command=cmd, machine=f"{platform.platform()}, {os.cpu_count()} CPU(s), {cpu_model()}",
-        versions=versions(), params=params, study=study, ablations=ab, metrics=m,
-        claims=claims, figures=study_figs, walls=walls, ros=ros, exploration=exploration,
+        versions=versions(), params=params, study=main_study, ablations=ab, metrics=m,
+        claims=claims, headless=study, headless_claims=headless_claims, figures=study_figs,
+        walls=walls, ros=ros, skip_ros=args.skip_ros, exploration=exploration,
         explore_design=os.path.relpath(design_path))
     write_text(os.path.join(out, "study", "claims.json"),
-               json.dumps(claims_records(claims), indent=2))
+               json.dumps(claims_records(headless_claims), indent=2))
+    write_text(os.path.join(out, "claims.json"), json.dumps(
+        {"source": "bags" if ros is not None else "headless",
+         "trials": main_study.n_trials, "claims": claims_records(claims)}, indent=2))
     write_text(os.path.join(out, "ablations.json"), json.dumps(ablation_records(ab), indent=2))
     write_text(os.path.join(out, "report.md"), report_markdown(rep))
     for c in claims:
         log(f"  claim {c['id']}: {c['verdict']}")
+    if ros is not None and not ros.equivalence.equal:
+        log("  warning: the ROS 2 run is NOT equivalent to the headless engine (see report.md)")
     log(f"report: {os.path.abspath(os.path.join(out, 'report.md'))} "
         f"({walls['total']:.0f} s)")
     print(os.path.join(out, "report.md"))
     return 0
+
+
+def equivalence_record(eq) -> dict:
+    """``equivalence.json``: the comparison of the bags with the headless study."""
+    from ..results import _json_safe
+    val = lambda x: _json_safe(x.item() if hasattr(x, "item") else x)
+    return {"equal": eq.equal, "summary": eq.summary(), "episodes_compared": eq.episodes,
+            "trials": eq.trials,
+            "differences": [{"algorithm": a, "trial": t, "episode": e,
+                             "columns": {c: {"ros": val(r), "headless": val(h)}
+                                         for c, (r, h) in cols.items()}}
+                            for a, t, e, cols in eq.differences],
+            "missing": [{"algorithm": a, "trial": t, "episode": e, "where": w}
+                        for a, t, e, w in eq.missing],
+            "statistics": [{"algorithm": a, "trial": t, "statistic": n, "ros": val(r),
+                            "headless": val(h)} for a, t, n, r, h in eq.stat_differences]}
 
 
 def main(argv=None) -> int:
