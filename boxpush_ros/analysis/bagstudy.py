@@ -68,7 +68,7 @@ def study_from_bags(runs: dict, params: ModelParams, base_seed: int = 0,
             per["cells"].append(c)
             per["displacement"].append(d)
             per["still"].append(s)
-            final = run.final_tables(k)
+            final = {r: q for (r, t), q in run.trial_q_tables.items() if t == k}
             # one table per table id (shared: the robots' replicas are one table)
             first_robot = {}
             for robot, tid in enumerate(spec.table_of_robot):
