@@ -292,6 +292,16 @@ def test_quick_reproduce_writes_the_report(quick_run):
         assert (out / f).is_file(), f
     for name in ("comparison.png", "all_paths.png", "path_single.png", "iterations_cooperative.png"):
         assert f"ros_analysis/{name}" in figs, name
+    # the statistics come from the bags of the ROS 2 run (the quick study's 5 trials), and
+    # the headless engine's rerun of them equals them episode by episode
+    assert "**Source of the statistics**: the bags of the ROS 2 run" in text
+    assert "| measured (the ROS 2 bags, 5 trials) |" in text
+    assert "**every episode equal: all 220 recorded episodes" in text, text[:3000]
+    import json
+    eq = json.loads((out / "equivalence.json").read_text())
+    assert eq["equal"] and eq["episodes_compared"] == 4 * 5 * 11
+    claims = json.loads((out / "claims.json").read_text())
+    assert claims["source"] == "bags" and claims["trials"] == 5
 
 
 @pytest.mark.ros

@@ -86,7 +86,9 @@ def parse_metadata_yaml(text: str, wrapped: bool = True) -> Dict[str, Any]:
     file (metadata record ``rosbag2``, ``serialized_metadata``)."""
     import yaml
 
-    doc = yaml.safe_load(text)
+    # libyaml's loader when PyYAML has it: the same documents, ~40x faster than the pure
+    # Python one (0.5 s for a team bag's 20 KB metadata.yaml)
+    doc = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
     info = doc["rosbag2_bagfile_information"] if wrapped else doc
     if not isinstance(info, dict):
         raise TypeError("rosbag2_bagfile_information is not a mapping")
