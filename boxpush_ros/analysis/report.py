@@ -368,16 +368,31 @@ def ros_lines(ros: RosResult, walls: dict) -> list:
     return L
 
 
-def timing_lines(walls: dict, ros) -> list:
-    """The wall times of the report's steps (seconds, this machine)."""
+# issue 13's targets for the default run (seconds): its ROS 2 part, reading and analysing
+# its bags, and scripts/reproduce with set-up
+TARGETS = {"ros": 300.0, "bags": 30.0, "reproduce": 600.0}
+
+
+def timing_lines(walls: dict, ros, default_run: bool = False) -> list:
+    """The wall times of the report's steps (seconds, this machine), and for the default
+    run each against its target."""
     names = (("ros", "ROS 2 run"), ("study", "headless study"),
              ("bags", "reading and analysing the bags"), ("ablations", "ablations"),
              ("explore", "explore"), ("figures", "figures and report"))
     parts = [f"{label} {walls[k]:.0f} s" for k, label in names if k in walls]
-    return [f"* Wall time of this report: {walls['total']:.0f} s"
-            + (f" ({walls['reproduce']:.0f} s for scripts/reproduce including set-up)"
-               if walls.get("reproduce") else "")
-            + (f": {', '.join(parts)}" if parts else "") + "."]
+    L = [f"* Wall time of this report: {walls['total']:.0f} s"
+         + (f" ({walls['reproduce']:.0f} s for scripts/reproduce including set-up)"
+            if walls.get("reproduce") else "")
+         + (f": {', '.join(parts)}" if parts else "") + "."]
+    if default_run:
+        label = {"ros": "ROS 2 part", "bags": "reading and analysing the bags",
+                 "reproduce": "scripts/reproduce including set-up"}
+        got = [f"{label[k]} {walls[k]:.0f} s <= {t:.0f} s: "
+               f"{'met' if walls[k] <= t else '**not met**'}"
+               for k, t in TARGETS.items() if k in walls]
+        if got:
+            L.append("* Targets of the default run (issue 13): " + "; ".join(got) + ".")
+    return L
 
 
 def report_markdown(rep: Reproduction) -> str:
@@ -503,7 +518,7 @@ def report_markdown(rep: Reproduction) -> str:
               f"cache)."]
     if ros:
         L += ros_lines(ros, walls)
-    L += timing_lines(walls, ros) + ["",
+    L += timing_lines(walls, ros, rep.mode == "default") + ["",
           
           "Rerun:", "", "```",
           f"scripts/reproduce{' --quick' if rep.mode == 'quick' else ''}",
