@@ -90,7 +90,7 @@ def main(argv=None) -> int:
         F.study_figures(os.path.join(out, "figures"), ros.study, [])
         times["study figures"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        run_analysis([], os.path.join(out, "ros_analysis"), sources=sources)
+        run_analysis([], os.path.join(out, "ros_analysis"), sources=sources, curves=False)
         times["bag figures (analyze)"] = time.perf_counter() - t0
         shutil.rmtree(out, ignore_errors=True)
         size = sum(ros.bag_bytes.values())

@@ -290,8 +290,10 @@ def test_quick_reproduce_writes_the_report(quick_run):
     assert len(figs) >= 10
     for f in figs:
         assert (out / f).is_file(), f
-    for name in ("comparison.png", "all_paths.png", "path_single.png", "iterations_cooperative.png"):
+    for name in ("all_paths.png", "path_single.png", "q_coverage_cooperative.png"):
         assert f"ros_analysis/{name}" in figs, name
+    for name in ("study_comparison.png", "study_iterations_cooperative.png"):
+        assert f"figures/{name}" in figs, name
     # the statistics come from the bags of the ROS 2 run (the quick study's 5 trials), and
     # the headless engine's rerun of them equals them episode by episode
     assert "**Source of the statistics**: the bags of the ROS 2 run" in text

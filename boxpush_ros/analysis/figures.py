@@ -409,12 +409,13 @@ def _reached(table, trial, episode):
 
 
 def run_figures(out: str, table: dict, caps: dict, runs: dict, box_every: int = 10,
-                notes: list | None = None) -> list:
+                notes: list | None = None, curves: bool = True) -> list:
     """Paper Figs. 3-8 of an episode table in ``out``: [(file name, what)].
 
     ``caps``: algorithm -> iteration cap; ``runs``: algorithm -> bag data
     (:class:`analysis.bagdata.BagRun` with paths) for the path and Q-table figures;
-    algorithms without one get a note in ``notes``."""
+    algorithms without one get a note in ``notes``.  ``curves=False`` leaves out the
+    iteration curves (Figs. 3b-7), e.g. when :func:`study_figures` draws them."""
     written = []
     notes = notes if notes is not None else []
 
@@ -423,13 +424,14 @@ def run_figures(out: str, table: dict, caps: dict, runs: dict, box_every: int = 
         written.append((name, what))
 
     algs = algorithms_in(table)
-    for alg in algs:
+    for alg in algs if curves else ():
         put(iterations_figure(table, alg, caps.get(alg)), f"iterations_{alg}.png",
             f"iterations per episode, {alg} (paper Figs. 3b-6b)")
     cap_values = {caps.get(a) for a in algs}
-    put(comparison_figure(table, algs, cap_values.pop() if len(cap_values) == 1 else None),
-        "comparison.png",
-        "mean iterations per episode, all algorithms (paper Fig. 7)")
+    if curves:
+        put(comparison_figure(table, algs, cap_values.pop() if len(cap_values) == 1 else None),
+            "comparison.png",
+            "mean iterations per episode, all algorithms (paper Fig. 7)")
     for alg in algs:
         if alg not in runs:
             notes.append(f"{alg}: path and Q-table figures skipped (no bag with step records; "

@@ -466,14 +466,14 @@ def report_markdown(rep: Reproduction) -> str:
           f"poses, states from the {'recorded last Q-table snapshot' if from_bags else 'final Q-table'} "
           f"of each trial; {source}):", ""] + diag_lines + [""]
     L += [f"* {x}" for x in notes] + [""]
-    if ros:
-        L += ["## Figures from the ROS 2 bags (paper Figs. 3-8; paths of trial "
-              f"{min(ros.study.table['trial'].tolist()) if ros.study is not None else 0})", ""]
-        for f, what in ros.figures:
-            L += [f"**{what}** (`{f}`)", "", f"![{what}]({f})", ""]
     L += [f"## Figures from {source} (mean and 95% CI over {n} trials)", ""]
     for f, what in rep.figures:
         L += [f"**{what}** (`{f}`)", "", f"![{what}]({f})", ""]
+    if ros:
+        L += ["## Paths and Q-tables from the ROS 2 bags (paper Figs. 3a-6a and 8; trial "
+              f"{min(ros.study.table['trial'].tolist()) if ros.study is not None else 0})", ""]
+        for f, what in ros.figures:
+            L += [f"**{what}** (`{f}`)", "", f"![{what}]({f})", ""]
     L += ["## Ablation: which claims survive which choice", "",
           f"Each level is a {rep.ablation_trials}-trial headless study (same seeds as the "
           f"main study), everything else at its default; verdicts by the rules above. "

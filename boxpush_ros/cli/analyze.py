@@ -229,10 +229,12 @@ class Analysis:
 
 
 def run_analysis(inputs: list, out: str, *, force: bool = False, max_iterations=None,
-                 box_every: int = 10, sources: list | None = None) -> Analysis:
+                 box_every: int = 10, sources: list | None = None,
+                 curves: bool = True) -> Analysis:
     """Read and check every input, then write the figures, summary.csv and summary.md to
     ``out``; return the values they came from.  ``sources``: inputs already read
-    (:func:`load_sources`), analysed besides ``inputs``."""
+    (:func:`load_sources`), analysed besides ``inputs``; ``curves=False``: no iteration
+    curves (:func:`analysis.figures.run_figures`)."""
     if box_every < 1:
         raise CliError(f"--box-every must be >= 1, got {box_every}")
     if max_iterations is not None and max_iterations < 1:
@@ -252,7 +254,7 @@ def run_analysis(inputs: list, out: str, *, force: bool = False, max_iterations=
     rows = summary_rows(table, caps)
     result = Analysis(sources, table, caps, rows, [], notes)
     os.makedirs(out, exist_ok=True)
-    result.figures = F.run_figures(out, table, caps, result.bag_runs, box_every, notes)
+    result.figures = F.run_figures(out, table, caps, result.bag_runs, box_every, notes, curves)
     write_summary_csv(os.path.join(out, "summary.csv"), rows)
     srcs = [f"{s.path} ({s.kind}: {', '.join(s.algorithms)}, "
             f"{len(set(s.table['trial'].tolist()))} trial(s), {len(s.table['episode'])} episodes)"

@@ -331,7 +331,9 @@ def report(argv=None) -> int:
     if ros is not None:
         from .analyze import run_analysis
         t1 = time.monotonic()
-        analysis = run_analysis([], os.path.join(out, "ros_analysis"), sources=sources)
+        # the iteration curves of the bags are the study figures (figures/study_*.png)
+        analysis = run_analysis([], os.path.join(out, "ros_analysis"), sources=sources,
+                                curves=False)
         ros.figures = [(f"ros_analysis/{name}", what) for name, what in analysis.figures]
         ros.analysis_s += time.monotonic() - t1
     t1 = time.monotonic()
