@@ -146,6 +146,9 @@ def decode_float64_matrix(blobs: List[bytes], width: int, groups=None) -> Tuple[
     ``data`` has exactly ``width`` values.  ``groups``: ``_decode_groups(blobs)``, if known."""
     fast, slow = groups if groups is not None else _decode_groups(blobs)
     n = len(blobs)
+    for idx, mat in fast:
+        if mat.shape == (n, width) and not slow:      # every message, in order: no copy
+            return np.ones(n, dtype=bool), mat
     keep = np.zeros(n, dtype=bool)
     full = np.empty((n, width))
     for idx, mat in fast:
@@ -303,13 +306,15 @@ def _load(path: str) -> BagRun:
     n_robots = len(content.robots) if content.robots else (len(q_tables) or 0)
     alg, source = _algorithm(content.custom, n_robots, steps, q_tables, q_headers, warnings, path)
     # episode table: the summaries, and completed episodes without one from the steps
-    table = _episode_table(summaries, steps, alg, warnings, path, params)
+    # the episodes' step rows, sorted once for the table and the paths
+    groups = _episode_groups(steps.rec) if steps is not None and steps.n else None
+    table = _episode_table(summaries, steps, alg, warnings, path, params, groups)
     train_eps = params.episodes if params is not None else None
     if train_eps is None and len(table["phase"]):
         ev = table["episode"][table["phase"] == "eval"]
         if ev.size:
             train_eps = int(ev.min())
-    paths = _paths(steps) if steps is not None else {}
+    paths = _paths(steps, groups) if steps is not None else {}
     obstacles, goal = _scene(content.scene_msgs, steps, warnings, path)
     if params is not None:
         _scene_from_params(params, table, paths, obstacles)
@@ -522,18 +527,26 @@ def _episode_groups(rec: np.ndarray):
     idx = np.flatnonzero(rec["done"] == 0)
     if not idx.size:
         return idx, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    live = rec[idx]
+    live = {f: rec[f][idx] for f in ("trial", "episode", "step", "tick")}
     keys, inverse = np.unique(np.column_stack([live["trial"], live["episode"]]), axis=0,
-                              return_inverse=True)
+                              return_inverse=True) if not _small_ints(live) else \
+        np.unique(_pair_key(live), return_inverse=True)
     inverse = inverse.ravel()
     last_start = np.full(len(keys), -np.inf)
     first = live["step"] == 0
     np.maximum.at(last_start, inverse[first], live["tick"][first])
     keep = live["tick"] >= last_start[inverse]
-    idx, live = idx[keep], live[keep]
-    order = np.lexsort((live["tick"], live["step"], live["episode"], live["trial"]))
-    idx, live = idx[order], live[order]
-    tr, ep, st = live["trial"], live["episode"], live["step"]
+    idx, inverse = idx[keep], inverse[keep]
+    live = {f: v[keep] for f, v in live.items()}
+    # sorted by (trial, episode, step, tick): a stable sort by (trial, episode) is that
+    # order when each episode's rows already come in (step, tick) order (log order does)
+    order = np.argsort(inverse, kind="stable")
+    st, tk, inv = live["step"][order], live["tick"][order], inverse[order]
+    same = inv[1:] == inv[:-1]
+    if not np.all(~same | (st[1:] > st[:-1]) | ((st[1:] == st[:-1]) & (tk[1:] >= tk[:-1]))):
+        order = np.lexsort((live["tick"], live["step"], live["episode"], live["trial"]))
+    idx = idx[order]
+    tr, ep, st = live["trial"][order], live["episode"][order], live["step"][order]
     dup = np.zeros(idx.size, dtype=bool)
     dup[1:] = (tr[1:] == tr[:-1]) & (ep[1:] == ep[:-1]) & (st[1:] == st[:-1])
     idx, tr, ep = idx[~dup], tr[~dup], ep[~dup]
@@ -544,10 +557,22 @@ def _episode_groups(rec: np.ndarray):
     return idx, starts, ends
 
 
-def _paths(steps: StepRecords) -> Dict[Tuple[int, int], np.ndarray]:
+def _small_ints(live: dict) -> bool:
+    """Trials and episodes are non-negative integers that fit one int64 key together."""
+    t, e = live["trial"], live["episode"]
+    return bool(t.size and t.min() >= 0 and e.min() >= 0 and t.max() < 2 ** 31
+                and e.max() < 2 ** 31 and np.all(t == np.floor(t)) and np.all(e == np.floor(e)))
+
+
+def _pair_key(live: dict) -> np.ndarray:
+    """One int64 per (trial, episode), ordered as the pairs."""
+    return live["trial"].astype(np.int64) * 2 ** 31 + live["episode"].astype(np.int64)
+
+
+def _paths(steps: StepRecords, groups=None) -> Dict[Tuple[int, int], np.ndarray]:
     if not steps.n:
         return {}
-    idx, starts, ends = _episode_groups(steps.rec)
+    idx, starts, ends = groups if groups is not None else _episode_groups(steps.rec)
     r = steps.rec[idx]
     xyphi = np.column_stack([r["x"], r["y"], 2.0 * np.arctan2(r["qz"], r["qw"])])
     return {(int(r["trial"][a]), int(r["episode"][a])): xyphi[a:b] for a, b in zip(starts, ends)}
@@ -577,10 +602,11 @@ def _rebuilt_summary(rec: np.ndarray, spec, seeds, per_round=False, turns=False)
     return tuple(values[f] for f in P.EPISODE_FIELDS)
 
 
-def _episode_table(summaries: np.ndarray, steps, alg, warnings, path, params=None) -> dict:
+def _episode_table(summaries: np.ndarray, steps, alg, warnings, path, params=None,
+                   groups=None) -> dict:
     rows = {(int(s["trial"]), int(s["episode"])): tuple(s) for s in summaries}
     if steps is not None and steps.n:
-        idx, starts, ends = _episode_groups(steps.rec)
+        idx, starts, ends = groups if groups is not None else _episode_groups(steps.rec)
         seeds = {int(s["trial"]): (s["layout_seed"], s["learning_seed"]) for s in summaries}
         spec = get_spec(alg) if alg in ALGORITHMS else None
         rebuilt = 0

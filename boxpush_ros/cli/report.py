@@ -7,8 +7,9 @@ bags, the headless engine's check of equivalence, the ablation of our choices, a
 
 1. The paper's protocol (80 episodes, cap 2000, config/paper.yaml values) for all four
    algorithms through the ROS 2 graph, recorded (``experiment --trials N --batch
-   --record``: one trial-batched team per algorithm, world_sim + one learner process per
-   robot, K = N trials per tick), N = ``--ros-trials`` (default: the study's ``--trials``)
+   --record --record-tables last``: one trial-batched team per algorithm, world_sim + one
+   learner process per robot, K = N trials per tick, each trial's final Q-tables in the
+   bag), N = ``--ros-trials`` (default: the study's ``--trials``)
    -- one bag per algorithm in OUT/ros/bags/.  ``--ros-dir`` reuses an earlier run,
    ``--skip-ros`` runs none.
 2. The headless study of ``--trials`` trials of base seed ``--seed`` (each trial's layout
@@ -101,7 +102,8 @@ def run_ros(out: str, params, trials: int, seed: int, timeout: float, batch: boo
     batch = batch and trials > 1
     argv = ["--algorithm", "all", "--episodes", str(params.episodes), "--max-iterations",
             str(params.max_iterations), "--trials", str(trials), "--seed", str(seed),
-            *(["--batch"] if batch else []), "--record", "--timeout", str(timeout),
+            "--batch" if batch else "--no-batch", "--record",
+            *(["--record-tables", "last"] if batch else []), "--timeout", str(timeout),
             "--out", out]
     log(f"step 1/5: the paper's protocol through ROS 2 ({params.episodes} episodes, cap "
         f"{params.max_iterations}, {trials} trial(s) of seed {seed}, "
@@ -114,6 +116,8 @@ def run_ros(out: str, params, trials: int, seed: int, timeout: float, batch: boo
     result = run_experiment(params, list(ALGS), trials, seed, out=prepare_out_dir(out, False),
                             record=True, timeout=timeout, command=["experiment", *argv],
                             log=lambda line: log(f"ros2 {line}"), batch=batch,
+                            # each trial's final snapshot (the states); not every episode's
+                            record_tables="last",
                             progress=lambda alg: Progress(f"[reproduce] ros2 {alg}",
                                                           unit="episodes"))
     wall = time.monotonic() - t0
