@@ -35,7 +35,7 @@ from . import qos
 from .handshake import announce_ready, endpoints_matched
 from .ros_params import NodeParam, output_file_parameter, read_config, team_parameters
 from .runner import spin_node
-from .status import DropReport
+from .status import DropReport, dropped_text
 
 DESCRIPTION = "One robot's Q-learning node (single, separate, shared or cooperative)."
 
@@ -152,23 +152,24 @@ class LearnerNode(Node):
         # Step records and peers' deltas arrive raw (CDR bytes) and are read with
         # team.cdr: an rclpy message object per delivery would cost more than the logic.
         self.world_subs = [self.create_subscription(
-            Float64MultiArray, P.STEP_TOPIC, self.on_step, qos.STEP_QOS, raw=True)]
+            Float64MultiArray, P.STEP_TOPIC, self.on_step, qos.STEP_READER_QOS, raw=True)]
         self.peer_subs = [self.create_subscription(
             Float64MultiArray, P.robot_topic(j, "q_delta"),
-            lambda data, j=j: self.on_delta(j, data), qos.STEP_QOS, raw=True) for j in self.peers]
+            lambda data, j=j: self.on_delta(j, data), qos.STEP_READER_QOS, raw=True)
+            for j in self.peers]
         # Peers' identities (their deltas count only with them), the world's hand-back of
         # this robot's episode-start snapshot after a restart (msg_docs/recovery.md).
         for j in self.peers:
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
-                                     lambda msg, j=j: self.on_progress(j, msg), qos.LATCHED_QOS)
+                                     lambda msg, j=j: self.on_progress(j, msg), qos.LATCHED_READER_QOS)
         self.restore_sub = self.create_subscription(
             Float64MultiArray, P.robot_topic(self.robot_id, "restore"),
-            lambda msg: self.on_table(self.robot_id, msg), qos.RESTORE_QOS)
+            lambda msg: self.on_table(self.robot_id, msg), qos.RESTORE_READER_QOS)
         # Its own last snapshot (a restart, while another publisher of it lives); a shared
         # replica also reads its peers' (to compare replicas).
         for j in ([self.robot_id] + (self.peers if self.core.shared else [])):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
-                                     lambda msg, j=j: self.on_table(j, msg), qos.LATCHED_QOS)
+                                     lambda msg, j=j: self.on_table(j, msg), qos.LATCHED_READER_QOS)
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
     def check_ready(self):
@@ -245,7 +246,9 @@ class LearnerNode(Node):
     def on_table(self, robot, msg):
         got = self.core.on_snapshot(msg.data)
         if got is None:
-            self.get_logger().warn(f"dropped a malformed Q-table from robot {robot}")
+            self.get_logger().warn(f"dropped a malformed Q-table on robot {robot}'s topic "
+                                   f"(dropped so far: {dropped_text(self.core.dropped)})",
+                                   throttle_duration_sec=5.0)
             return
         header, tables = got
         # A restarted learner continues from its own snapshot (the world's hand-back on

@@ -9,16 +9,11 @@ from __future__ import annotations
 import time
 
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
 from ..team import protocol as P
 from . import qos
 from .status import parse_status
-
-SNAPSHOT_READER_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST,
-                                 reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class TeamMonitor(Node):
@@ -32,15 +27,15 @@ class TeamMonitor(Node):
         self.table_counts = {i: 0 for i in range(n_robots)}   # snapshots received per robot
         self.dropped = 0
         self.status = {}        # node name -> (dropped-message counts, final) from /boxpush/status
-        self.create_subscription(String, P.STATUS_TOPIC, self.on_status, SNAPSHOT_READER_QOS)
+        self.create_subscription(String, P.STATUS_TOPIC, self.on_status, qos.LATCHED_READER_QOS)
         self.replayed = 0       # summaries that superseded an earlier one (recovery)
         self._index = {}        # (trial, episode) -> position in episodes
         self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
-                                 qos.EPISODE_QOS)
+                                 qos.EPISODE_READER_QOS)
         for i in range(n_robots):
-            # depth 100 (the writers keep 1): every episode's snapshot is counted
+            # a deep history (the writers keep 1): every episode's snapshot is counted
             self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
-                                     lambda msg, i=i: self.on_table(i, msg), SNAPSHOT_READER_QOS)
+                                     lambda msg, i=i: self.on_table(i, msg), qos.LATCHED_READER_QOS)
 
     def on_episode(self, msg):
         try:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import array
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 
 from geometry_msgs.msg import PoseStamped, TwistStamped
@@ -131,7 +131,10 @@ class WorldSimNode(Node):
         self.restarted = set()      # robots restarted whose replay waits for their readers
         self.handed_back = {}       # robot -> snapshot bytes sent on its restore topic
         self.rejoining = False      # in a replayed or resumed episode (fast re-sends)
-        self.last_step_data = None
+        # the last step records, re-sent in order when the world waits: a learner that
+        # lost the record of a tick in which it did not act waits for it, and only an
+        # acting robot's answer would tell the world (msg_docs/recovery.md)
+        self.recent_steps = deque(maxlen=2 * self.n_robots + 2)
         self._create_publishers()
         self._create_subscriptions()
         self.bag = None
@@ -161,16 +164,16 @@ class WorldSimNode(Node):
         for i in range(self.n_robots):
             # raw: the command's four fields are read from its CDR bytes (team.cdr)
             self.create_subscription(TwistStamped, P.robot_topic(i, "cmd"),
-                                     lambda data, i=i: self.on_cmd(i, data), qos.STEP_QOS,
+                                     lambda data, i=i: self.on_cmd(i, data), qos.STEP_READER_QOS,
                                      raw=True)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
-                                     lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
+                                     lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_READER_QOS)
             self.create_subscription(Float64MultiArray, P.robot_topic(i, "progress"),
                                      lambda data, i=i: self.on_progress(i, data),
-                                     qos.LATCHED_QOS, raw=True)
+                                     qos.LATCHED_READER_QOS, raw=True)
             self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
                                      lambda data, i=i: self.on_table(i, data),
-                                     qos.LATCHED_QOS, raw=True)
+                                     qos.LATCHED_READER_QOS, raw=True)
 
     # --- callbacks ----------------------------------------------------------------
     def on_ready(self, robot: int, msg: Header):
@@ -238,6 +241,7 @@ class WorldSimNode(Node):
                                f"{target[0]} episode {target[1]} from its start")
         self.world.rewind_to(*target, self.world.tick + 1)   # a fresh stamp
         self.rejoining = True
+        self.recent_steps.clear()           # the abandoned attempt's records
         self.publish_observation(self.world.observation())
 
     def try_start(self):
@@ -322,9 +326,12 @@ class WorldSimNode(Node):
         self.resend(missing)
 
     def resend(self, missing):
-        """Lost messages never deadlock: the learners answer a re-sent step record by
-        sending their command and recent deltas again (idempotent by stamp)."""
-        self.step_pub.publish(self.last_step_data)
+        """Lost messages never deadlock: the last step records again, in order (a learner
+        takes a lost one, drops the others as duplicate or stale), and the learners answer
+        the newest by sending their commands and recent deltas again (idempotent by
+        stamp)."""
+        for data in self.recent_steps:
+            self.step_pub.publish(data)
         for robot in missing:       # a restarted learner may still wait for its snapshot
             if robot in self.handed_back:
                 self.restore_pubs[robot].publish(self.handed_back[robot])
@@ -387,7 +394,7 @@ class WorldSimNode(Node):
         # The step record first: it is what the learners wait for.
         data = self.step_encoder.encode(P.pack_step(o.step, o.ranges))
         self.step_pub.publish(data)
-        self.last_step_data = data
+        self.recent_steps.append(data)
         self._record(P.STEP_TOPIC, data)
         self.last_publish = time.monotonic()
         sec, nsec = P.split_stamp(o.stamp_ns)
@@ -410,7 +417,8 @@ class WorldSimNode(Node):
         topics = {**P.team_topics(self.n_robots), P.TF_TOPIC: ("tf2_msgs/msg/TFMessage",
                                                                 "STEP_QOS")}
         # (q_table: on_table records it)
-        deltas = {P.robot_topic(i, "q_delta"): qos.STEP_QOS for i in range(self.n_robots)}
+        deltas = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS
+                  for i in range(self.n_robots)}
         self.bag = open_world_bag(self, path, metadata, topics, deltas, self._record)
         self.tables_recorded = {}
 

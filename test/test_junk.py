@@ -1,0 +1,51 @@
+"""Integrity against other participants (issue 9 s3, msg_docs/recovery.md "Junk traffic"):
+a burst of 1,000 junk messages per second on every team topic for 10 s, from another
+process in the team's domain, during a cooperative team run of separate processes.
+No real message is lost and no result changes: the episodes and final Q-tables equal
+the headless engine's."""
+
+import glob
+import re
+import sys
+
+import pytest
+
+from boxpush_ros.core.params import ModelParams
+from boxpush_ros.nodes.launch import run_team_processes
+from test_ros_team import assert_matches_engine
+
+# long enough that the burst ends while the team still runs
+RUN = ModelParams().with_overrides(dict(episodes=30, max_iterations=250))
+
+
+class BurstEnd:
+    """Episodes the monitor had when the junk process exited (it is the extra command)."""
+
+    def __init__(self):
+        self.episodes = None
+
+    def __call__(self, team, monitor):
+        if self.episodes is None and team.procs[3].poll() is not None:
+            self.episodes = len(monitor.episodes)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_junk_burst_on_every_topic_changes_nothing(tmp_path):
+    end = BurstEnd()
+    junk = [sys.executable, "-m", "boxpush_ros.testing.junk", "--robots", "3", "--rate", "1000",
+            "--seconds", "10"]
+    run = run_team_processes(RUN, "cooperative", trials=1, timeout=600, log_dir=str(tmp_path),
+                             extra_commands=[junk], fault=end)
+    assert_matches_engine(run, RUN, "cooperative", 1)
+    (log,) = [p for p in glob.glob(str(tmp_path / "*_3.log")) if "junk:" in open(p).read()]
+    line = [ln for ln in open(log).read().splitlines() if ln.startswith("junk:")][0]
+    print(line)
+    n = int(re.match(r"junk: from tick \d+, (\d+) to", line).group(1))
+    assert n == 10000 and "world was done" not in line, line
+    assert end.episodes is not None and end.episodes < 30 + 1, "the burst outlasted the run"
+    dropped = run.dropped
+    assert dropped["world_sim"].get("foreign", 0) > 1000
+    assert all(dropped[f"learner_{i}"].get("foreign", 0) > 1000 for i in range(3)), dropped
+    assert all(dropped[f"learner_{i}"].get("malformed", 0) > 1000 for i in range(3)), dropped
