@@ -19,7 +19,7 @@ import yaml
 
 from boxpush_ros.core.params import ModelParams
 from boxpush_ros.nodes.launch import Team, run_team_processes, team_commands
-from boxpush_ros.team.learner import LearnerCore, introduce
+from boxpush_ros.team.learner import LearnerCore, introduce, snapshot_gap
 from boxpush_ros.team.loopback import Loopback
 from boxpush_ros.team.world_sim import WorldSim
 from test_ros_team import assert_matches_engine
@@ -70,22 +70,43 @@ class CrashingLoopback(Loopback):
             kept = self.kept.get(k)
             target = (w.first_trial, 0) if kept is None else \
                 w.episode_after(int(kept.header["trial"]), int(kept.header["episode"]))
+            gap = snapshot_gap(w.params, w.algorithm, target[1])
+            if gap:     # the world stops with this reason (nodes/world_sim.py)
+                raise Refused(gap)
             if kept is not None:
                 fresh.restore(kept.header, kept.tables[0])
             w.rewind_to(*target, w.tick + 1)
         self.publish_observation(self.world.observation())
 
 
-@pytest.mark.parametrize("algorithm", ["shared", "cooperative"])
+class Refused(Exception):
+    """A restarted learner cannot rejoin exactly (``snapshot_gap``)."""
+
+
+READINGS = {"shared": {}, "cooperative": {}, "own_pair": {"coop_pool": "own_pair"},
+            "no_reset": {"coop_reset_each_episode": False}}
+
+
+@pytest.mark.parametrize("reading", list(READINGS))
 @pytest.mark.parametrize("victim, at", [(2, 100), (0, 251), (1, 252), (None, 252), (None, 600)])
-def test_in_memory_crash_and_replay_equal_the_engine(algorithm, victim, at):
+def test_in_memory_crash_and_replay_equal_the_engine(reading, victim, at):
     """The recovery rules alone: any crash tick (mid-episode, at the boundary), any
-    member, interleaved delivery; the run equals the engine's."""
+    member, interleaved delivery; the run equals the engine's.  Under the readings whose
+    learners carry more than a snapshot from episode to episode (own_pair, no per-episode
+    reset), a learner restarted in a trial's later episode is refused with the reason;
+    everything else recovers exactly."""
     from boxpush_ros.core.trials import run_comparison
-    team = CrashingLoopback(SHORT, algorithm, victim, at, interleave=random.Random(at))
-    world, learners, finals = team.run()
+    algorithm = "shared" if reading == "shared" else "cooperative"
+    params = SHORT.with_overrides(READINGS[reading])
+    team = CrashingLoopback(params, algorithm, victim, at, interleave=random.Random(at))
+    try:
+        world, learners, finals = team.run()
+    except Refused as e:
+        assert reading in ("own_pair", "no_reset") and victim is not None and at > 250
+        assert "which a snapshot does not hold" in str(e)
+        return
     assert team.crashed
-    ref = run_comparison(SHORT, [algorithm], 1, 0)
+    ref = run_comparison(params, [algorithm], 1, 0)
     done = {(e["trial"], e["episode"]): e for e in world.episodes_done}   # last version
     got = [done[k] for k in sorted(done)]
     assert np.array_equal([e["iterations"] for e in got], ref.episodes["iterations"].ravel())

@@ -31,6 +31,7 @@ from ..core.params import ModelParams
 from ..core.state import N_SECTORS
 from ..team import cdr, frames
 from ..team import protocol as P
+from ..team.learner import snapshot_gap
 from ..team.world_sim import WorldSim
 from . import qos, scene
 from .recording import open_world_bag, write_record
@@ -197,10 +198,14 @@ class WorldSimNode(Node):
         try:
             if values is None:
                 raise P.MessageError("not a Float64MultiArray")
-            self.progress[robot] = P.unpack(P.PROGRESS_FIELDS, values, "progress")
+            record = P.unpack(P.PROGRESS_FIELDS, values, "progress")
         except P.MessageError:
             self.dropped["malformed"] += 1
             return
+        if not P.valid_identity(record["identity"]):
+            self.dropped["foreign"] += 1
+            return
+        self.progress[robot] = record
         self.try_start()
 
     def on_table(self, robot: int, data: bytes):
@@ -234,6 +239,11 @@ class WorldSimNode(Node):
             self.world.episode_after(int(kept[0]["trial"]), int(kept[0]["episode"]))
         if target is None:     # its last snapshot is the run's last: nothing to replay
             return
+        gap = snapshot_gap(self.world.params, self.world.algorithm, target[1])
+        if gap:
+            self.stop(f"robot {robot} restarted (new identity) and cannot rejoin trial "
+                      f"{target[0]} episode {target[1]} exactly: {gap}")
+            return
         if kept is not None:
             self.restore_pubs[robot].publish(kept[1])
             self.handed_back[robot] = kept[1]
@@ -254,11 +264,30 @@ class WorldSimNode(Node):
         if resume is None:
             self.get_logger().info("all learners ready: starting")
         else:       # a restarted world: continue where the learners are
+            gap = self.resume_gap(resume[:2])
+            if gap:
+                self.stop(f"cannot resume at trial {resume[0]} episode {resume[1]} exactly: "
+                          f"{gap}")
+                return
             self.get_logger().warn(f"the learners are at trial {resume[0]} episode "
                                    f"{resume[1]}: resuming there (tick {resume[2]})")
             self.world.rewind_to(*resume)
             self.rejoining = True
         self.publish_observation(self.world.observation())
+
+    def resume_gap(self, target) -> str | None:
+        """Why a learner cannot take a restarted world's team to ``target`` exactly: it
+        has no state of that trial (a new learner without its checkpoint), or it was
+        restored from a snapshot that does not hold all it carries (``snapshot_gap``)."""
+        for robot, p in sorted(self.progress.items()):
+            if p["trial"] < 0 and target[1] > 0:
+                return (f"robot {robot} is a new learner without the state of trial "
+                        f"{target[0]} (no checkpoint of this run where it looks)")
+            if p["trial"] >= 0 and p["tick"] < 0:   # restored from a snapshot
+                gap = snapshot_gap(self.world.params, self.world.algorithm, target[1])
+                if gap:
+                    return f"robot {robot} was restored from a snapshot, and {gap}"
+        return None
 
     def on_cmd(self, robot: int, data: bytes):
         self._record(P.robot_topic(robot, "cmd"), data)
@@ -288,13 +317,17 @@ class WorldSimNode(Node):
 
     def give_up(self, missing, waited):
         """Liveness: everything completed is written, the bag is closed (on destroy)."""
+        self.stop(f"no progress for {waited:.0f} s (give_up_after), waiting for robot(s) "
+                  f"{missing}")
+
+    def stop(self, reason):
+        """Exit 1 with one line: the reason, where, what is complete."""
         if self.finished.done():
             return
         self.get_logger().error(
             f"giving up at tick {self.world.tick} (trial {self.world.trial} episode "
-            f"{self.world.episode}): no progress for {waited:.0f} s (give_up_after), waiting "
-            f"for robot(s) {missing}; {len(self.world.episodes_done)} episodes completed; "
-            f"dropped: {self.drop_report.close()}")
+            f"{self.world.episode}): {reason}; {len(self.world.episodes_done)} episodes "
+            f"completed; dropped: {self.drop_report.close()}")
         self.finished.set_result(1)
 
     def on_timer(self):

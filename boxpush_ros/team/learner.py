@@ -111,6 +111,22 @@ def introduce(learners) -> None:
                 a.set_peer_identity(b.robot_id, b.identity)
 
 
+def snapshot_gap(params: ModelParams, algorithm: str, episode: int) -> str | None:
+    """Why a learner restored from a snapshot (its table and decision counter: what
+    ``q_table``, ``restore`` and a checkpoint hold) cannot replay ``episode`` of a trial
+    exactly, or None when it can (msg_docs/recovery.md).  A trial's first episode always
+    can: a trial starts from nothing."""
+    if episode == 0 or not get_spec(algorithm).cooperative:
+        return None
+    if params.coop_pool == "own_pair":
+        return ("coop_pool=own_pair carries replicas of the neighbours' tables from episode "
+                "to episode, which a snapshot does not hold")
+    if not params.coop_reset_each_episode:
+        return ("coop_reset_each_episode=false carries the neighbours' last values from "
+                "episode to episode, which a snapshot does not hold")
+    return None
+
+
 class LearnerCore:
     def __init__(self, params: ModelParams, algorithm: str, robot_id: int, base_seed: int = 0,
                  identity: int | None = None):
@@ -159,6 +175,9 @@ class LearnerCore:
         # current attempt of each started (older deltas of it are a rewound attempt's).
         self._starts = {}
         self._epoch = {}
+        # the last rewind: (trial, episode), stamp of the replay; a delta of that episode
+        # or a later one with an older stamp is the abandoned attempt's
+        self._floor = ((-1, -1), -1)
         self.newest_stamp = -1      # newest step stamp received
         self.resend = False         # the world re-sent a step I had: send my answers again
         self.rewinds = 0
@@ -214,7 +233,8 @@ class LearnerCore:
             self.dropped["malformed"] += 1
             return
         stamp = P.stamp_ns(P.as_int(f, "stamp_sec"), P.as_int(f, "stamp_nanosec"))
-        if self._is_stale(key) or stamp < self._epoch.get(key[:2], -1):
+        if self._is_stale(key) or stamp < self._epoch.get(key[:2], -1) \
+                or (key[:2] >= self._floor[0] and stamp < self._floor[1]):
             self.dropped["stale"] += 1     # an older trial, or a rewound attempt's
             return
         slot = self._deltas.setdefault(key, {})
@@ -302,6 +322,7 @@ class LearnerCore:
         self._starts = {k: v for k, v in self._starts.items() if k <= key}
         self._starts[key] = (memory, int(f["tick"]))
         self._epoch[key] = stamp
+        self._floor = (key, stamp)
         # what the abandoned attempt left behind: its observations, its deltas
         self._obs = {s: o for s, o in self._obs.items() if s >= stamp}
         for k, slot in list(self._deltas.items()):
@@ -310,6 +331,16 @@ class LearnerCore:
                           if P.stamp_ns(d["stamp_sec"], d["stamp_nanosec"]) < stamp]:
                     del slot[r]
         self._deltas = {k: v for k, v in self._deltas.items() if v}
+        if self.own_pair:
+            # the replicas are back at the episode start; their queues hold the
+            # abandoned attempt's deltas. Again in step order: every delta kept of the
+            # previous and this episode (re-applying one the replica already took sets
+            # the value it holds), the replay's as they come.
+            for j in self.neighbors:
+                self._replica_queue[j] = deque(sorted(
+                    ((k, slot[j]) for k, slot in self._deltas.items()
+                     if j in slot and k[0] == key[0] and k[1] >= key[1] - 1),
+                    key=lambda item: item[0]))
         self.last_tick = int(f["tick"]) - 1   # the replay need not follow the last tick
         self.rewinds += 1
 
