@@ -17,17 +17,20 @@ from boxpush_ros.nodes.launch import DomainLease
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _ros_localhost_discovery():
-    """Keep DDS discovery on this host for the whole session."""
+def _ros_localhost_discovery(tmp_path_factory):
+    """Keep DDS discovery on this host for the whole session, and ROS_HOME (where
+    learners keep their default checkpoints) out of the user's ~/.ros."""
     mp = pytest.MonkeyPatch()
     mp.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    mp.setenv("ROS_HOME", str(tmp_path_factory.mktemp("ros_home")))
     yield
     mp.undo()
 
 
 @pytest.fixture
-def ros_env():
-    """A copy of os.environ with a ROS_DOMAIN_ID leased for this test.
+def ros_env(tmp_path_factory):
+    """A copy of os.environ with a ROS_DOMAIN_ID leased for this test and a ROS_HOME of
+    its own (a learner killed by one test leaves its default checkpoint to nobody else).
 
     The lease is an flock shared by every process on the machine (the same one the team
     launcher takes), so concurrent test runs never share a domain."""
@@ -35,6 +38,7 @@ def ros_env():
         env = dict(os.environ)
         env["ROS_DOMAIN_ID"] = str(lease.domain_id)
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        env["ROS_HOME"] = str(tmp_path_factory.mktemp("ros_home"))
         yield env
 
 

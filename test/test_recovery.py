@@ -7,6 +7,7 @@ starts them) on a leased ROS domain; faults are injected from the launcher's loo
 the final Q-tables equal the headless engine's (``train``).
 """
 
+import glob
 import os
 import signal
 import time
@@ -400,3 +401,65 @@ def test_experiment_respawns_a_killed_learner_and_equals_train(tmp_path, ros_env
     order = np.argsort(table["episode"], kind="stable")
     assert np.array_equal(table["iterations"][order], ref.episodes["iterations"][0])
     assert np.array_equal(table["return"][order], ref.episodes["return"][0])
+
+
+class LoseWorld:
+    """SIGKILL world_sim once ``after`` episodes are done.  ``robot``: SIGKILL that
+    learner with it, then start both again with the same commands (lost together).
+    ``robot`` None: the learners lose their world and give up (world_timeout); then
+    every process is started again with the same commands, as a person would."""
+
+    def __init__(self, robot, home, after=1):
+        self.robot, self.home, self.after = robot, home, after
+        self.done = False
+        self.learner_codes = None
+
+    def __call__(self, team, monitor):
+        if self.done or len(monitor.episodes) < self.after:
+            return
+        saved = glob.glob(os.path.join(self.home, "*", f"robot_{self.robot or 0}.npz"))
+        if not saved:       # its first episode end is not on disk yet
+            return
+        self.done = True
+        n = len(team.procs) - 1
+        victims = [n] + ([self.robot] if self.robot is not None else [])
+        for k in victims:
+            team.procs[k].send_signal(signal.SIGKILL)
+        for k in victims:
+            team.procs[k].wait(timeout=10)
+        if self.robot is None:      # the learners give up by themselves
+            self.learner_codes = [team.procs[k].wait(timeout=120) for k in range(n)]
+            victims = list(range(n)) + [n]
+        for k in victims:
+            team.restart(k)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("robot", [1, None], ids=["world_and_learner", "learners_gave_up"])
+def test_restart_with_the_same_commands_finds_the_default_checkpoint(robot, tmp_path, ros_env):
+    """The learners keep their state in the default location (no checkpoint parameter);
+    after the world and a learner are lost together, or after the world is lost and its
+    learners gave up (exit 1, one line naming the saved state), the same commands resume
+    the team and the run equals train.  A finished run leaves no checkpoint behind."""
+    home = os.path.join(ros_env["ROS_HOME"], "boxpush", "checkpoints")
+    fault = LoseWorld(robot, home)
+    run = run_team_processes(SHORT, "cooperative", trials=1, timeout=400, env=ros_env,
+                             log_dir=str(tmp_path), fault=fault, checkpoint_dir="",
+                             step_timeout=2.0, learner_extra={"world_timeout": 15.0})
+    assert fault.done, "the run ended before the fault"
+    assert_matches_engine(run, SHORT, "cooperative", 1)
+    assert "resuming there" in (tmp_path / "world_sim_3.log").read_text()
+    restarted = [robot] if robot is not None else [0, 1, 2]
+    for i in restarted:
+        log = (tmp_path / f"learner_{i}.log").read_text()
+        assert f"restored Q-table from {home}" in log, log[-2000:]
+    if robot is None:
+        assert fault.learner_codes == [1, 1, 1]
+        for i in range(3):
+            lines = [ln for ln in (tmp_path / f"learner_{i}.log").read_text().splitlines()
+                     if "giving up" in ln]
+            assert len(lines) == 1 and f"state saved in {home}" in lines[0], lines
+    left = [f for _, _, files in os.walk(home) for f in files]
+    assert left == [], left

@@ -10,6 +10,7 @@ one machine never cross.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fcntl
 import math
@@ -222,13 +223,15 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=lease.domain_id)
     nodes, monitor, t0 = [], None, time.monotonic()
+    state = tempfile.TemporaryDirectory(prefix="boxpush_state_")   # no other run finds it
     try:
         def overrides(d):
             return [Parameter(k, value=v) for k, v in d.items()]
         monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
         nodes.append(monitor)
         learners = [LearnerNode(f"learner_{i}", context=context, parameter_overrides=overrides(
-            {**learner_p, "robot_id": i})) for i in range(spec.n_robots)]
+            {**learner_p, "robot_id": i, **({} if batch else _checkpoint(state.name, i))}))
+            for i in range(spec.n_robots)]
         nodes += learners
         nodes += [make(context) for make in extra_nodes]
         world = WorldSimNode(context=context, parameter_overrides=overrides(
@@ -271,6 +274,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
             n.destroy_node()
         rclpy.try_shutdown(context=context)
         lease.close()
+        state.cleanup()
 
 
 def _partial(monitor, t0) -> TeamRun | None:
@@ -351,20 +355,28 @@ def _forkable(commands, names, spawn, wrap) -> list:
 def team_commands(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                   step_timeout: float = 5.0, world_extra: dict | None = None,
                   learner_extra: dict | None = None, observers: int = 0,
-                  extra_commands=(), batch: bool = False) -> list:
+                  extra_commands=(), batch: bool = False,
+                  checkpoint_dir: str | None = None) -> list:
     """The command lines of a team: one learner per robot, the extras, world_sim last
-    (``batch``: the trial-batched executables, batch_learner and batch_world_sim)."""
+    (``batch``: the trial-batched executables, batch_learner and batch_world_sim).
+    ``checkpoint_dir``: learner i keeps its state in ``checkpoint_dir/robot_<i>.npz``
+    (None: the learners' default location)."""
     world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
         params, algorithm, trials, seed, step_timeout, world_extra)
     learner_p.update(learner_extra or {})
     learner_exe, world_exe = (executable_path(f"{'batch_' if batch else ''}{name}")
                               for name in ("learner", "world_sim"))
-    commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i}),
+    commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i,
+                                         **_checkpoint(checkpoint_dir, i)}),
                  "-r", f"__node:=learner_{i}"] for i in range(get_spec(algorithm).n_robots)]
     commands += [list(c) for c in extra_commands]
     commands.append([world_exe,
                      *ros_args({"observers": 1 + observers, **world_p})])   # 1: the monitor
     return commands
+
+
+def _checkpoint(folder: str | None, robot: int) -> dict:
+    return {"checkpoint": os.path.join(folder, f"robot_{robot}.npz")} if folder else {}
 
 
 def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
@@ -374,7 +386,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                        progress=None, domain_id: int | None = None, on_domain=None,
                        env=None, wrap=None, spawn: str | None = None,
                        batch: bool = False, learner_extra: dict | None = None,
-                       respawn: int = 0, fault=None) -> TeamRun:
+                       respawn: int = 0, fault=None,
+                       checkpoint_dir: str | None = None) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -397,6 +410,9 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     dies (non-zero exit or signal) is started again with the same command, up to that
     many times each; the team then recovers (msg_docs/recovery.md; not for ``batch``).
     ``fault(team, monitor)`` is called while the run goes (tests inject faults with it).
+    ``checkpoint_dir``: where the learners keep their state (a respawned learner finds
+    it); None: a folder of this run's own, removed at the end, so that no other run
+    finds it; '': the learners' default location (nodes/learner.py).
     """
     import rclpy
 
@@ -407,9 +423,13 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     expected = trials * n_episodes(params)
     if batch and respawn:
         raise ValueError("a trial-batched team has no recovery: respawn must be 0")
+    own = tempfile.TemporaryDirectory(prefix="boxpush_state_") \
+        if checkpoint_dir is None and not batch else None
     commands = team_commands(params, algorithm, trials, seed, step_timeout, world_extra,
-                             learner_extra, observers, extra_commands, batch)
-    with (DomainLease(exact=domain_id) if domain_id is not None else DomainLease()) as lease:
+                             learner_extra, observers, extra_commands, batch,
+                             own.name if own else checkpoint_dir)
+    with own or contextlib.nullcontext(), \
+            (DomainLease(exact=domain_id) if domain_id is not None else DomainLease()) as lease:
         env = dict(discovery_env(os.environ if env is None else env),
                    ROS_DOMAIN_ID=str(lease.domain_id), PYTHONUNBUFFERED="1")
         names = [os.path.basename(c[0]) for c in commands]

@@ -71,10 +71,30 @@ def load_checkpoint(path: str):
     return header, table
 
 
+def default_checkpoint(node, cfg) -> str:
+    """Where a learner keeps its state when ``checkpoint`` is '' (msg_docs/recovery.md):
+    ``$ROS_HOME/boxpush/checkpoints/<key>/robot_<i>.npz`` (``ROS_HOME`` defaults to
+    ``~/.ros``), ``<key>`` a digest of what makes the run: the ROS domain, the node's
+    name, the algorithm, the seed, the robot and every model parameter.  The same
+    command in the same domain finds it again; another run (another domain, name,
+    parameter) does not, and a learner that finishes its run removes it."""
+    import hashlib
+    import json
+    what = {"domain": os.environ.get("ROS_DOMAIN_ID", "0"),
+            "node": node.get_fully_qualified_name(), "algorithm": cfg.algorithm,
+            "seed": cfg.seed, "robot": cfg.robot_id,
+            "params": {k: list(v) if isinstance(v, tuple) else v
+                       for k, v in cfg.params.to_dict().items()}}
+    key = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+    home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
+    return os.path.join(home, "boxpush", "checkpoints", key, f"robot_{cfg.robot_id}.npz")
+
+
 PARAMETERS = (
     NodeParam("robot_id", 0, "this robot's index (0-based)", 0, 2),
     NodeParam("checkpoint", "", "file for the Q-table (.npz): loaded at start if it exists, "
-              "saved at each episode end"),
+              "saved at each episode end; '' = a default file of this run under $ROS_HOME "
+              "(~/.ros)/boxpush/checkpoints/, removed when the run is done"),
     NodeParam("exit_when_done", True, "exit when the world is done"),
     NodeParam("observers", 0, "subscribers of this robot's q_table (monitors, recorders) to "
               "wait for before ready", 0, 1000),
@@ -107,10 +127,19 @@ class LearnerNode(Node):
         self.robot_id = cfg.robot_id
         self.core = LearnerCore(cfg.params, cfg.algorithm, cfg.robot_id, cfg.seed)
         output_file_parameter(self, "checkpoint")   # its folder exists and is writable
-        if cfg.checkpoint and os.path.exists(cfg.checkpoint):
-            self.core.restore(*load_checkpoint(cfg.checkpoint))
-            self.get_logger().info(f"restored Q-table from {cfg.checkpoint} (trial "
-                                   f"{self.core.trial}, episode {self.core.episode})")
+        self.checkpoint = cfg.checkpoint or default_checkpoint(self, cfg)
+        if not cfg.checkpoint:
+            try:
+                os.makedirs(os.path.dirname(self.checkpoint), exist_ok=True)
+            except OSError as e:
+                raise ValueError(f"parameter 'checkpoint' = '': cannot create the default "
+                                 f"folder {os.path.dirname(self.checkpoint)} ({e.strerror}); "
+                                 f"set ROS_HOME or checkpoint") from None
+        if os.path.exists(self.checkpoint):
+            self.core.restore(*load_checkpoint(self.checkpoint))
+            self.get_logger().warn(f"restored Q-table from {self.checkpoint} (trial "
+                                   f"{self.core.trial}, episode {self.core.episode}; left by an "
+                                   "unfinished run of this command)")
         self.last_step_time = time.monotonic()
         self.finished = Future()
         self.ready_sent = False
@@ -229,8 +258,12 @@ class LearnerNode(Node):
         waited = time.monotonic() - self.last_step_time
         if waited < self.config.world_timeout or self.finished.done():
             return
-        where = f"; state saved in {self.config.checkpoint}" if self.config.checkpoint else \
-            "; no checkpoint parameter: the episode-start state is lost with this process"
+        if self.last_snapshot is not None:
+            where = f"; state saved in {self.checkpoint}"
+        elif os.path.exists(self.checkpoint):
+            where = f"; state (the one it started from) in {self.checkpoint}"
+        else:
+            where = "; no episode finished, nothing to save"
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from world_sim for {waited:.0f} s "
             f"(world_timeout), giving up at trial {self.core.trial} episode {self.core.episode}"
@@ -287,9 +320,10 @@ class LearnerNode(Node):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),
                                       out.tables[0])
-                if self.config.checkpoint:
-                    save_checkpoint(self.config.checkpoint, out.header, out.tables[0])
+                save_checkpoint(self.checkpoint, out.header, out.tables[0])
         self.publish_progress()
+        if self.core.done and not self.config.checkpoint and os.path.exists(self.checkpoint):
+            os.unlink(self.checkpoint)      # the run is done: the same command starts afresh
         if self.core.done and not self.drop_report.closed:
             self.get_logger().info(f"robot {self.robot_id} done; dropped: "
                                    f"{self.drop_report.close()}")

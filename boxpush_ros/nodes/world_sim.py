@@ -260,7 +260,11 @@ class WorldSimNode(Node):
                 or not learners_matched(self, self.config.observers):
             return
         self.started = True
-        resume = self.world.resume_point(list(self.progress.values()))
+        try:
+            resume = self.world.resume_point(list(self.progress.values()))
+        except ValueError as e:
+            self.stop(f"cannot resume: {e}")
+            return
         if resume is None:
             self.get_logger().info("all learners ready: starting")
         else:       # a restarted world: continue where the learners are
@@ -277,12 +281,8 @@ class WorldSimNode(Node):
 
     def resume_gap(self, target) -> str | None:
         """Why a learner cannot take a restarted world's team to ``target`` exactly: it
-        has no state of that trial (a new learner without its checkpoint), or it was
-        restored from a snapshot that does not hold all it carries (``snapshot_gap``)."""
+        was restored from a snapshot that does not hold all it carries (``snapshot_gap``)."""
         for robot, p in sorted(self.progress.items()):
-            if p["trial"] < 0 and target[1] > 0:
-                return (f"robot {robot} is a new learner without the state of trial "
-                        f"{target[0]} (no checkpoint of this run where it looks)")
             if p["trial"] >= 0 and p["tick"] < 0:   # restored from a snapshot
                 gap = snapshot_gap(self.world.params, self.world.algorithm, target[1])
                 if gap:

@@ -122,16 +122,35 @@ class WorldSim:
 
     def resume_point(self, progress: list):
         """Where a (re)started world continues, from every learner's progress record:
-        None for a fresh team, else (trial, episode, tick).
+        None for a fresh team, else (trial, episode, tick); ValueError (the reason) when
+        no episode start is one every learner can return to.
 
-        The earliest episode start any learner reports (each keeps its current and its
-        previous episode start, so every one can return there); a tick past anything the
-        previous world can have published to them, so no learner takes it as stale.
+        A learner that reports an episode from its memory can return to that episode's
+        start and the previous one's (it keeps both); one restored from a snapshot
+        (tick -1) only to the reported one; a new learner (trial -1) only to a trial's
+        first episode.  The latest start they all can return to; a tick past anything
+        the previous world can have published to them, so no learner takes it as stale.
         """
         known = [p for p in progress if p["trial"] >= 0]
         if not known:
             return None
-        trial, episode = min((int(p["trial"]), int(p["episode"])) for p in known)
+        common = None
+        for p in known:
+            t, e = int(p["trial"]), int(p["episode"])
+            starts = {(t, e)} if p["tick"] < 0 or e == 0 else {(t, e), (t, e - 1)}
+            common = starts if common is None else common & starts
+        fresh = len(known) < len(progress)
+        if fresh:
+            common = {c for c in common if c[1] == 0}
+        if not common:
+            reached = ", ".join(f"trial {int(p['trial'])} episode {int(p['episode'])}"
+                                + (" (from a snapshot)" if p["tick"] < 0 else "")
+                                for p in known)
+            raise ValueError(f"the learners can return to no common episode start (they "
+                             f"report {reached}" + ("; a new learner, without a checkpoint "
+                                                    "of this run, can start a trial only"
+                                                    if fresh else "") + ")")
+        trial, episode = max(common)
         last = max(int(p["tick"]) for p in known)
         return trial, episode, max(last, 0) + 2 * (self.params.max_iterations + 1) + 1
 
