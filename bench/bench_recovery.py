@@ -1,6 +1,6 @@
 """Benchmark (not a test): what a recovery costs, and what recovery costs when nothing fails.
 
-    .venv/bin/python bench/bench_recovery.py [--repeat 3] [--baseline COMMIT]
+    .venv/bin/python bench/bench_recovery.py [--repeat 3] [--baseline COMMIT [--rate-only]]
 
 * Recovery time: a cooperative team (separate processes, as ``experiment`` runs it) in
   which one learner, then (another run) world_sim, is SIGKILLed after the first episode
@@ -86,35 +86,48 @@ def main():
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--max-iterations", type=int, default=500)
     ap.add_argument("--baseline", help="commit to compare the fault-free rate with")
+    ap.add_argument("--rate-only", action="store_true",
+                    help="only the fault-free rate against --baseline (no recovery runs)")
     a = ap.parse_args()
+    if a.rate_only and not a.baseline:
+        ap.error("--rate-only needs --baseline")
     print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
           f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC")
-    clean = statistics.median(recovery_time(None, 3, 250, "")[1] for _ in range(a.repeat))
+    if not a.rate_only:
+        recovery_costs(a.repeat)
+    if a.baseline:
+        rate_against(a.baseline, a.repeat, a.episodes, a.max_iterations)
+
+
+def recovery_costs(repeat):
+    clean = statistics.median(recovery_time(None, 3, 250, "")[1] for _ in range(repeat))
     print(f"fault-free run (cooperative, 4 episodes of at most 250 moves): wall time "
-          f"{clean:.1f} s (median of {a.repeat})")
+          f"{clean:.1f} s (median of {repeat})")
     for name, which, needle in (("learner 1", 1, "restarted"), ("world_sim", -1, "resuming")):
-        costs = [recovery_time(which, 3, 250, needle) for _ in range(a.repeat)]
+        costs = [recovery_time(which, 3, 250, needle) for _ in range(repeat)]
         secs = [c[0] for c in costs]
         walls = [c[1] for c in costs]
         print(f"SIGKILL of {name} after episode 0, respawned: replay published "
-              f"{statistics.median(secs):.1f} s after the kill (median of {a.repeat}; "
+              f"{statistics.median(secs):.1f} s after the kill (median of {repeat}; "
               f"min {min(secs):.1f}, max {max(secs):.1f}); run wall time median "
               f"{statistics.median(walls):.1f} s = {statistics.median(walls) - clean:+.1f} s "
               f"against the fault-free run")
-    if a.baseline:
-        with tempfile.TemporaryDirectory() as base:
-            subprocess.run(f"git -C {ROOT} archive {a.baseline} boxpush_ros | tar -x -C {base}",
-                           shell=True, check=True)
-            ratios = []
-            for k in range(a.repeat):
-                old = team_rate(base, a.episodes, a.max_iterations)
-                new = team_rate(None, a.episodes, a.max_iterations)
-                ratios.append(new / old)
-                print(f"[{k + 1}/{a.repeat}] fault-free cooperative team: baseline "
-                      f"{a.baseline[:10]} {old:.0f} moves/s, this tree {new:.0f} moves/s, "
-                      f"ratio {new / old:.3f}")
-            print(f"fault-free rate this/baseline: median {statistics.median(ratios):.3f} "
-                  f"(min {min(ratios):.3f}, max {max(ratios):.3f})")
+
+
+def rate_against(baseline, repeat, episodes, iters):
+    with tempfile.TemporaryDirectory() as base:
+        subprocess.run(f"git -C {ROOT} archive {baseline} boxpush_ros | tar -x -C {base}",
+                       shell=True, check=True)
+        ratios = []
+        for k in range(repeat):
+            old = team_rate(base, episodes, iters)
+            new = team_rate(None, episodes, iters)
+            ratios.append(new / old)
+            print(f"[{k + 1}/{repeat}] fault-free cooperative team: baseline "
+                  f"{baseline[:10]} {old:.0f} moves/s, this tree {new:.0f} moves/s, "
+                  f"ratio {new / old:.3f} (load {os.getloadavg()[0]:.1f})", flush=True)
+        print(f"fault-free rate this/baseline: median {statistics.median(ratios):.3f} "
+              f"(min {min(ratios):.3f}, max {max(ratios):.3f})")
 
 
 if __name__ == "__main__":
