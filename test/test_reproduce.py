@@ -1,9 +1,12 @@
 """The main job: ``scripts/reproduce --quick`` end to end, and the claims' verdict rules.
 
 The end-to-end test runs what CI runs on a fresh machine (after scripts/setup): the ROS 2
-run (four algorithms, recorded), the headless study, the ablations and the report, and
-checks the report's structure.  The verdict rules are checked on synthetic episode tables
-where each claim clearly holds or clearly fails.
+run (the quick study's 5 trials x four algorithms, trial-batched, recorded), the headless
+study, the ablations and the report, and checks the report's structure and that its
+statistics come from the bags and equal the engine's.  Tiny reports on loopback bags
+(``--ros-dir``) check that the claims are the bags' (and that bags which differ from the
+engine are flagged).  The verdict rules are checked on synthetic episode tables where each
+claim clearly holds or clearly fails.
 """
 
 import os
