@@ -164,7 +164,8 @@ def tiny_ros_dir(path, trials=2, changed=None):
 
 
 def tiny_report(tmp_path, ros_dir, trials):
-    """``report --ros-dir`` with tiny episodes, trials, ablation levels and explore design."""
+    """``report --ros-dir`` (``--skip-ros`` when None) with tiny episodes, trials, ablation
+    levels and explore design."""
     import json
 
     from boxpush_ros.cli.report import report
@@ -172,12 +173,13 @@ def tiny_report(tmp_path, ros_dir, trials):
     design = tmp_path / "design.yaml"
     design.write_text("combine: [mean, sum]\n")
     out = tmp_path / "out"
-    assert report(["--ros-dir", str(ros_dir), "--episodes", TINY["episodes"],
+    ros = ["--skip-ros"] if ros_dir is None else ["--ros-dir", str(ros_dir)]
+    assert report([*ros, "--episodes", TINY["episodes"],
                    "--max-iterations", TINY["max_iterations"], "--trials", str(trials),
                    "--ablation-trials", "2", "--ablation-levels", "first",
                    "--explore-design", str(design), "--explore-workers", "0",
                    "--out", str(out)]) == 0
-    load = lambda name: json.loads((out / name).read_text())
+    load = lambda name: json.loads((out / name).read_text()) if (out / name).exists() else None
     return out, (out / "report.md").read_text(), load("claims.json"), \
         load("study/claims.json"), load("equivalence.json")
 
@@ -235,6 +237,17 @@ def test_report_on_bags_that_differ_from_the_engine_flags_them(tmp_path):
     assert {c["id"]: c["measured"] for c in claims["claims"]} == measured
     assert {c["id"]: c["measured"] for c in headless} != measured
     assert "| headless study, 2 trials | verdict |" in text
+
+
+@pytest.mark.slow   # a tiny report with figures
+@pytest.mark.timeout(600)
+def test_report_with_skip_ros_says_its_statistics_are_the_headless_studys(tmp_path):
+    out, text, claims, headless, eq = tiny_report(tmp_path, None, trials=2)
+    assert eq is None and not (out / "ros").exists()
+    assert "**Source of the statistics**: the headless study (2 trials x 4 algorithms, " \
+           "`study/`): no ROS 2 run (`--skip-ros`)" in text
+    assert claims["source"] == "headless" and claims["claims"] == headless
+    assert "| measured (the headless study, 2 trials) |" in text
 
 
 def test_report_refuses_more_ros_trials_than_trials_and_skip_ros_with_a_ros_dir(tmp_path,

@@ -81,8 +81,9 @@ def build_parser() -> Parser:
     p.add_argument("--explore-design", metavar="FILE", help="explore this design instead")
     p.add_argument("--explore-workers", type=int, metavar="N",
                    help="explore's LocalCluster workers (default: one per core; 0 = no Dask)")
-    p.add_argument("--ros-timeout", type=float, default=3600.0,
-                   help="seconds allowed per algorithm in the ROS 2 run (default 3600)")
+    p.add_argument("--ros-timeout", type=float, default=10800.0,
+                   help="seconds allowed per algorithm in the ROS 2 run (default 10800: a "
+                        "30-trial team took up to ~65 min under load in December 2026)")
     return p
 
 
