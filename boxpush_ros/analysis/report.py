@@ -74,6 +74,7 @@ class Reproduction:
     headless_claims: list = field(default_factory=list)   # its claims
     ros: RosResult | None = None
     skip_ros: bool = False          # --skip-ros: no ROS 2 run asked for
+    default_run: bool = False       # the default run (issue 13's timing targets apply)
     exploration: object = None      # analysis.explore.Exploration of the explore step
     explore_dir: str = "explore"    # its outputs, relative to OUT
     explore_design: str = ""        # its design file
@@ -518,7 +519,7 @@ def report_markdown(rep: Reproduction) -> str:
               f"cache)."]
     if ros:
         L += ros_lines(ros, walls)
-    L += timing_lines(walls, ros, rep.mode == "default") + ["",
+    L += timing_lines(walls, ros, rep.default_run) + ["",
           
           "Rerun:", "", "```",
           f"scripts/reproduce{' --quick' if rep.mode == 'quick' else ''}",

@@ -83,7 +83,8 @@ def build_parser() -> Parser:
                    help="explore's LocalCluster workers (default: one per core; 0 = no Dask)")
     p.add_argument("--ros-timeout", type=float, default=10800.0,
                    help="seconds allowed per algorithm in the ROS 2 run (default 10800: a "
-                        "30-trial team took up to ~65 min under load in December 2026)")
+                        "30-trial team of the default run would take ~65 min at the rates "
+                        "measured under load in December 2026)")
     return p
 
 
@@ -365,6 +366,9 @@ def report(argv=None) -> int:
         versions=versions(), params=params, study=main_study, ablations=ab, metrics=m,
         claims=claims, headless=study, headless_claims=headless_claims, figures=study_figs,
         walls=walls, ros=ros, skip_ros=args.skip_ros, exploration=exploration,
+        # the default run: its ROS 2 part, bags and wall time have targets (issue 13)
+        default_run=(not q and (episodes, cap, trials, ros_trials, ab_trials) ==
+                     (80, 2000, 30, 30, 30) and not args.ros_dir and not args.skip_ros),
         explore_design=os.path.relpath(design_path))
     write_text(os.path.join(out, "study", "claims.json"),
                json.dumps(claims_records(headless_claims), indent=2))
