@@ -193,7 +193,7 @@ def test_batched_world_records_one_bag_that_analysis_reads(tmp_path, algorithm):
     from boxpush_ros.core.world import generate_obstacles
     from boxpush_ros.results import table_from_batch, write_episodes_csv
     k = 3
-    run, bag, ref = _recorded_batch(tmp_path, algorithm, k)
+    run, bag, ref = _recorded_batch(tmp_path, algorithm, k, record_tables="all")
     data = load_bag(bag)
     assert data.trials_per_tick == k and data.algorithm == algorithm and data.warnings == []
     write_episodes_csv(tmp_path / "bag.csv", data.table)
@@ -223,9 +223,10 @@ def test_batched_world_records_one_bag_that_analysis_reads(tmp_path, algorithm):
 @pytest.mark.ros
 @pytest.mark.slow
 def test_batched_bag_keeps_the_snapshots_record_tables_says(tmp_path):
+    """By default (record_tables=last) each trial's final snapshot only."""
     from boxpush_ros.analysis.bagdata import load_bag
     from boxpush_ros.bag import BagReader
-    run, bag, ref = _recorded_batch(tmp_path, "separate", 2, record_tables="last")
+    run, bag, ref = _recorded_batch(tmp_path, "separate", 2)
     counts = {topic.name: topic.count for topic in BagReader(str(bag)).topics}
     assert all(counts[P.robot_topic(i, "q_table")] == 2 for i in range(3))
     data = load_bag(bag)

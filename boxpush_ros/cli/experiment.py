@@ -56,10 +56,11 @@ def build_parser() -> Parser:
     p.add_argument("--record", action="store_true",
                    help="record each algorithm's run to its own bag, OUT/bags/<algorithm> "
                         "(a batched team: one bag with every trial)")
-    p.add_argument("--record-tables", choices=RECORD_TABLES, default="all",
-                   help="which Q-table snapshots a batched team's bag keeps: all (every "
-                        "trial's at each episode end), last (each trial's final one), none "
-                        "(default: all; a single-trial team's bag keeps all)")
+    p.add_argument("--record-tables", choices=RECORD_TABLES, default="last",
+                   help="which Q-table snapshots a batched team's bag keeps: last (each "
+                        "trial's final one, what analyze reads), all (every trial's at each "
+                        "episode end: a bag ~1.6x as large, recording costs ~15%% of the step "
+                        "rate), none (default: last; a single-trial team's bag keeps all)")
     p.add_argument("--batch", action=argparse.BooleanOptionalAction, default=None,
                    help="trial-batched lockstep (the default with --trials > 1): each "
                         "algorithm's trials run together in one team, K = --trials worlds "
@@ -104,7 +105,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
                    log=None, progress=None, domain: int | None = None,
                    batch: bool = False, respawn: int = DEFAULT_RESPAWN,
-                   record_tables: str = "all") -> ExperimentResult:
+                   record_tables: str = "last") -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, one team after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``.
 

@@ -56,10 +56,9 @@ _TRIALS = NodeParam("trials", 2, "trials stepped together (K): world k runs tria
 def table_qos(k: int) -> QoSProfile:
     """The q_table QoS of a batched team: latched, K deep (one tick may end K trials'
     episodes: a depth of 1 would let a newer snapshot replace one not yet delivered)."""
-    profile = QoSProfile(depth=max(1, k), history=qos.LATCHED_QOS.history,
-                         reliability=qos.LATCHED_QOS.reliability,
-                         durability=qos.LATCHED_QOS.durability)
-    return profile
+    return QoSProfile(depth=max(1, k), history=qos.LATCHED_QOS.history,
+                      reliability=qos.LATCHED_QOS.reliability,
+                      durability=qos.LATCHED_QOS.durability)
 
 
 def batch_topics(n_robots: int) -> dict:
@@ -91,8 +90,9 @@ WORLD_PARAMETERS = (
     _TRIALS, _SINGLE["tick_period"],
     NodeParam("step_timeout", 5.0, "seconds without a tick before a warning", 0.001, 1e6),
     _SINGLE["observers"], _SINGLE["record"], _SINGLE["record_metadata"],
-    NodeParam("record_tables", "all", "Q-table snapshots a recording world writes: all (every "
-              "trial's at each of its episode ends), last (each trial's final one), none",
+    NodeParam("record_tables", "last", "Q-table snapshots a recording world writes: all (every "
+              "trial's at each of its episode ends; costs more than 10% of the step rate, "
+              "BENCHMARKS.md), last (each trial's final one, what the analysis reads), none",
               choices=P.RECORD_TABLES),
 ) + team_parameters("base seed: trial k's layout and learning seeds derive from it")
 
