@@ -54,8 +54,9 @@ _TRIALS = NodeParam("trials", 2, "trials stepped together (K): world k runs tria
 
 
 def table_qos(k: int) -> QoSProfile:
-    """The q_table QoS of a batched team: latched, K deep (one tick may end K trials'
-    episodes: a depth of 1 would let a newer snapshot replace one not yet delivered)."""
+    """The q_table writer QoS of a batched learner: latched, K deep (one tick may end K
+    trials' episodes: a depth of 1 would let a newer snapshot replace one not yet
+    delivered); readers take ``qos.LATCHED_READER_QOS`` as for every team topic."""
     return QoSProfile(depth=max(1, k), history=qos.LATCHED_QOS.history,
                       reliability=qos.LATCHED_QOS.reliability,
                       durability=qos.LATCHED_QOS.durability)
@@ -117,10 +118,11 @@ class BatchWorldSimNode(Node):
         self.n_cmd = len(P.BATCH_COMMAND_FIELDS)
         for i in range(self.n_robots):
             self.create_subscription(Float64MultiArray, P.robot_topic(i, CMD_LEAF),
-                                     lambda data, i=i: self.on_cmd(i, data), qos.STEP_QOS,
+                                     lambda data, i=i: self.on_cmd(i, data), qos.STEP_READER_QOS,
                                      raw=True)
             self.create_subscription(Header, P.robot_topic(i, "ready"),
-                                     lambda msg, i=i: self.on_ready(i, msg), qos.LATCHED_QOS)
+                                     lambda msg, i=i: self.on_ready(i, msg),
+                                     qos.LATCHED_READER_QOS)
         self.bag = None
         if cfg.record:
             self._open_bag()
@@ -208,14 +210,14 @@ class BatchWorldSimNode(Node):
     def _open_bag(self):
         cfg = self.cfg
         self.last_episode = n_episodes(cfg.params) - 1
-        listen = {P.robot_topic(i, "q_delta"): qos.STEP_QOS for i in range(self.n_robots)}
+        listen = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS for i in range(self.n_robots)}
         self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
                                   batch_topics(self.n_robots), listen, self._record)
         self.finals_recorded = {i: 0 for i in range(self.n_robots)}
         for i in range(self.n_robots):
             self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
                                      lambda data, i=i: self.on_table(i, data),
-                                     table_qos(cfg.trials), raw=True)
+                                     qos.LATCHED_READER_QOS, raw=True)
 
     def on_table(self, robot, data: bytes):
         """A learner's per-trial snapshot: into the bag as ``record_tables`` says."""
@@ -287,17 +289,19 @@ class BatchLearnerNode(Node):
         self.ready_pub = self.create_publisher(Header, P.robot_topic(me, "ready"),
                                                qos.LATCHED_QOS)
         self.step_sub = self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step,
-                                                 qos.STEP_QOS, raw=True)
+                                                 qos.STEP_READER_QOS, raw=True)
         self.peer_subs = [self.create_subscription(
             Float64MultiArray, P.robot_topic(j, "q_delta"),
-            lambda data, j=j: self.on_delta(j, data), qos.STEP_QOS, raw=True) for j in self.peers]
+            lambda data, j=j: self.on_delta(j, data), qos.STEP_READER_QOS, raw=True)
+            for j in self.peers]
         # identities (msg_docs/recovery.md): a peer's deltas count only with the identity it
         # announced on its latched progress topic; one identity for a robot's K learners
         self.progress_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "progress"),
                                                   qos.LATCHED_QOS)
         for j in self.peers:
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
-                                     lambda msg, j=j: self.on_progress(j, msg), qos.LATCHED_QOS)
+                                     lambda msg, j=j: self.on_progress(j, msg),
+                                     qos.LATCHED_READER_QOS)
         self.progress_pub.publish(labelled_array(",".join(P.PROGRESS_FIELDS), P.pack(
             P.PROGRESS_FIELDS, {"identity": self.core.identity, "trial": -1, "episode": -1,
                                 "tick": -1})))
