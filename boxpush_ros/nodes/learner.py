@@ -12,6 +12,7 @@ this node only moves messages.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections import deque
@@ -138,8 +139,9 @@ class LearnerNode(Node):
         if os.path.exists(self.checkpoint):
             self.core.restore(*load_checkpoint(self.checkpoint))
             self.get_logger().warn(f"restored Q-table from {self.checkpoint} (trial "
-                                   f"{self.core.trial}, episode {self.core.episode}; left by an "
-                                   "unfinished run of this command)")
+                                   f"{self.core.trial}, episode {self.core.episode}"
+                                   + ("" if cfg.checkpoint else "; left by an unfinished run "
+                                      "of this command") + ")")
         self.last_step_time = time.monotonic()
         self.finished = Future()
         self.ready_sent = False
@@ -190,7 +192,8 @@ class LearnerNode(Node):
         # this robot's episode-start snapshot after a restart (msg_docs/recovery.md).
         for j in self.peers:
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
-                                     lambda msg, j=j: self.on_progress(j, msg), qos.LATCHED_READER_QOS)
+                                     lambda msg, j=j: self.on_progress(j, msg),
+                                     qos.LATCHED_READER_QOS)
         self.restore_sub = self.create_subscription(
             Float64MultiArray, P.robot_topic(self.robot_id, "restore"),
             lambda msg: self.on_table(self.robot_id, msg), qos.RESTORE_READER_QOS)
@@ -198,7 +201,8 @@ class LearnerNode(Node):
         # replica also reads its peers' (to compare replicas).
         for j in ([self.robot_id] + (self.peers if self.core.shared else [])):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
-                                     lambda msg, j=j: self.on_table(j, msg), qos.LATCHED_READER_QOS)
+                                     lambda msg, j=j: self.on_table(j, msg),
+                                     qos.LATCHED_READER_QOS)
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
     def check_ready(self):
@@ -324,6 +328,8 @@ class LearnerNode(Node):
         self.publish_progress()
         if self.core.done and not self.config.checkpoint and os.path.exists(self.checkpoint):
             os.unlink(self.checkpoint)      # the run is done: the same command starts afresh
+            with contextlib.suppress(OSError):
+                os.rmdir(os.path.dirname(self.checkpoint))   # its folder (this run's)
         if self.core.done and not self.drop_report.closed:
             self.get_logger().info(f"robot {self.robot_id} done; dropped: "
                                    f"{self.drop_report.close()}")

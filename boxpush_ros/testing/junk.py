@@ -52,11 +52,13 @@ class Junk(Node):
         self.robots = robots
         self.pubs = []          # (topic, leaf or None, robot or None, publisher)
         for topic, typ, q in TEAM_TOPICS:
-            self.pubs.append((topic, None, None, self.create_publisher(typ, topic, getattr(qos, q))))
+            pub = self.create_publisher(typ, topic, getattr(qos, q))
+            self.pubs.append((topic, None, None, pub))
         for i in range(robots):
             for leaf, typ, q in ROBOT_TOPICS:
                 topic = P.robot_topic(i, leaf)
-                self.pubs.append((topic, leaf, i, self.create_publisher(typ, topic, getattr(qos, q))))
+                pub = self.create_publisher(typ, topic, getattr(qos, q))
+                self.pubs.append((topic, leaf, i, pub))
         self.steps = []         # raw step records seen (stale copies to send)
         self.last = None        # fields of the newest step record
         self.done = False
