@@ -16,6 +16,7 @@ import contextlib
 import os
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,6 +143,8 @@ class LearnerNode(Node):
                                    f"{self.core.trial}, episode {self.core.episode}"
                                    + ("" if cfg.checkpoint else "; left by an unfinished run "
                                       "of this command") + ")")
+        self.saver = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
+        self.last_save = None
         self.last_step_time = time.monotonic()
         self.finished = Future()
         self.ready_sent = False
@@ -262,6 +265,7 @@ class LearnerNode(Node):
         waited = time.monotonic() - self.last_step_time
         if waited < self.config.world_timeout or self.finished.done():
             return
+        self.saved()
         if self.last_snapshot is not None:
             where = f"; state saved in {self.checkpoint}"
         elif os.path.exists(self.checkpoint):
@@ -324,9 +328,13 @@ class LearnerNode(Node):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),
                                       out.tables[0])
-                save_checkpoint(self.checkpoint, out.header, out.tables[0])
+                # written by a thread of its own, in order: the lockstep does not wait
+                # for the disk (a kill loses at most this one; the previous stays whole)
+                self.last_save = self.saver.submit(save_checkpoint, self.checkpoint,
+                                                   out.header, out.tables[0])
         self.publish_progress()
         if self.core.done and not self.config.checkpoint and os.path.exists(self.checkpoint):
+            self.saved()
             os.unlink(self.checkpoint)      # the run is done: the same command starts afresh
             with contextlib.suppress(OSError):
                 os.rmdir(os.path.dirname(self.checkpoint))   # its folder (this run's)
@@ -337,6 +345,16 @@ class LearnerNode(Node):
             if self.config.exit_when_done:
                 self.table_pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
+
+
+    def saved(self):
+        """Wait until the last checkpoint is on disk (an error saving it is raised)."""
+        if self.last_save is not None:
+            self.last_save.result()
+
+    def destroy_node(self):
+        self.saver.shutdown(wait=True)      # the last checkpoint is on disk
+        super().destroy_node()
 
 
 def main(argv=None) -> int:
