@@ -26,7 +26,7 @@ def test_batched_team_equals_the_engine_per_trial(algorithm):
     for trial in range(k):
         for i in range(spec.n_robots):
             assert np.array_equal(finals[(i, trial)], ref.q_tables[trial, spec.table_of_robot[i]])
-    assert not any(c.dropped for l in learners for c in l.cores)
+    assert not any(l.dropped for l in learners)
 
 
 def test_batched_layout_header():

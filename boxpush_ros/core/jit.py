@@ -10,7 +10,8 @@ machine pays for compilation.
 numba's cache notices a change of the file holding a compiled function, not of the
 files holding the functions it calls (compiled into it), so an edit of core/world.py
 would leave the engine's cached kernel running the old code.  The cache therefore lives
-in a directory keyed on a hash of every source that holds compiled code
+in a directory keyed on a hash of every source that holds compiled code (core/, envs/,
+and team/batch_kernel.py with the protocol layout it compiles in)
 (:func:`cache_dir`: ``core/__pycache__/numba-<hash>``, or ``$NUMBA_CACHE_DIR/boxpush-<hash>``).
 
 numba is imported when a compiled function is first called (or looked at), not when a
@@ -34,6 +35,9 @@ import threading
 _HERE = os.path.dirname(os.path.abspath(__file__))
 # the packages whose modules hold @njit functions (core, envs' vector kernels)
 _JIT_SOURCE_DIRS = (_HERE, os.path.join(os.path.dirname(_HERE), "envs"))
+# single files elsewhere that hold @njit code or the constants it compiles in
+_JIT_SOURCE_FILES = tuple(os.path.join(os.path.dirname(_HERE), "team", name)
+                          for name in ("batch_kernel.py", "protocol.py"))
 
 
 def sources_hash() -> str:
@@ -44,6 +48,10 @@ def sources_hash() -> str:
             if name.endswith(".py"):
                 with open(os.path.join(folder, name), "rb") as f:
                     h.update(name.encode() + b"\0" + f.read())
+    for path in _JIT_SOURCE_FILES:
+        if os.path.exists(path):
+            with open(path, "rb") as f:
+                h.update(os.path.basename(path).encode() + b"\0" + f.read())
     return h.hexdigest()[:16]
 
 

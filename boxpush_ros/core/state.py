@@ -119,16 +119,23 @@ def encode_state(theta, code):
     return theta + N_THETA_BINS * code
 
 
+@njit
+def sector_code_of(ranges):
+    """8-bit code from 8 beam ranges (a float64 array), sector 0 first: a finite beam is
+    a 1 bit.  The one home of the rule (a learner's state from its scan)."""
+    code = 0
+    for k in range(N_SECTORS):
+        if math.isfinite(ranges[k]):
+            code |= 1 << (N_SECTORS - 1 - k)
+    return code
+
+
 def sector_code_from_ranges(ranges) -> int:
-    """8-bit code from 8 beam ranges, sector 0 first: a finite beam is a 1 bit."""
+    """:func:`sector_code_of` of any sequence of 8 ranges (checked)."""
     ranges = np.asarray(ranges, dtype=np.float64)
     if ranges.shape != (N_SECTORS,):
         raise ValueError(f"expected {N_SECTORS} sector ranges, got shape {ranges.shape}")
-    code = 0
-    for k in range(N_SECTORS):
-        if np.isfinite(ranges[k]):
-            code |= 1 << (N_SECTORS - 1 - k)
-    return code
+    return int(sector_code_of(ranges))
 
 
 def decode_state(s: int):

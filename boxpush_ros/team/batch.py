@@ -22,23 +22,31 @@ batch kernel per tick is the next step).  The nodes carrying it are nodes/batch.
 
 from __future__ import annotations
 
-import math
-from collections import Counter, deque
+from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+
+from ..core import qlearning, rng, schedule, state
+from ..core.algorithms import get_spec
+from ..core.engine import neighbor_matrix
+from ..core.params import constants
+from ..core.trials import trial_seeds
+from ..core.world import N_ACTIONS
+from . import batch_kernel as K
 from . import protocol as P
-from .learner import Command, Delta, LearnerCore, Snapshot, introduce
+from .learner import Snapshot, introduce
 from .world_sim import WorldSim
 
 
 @dataclass
 class BatchCommand:
-    rows: list       # K rows of BATCH_COMMAND_FIELDS values
+    rows: np.ndarray     # (K, BATCH_COMMAND_FIELDS) values
 
 
 @dataclass
 class BatchDelta:
-    rows: list       # K rows of DELTA_FIELDS values; a row of NaN: no transition
+    rows: np.ndarray     # (K, DELTA_FIELDS) values; a row of NaN: no transition
 
 
 class BatchWorldSim:
@@ -114,18 +122,16 @@ class BatchWorldSim:
                 return
 
 
-class _SummedCounts:
-    """The K learners' dropped-message counts summed, read live (the mapping methods a
-    node's drop report and ``dict()`` use)."""
+class DropCounts:
+    """The K rows' dropped-message counts summed per reason, read live (the mapping
+    methods a node's drop report and ``dict()`` use)."""
 
-    def __init__(self, cores):
-        self.cores = cores
+    def __init__(self, counts):
+        self.counts = counts          # (K, len(DROP_REASONS)) int64, updated in place
 
-    def _sum(self) -> Counter:
-        total = Counter()
-        for c in self.cores:
-            total.update(c.dropped)
-        return total
+    def _sum(self) -> dict:
+        total = self.counts.sum(axis=0)
+        return {name: int(v) for name, v in zip(K.DROP_REASONS, total) if v}
 
     def items(self):
         return self._sum().items()
@@ -137,109 +143,133 @@ class _SummedCounts:
         return self._sum().keys()
 
     def __getitem__(self, key):
-        return self._sum()[key]
+        return self._sum().get(key, 0)
 
     def get(self, key, default=0):
         return self._sum().get(key, default)
 
     def __bool__(self):
-        return any(self.values())
+        return bool(self.counts.any())
+
+    def add(self, reason: str, n: int = 1) -> None:
+        """Count a whole-message drop (in row 0's counts)."""
+        self.counts[0, K.DROP_REASONS.index(reason)] += n
 
 
 class BatchLearnerCore:
-    """One robot's K trials (see the module docstring)."""
+    """One robot's K trials (see the module docstring): the rows are arrays, and the
+    per-tick work is a few compiled calls (team/batch_kernel.py) for all K rows."""
 
     def __init__(self, params, algorithm, robot_id: int, trials: int, base_seed: int = 0):
-        # one identity for the robot's learner (msg_docs/recovery.md), shared by its cores
+        self.spec = spec = get_spec(algorithm)
+        if not 0 <= robot_id < spec.n_robots:
+            raise ValueError(f"parameter 'robot_id' = {robot_id} is outside [0, "
+                             f"{spec.n_robots - 1}] for algorithm '{algorithm}'")
+        if trials < 1:
+            raise ValueError(f"trials must be >= 1, got {trials}")
+        # one identity for the robot's learner (msg_docs/recovery.md), shared by its rows
         self.identity = P.new_identity()
-        self.cores = [LearnerCore(params, algorithm, robot_id, base_seed, self.identity)
-                      for _ in range(trials)]
+        self.params, self.algorithm, self.base_seed = params, algorithm, base_seed
         self.robot_id = robot_id
         self.k = trials
-        self.spec = self.cores[0].spec
-        self.row_length = P.step_length(self.spec.n_robots)
-        self._records = deque()      # batched step records not yet fed to the cores
-        self._current = None         # (row ticks, per-core outputs) of the tick in progress
-        self.dropped = _SummedCounts(self.cores)
+        n = spec.n_robots
+        self.c = constants(params)
+        contacts = np.asarray(params.contacts(algorithm), dtype=np.float64).reshape(-1, 2)
+        n_eps = schedule.n_episodes(params)
+        self.cfg = K.Config(
+            robot_id, n, spec.table_of_robot.count(0) > 1, bool(spec.cooperative),
+            bool(spec.cooperative and params.coop_pool == "own_pair"),
+            schedule.takes_turns(spec, params), bool(params.coop_reset_each_episode),
+            float(self.identity), neighbor_matrix(contacts, params.neighbor_range)[robot_id],
+            np.array([qlearning.epsilon_for_episode(params, e) for e in range(n_eps)]),
+            np.array([schedule.learns_in_episode(params, e) for e in range(n_eps)],
+                     dtype=np.bool_), n_eps)
+        self.rows = K.new_rows(trials, n, self.cfg.own_pair, (state.N_STATES, N_ACTIONS))
+        self.peer_identity = np.full(n, np.nan)
+        self.row_length = P.step_length(n)
+        self._key_trial = np.full(trials, -1.0)   # the trial each row's next_keys is for
+        self._records = deque()      # (rows, present) of batched step records to process
+        self._current = None         # the record in progress
+        self.dropped = DropCounts(self.rows.dropped)
 
-    def set_peer_identity(self, robot: int, identity: float) -> None:
-        for core in self.cores:
-            core.set_peer_identity(robot, identity)
+    def set_peer_identity(self, robot: int, identity: float) -> bool:
+        """A peer's progress record announced its identity; False if it is not one."""
+        if not (0 <= robot < self.spec.n_robots and robot != self.robot_id
+                and P.valid_identity(identity)):
+            self.dropped.add("foreign")
+            return False
+        self.peer_identity[robot] = float(identity)
+        return True
 
     @property
     def done(self) -> bool:
-        return all(c.done for c in self.cores)
+        return bool((self.rows.ints[:, K.STAGE] == K.DONE).all())
+
+    @property
+    def tables(self) -> np.ndarray:
+        """(K, 8192, 6): each row's table, a view."""
+        return self.rows.q[:, 0]
 
     def on_step(self, data):
-        try:
-            rows = P.batch_rows(data, self.k, self.row_length, "batched step")
-        except P.MessageError:
-            self.cores[0].dropped["malformed"] += 1     # counted once, in trial 0's
+        rec = np.asarray(data, dtype=np.float64)
+        if rec.size != self.k * self.row_length:
+            self.dropped.add("malformed")          # counted once, in row 0's
             return
-        self._records.append(rows)
+        rec = rec.reshape(self.k, self.row_length)
+        present = np.zeros(self.k, dtype=np.bool_)
+        K.accept_steps(self.cfg, self.rows, rec, present)
+        if present.any():
+            self._records.append((rec, present))
 
     def on_delta(self, topic_robot: int, data):
-        n = len(P.DELTA_FIELDS)
-        try:
-            rows = P.batch_rows(data, self.k, n, "batched q_delta")
-        except P.MessageError:
-            self.cores[0].dropped["malformed"] += 1
+        rec = np.asarray(data, dtype=np.float64)
+        if rec.size != self.k * K.N_DELTA:
+            self.dropped.add("malformed")
             return
-        robot = P.DELTA_FIELDS.index("robot")
-        for core, row in zip(self.cores, rows):
-            if not math.isnan(row[robot]):
-                core.on_delta(topic_robot, row)
+        K.accept_deltas(self.cfg, self.rows, int(topic_robot),
+                        rec.reshape(self.k, K.N_DELTA), self.peer_identity)
+
+    def _stream_keys(self, rec):
+        """The stream key of each row's trial in ``rec`` (a new trial's: rare)."""
+        trials = rec[:, K.S_TRIAL]
+        for k in np.flatnonzero((trials != self._key_trial) & np.isfinite(trials)
+                                & (trials >= 0) & (trials == np.floor(trials))):
+            seed = trial_seeds(self.base_seed, int(trials[k]))[1]
+            self.rows.next_keys[k] = rng.stream_key(np.uint64(seed), np.uint64(self.robot_id))
+            self._key_trial[k] = trials[k]
 
     def poll(self) -> list:
-        """Feed each batched tick to the K learners; once all K have processed it, emit
-        its batched command and delta (and the trials' snapshots)."""
+        """Advance the record in progress for all K rows (one compiled call); once every
+        row has processed it, emit its batched command and the rows' snapshots.  Deltas
+        go out at once (peers may wait for them within this tick: a shared replica's step
+        needs every robot's transition)."""
         out = []
+        rows = self.rows
         while True:
             if self._current is None:
                 if not self._records:
                     return out
-                rows = self._records.popleft()
-                ticks = {}
-                for k, (core, row) in enumerate(zip(self.cores, rows)):
-                    if not core.done:
-                        core.on_step(row)
-                        ticks[k] = row[P.STEP_FIELDS.index("tick")]
-                self._current = (ticks, [[] for _ in self.cores])
-            ticks, outs = self._current
-            fresh = {}
-            for k in ticks:
-                msgs = self.cores[k].poll()
-                fresh[k] = [m for m in msgs if isinstance(m, Delta)]
-                outs[k] += [m for m in msgs if not isinstance(m, Delta)]
-            # Deltas go out at once (peers may wait for them within this tick: a shared
-            # replica's step needs every robot's transition), commands once all K are in.
-            if any(fresh.values()):
-                out.append(self._deltas(fresh))
-            if any(self.cores[k].last_tick != t for k, t in ticks.items()):
-                return out      # a learner waits for a peer's delta
-            out += self._commands(outs)
+                self._current = self._records.popleft()
+                self._stream_keys(self._current[0])
+                K.begin_record(rows)
+            rec, present = self._current
+            waiting = K.advance(self.cfg, self.c, rows, rec, present)
+            if rows.has_delta.any():
+                delta = np.full((self.k, K.N_DELTA), np.nan)
+                delta[rows.has_delta] = rows.delta[rows.has_delta]
+                out.append(BatchDelta(delta))
+            if waiting:
+                return out      # a row waits for a peer's delta
+            if (rows.cmd[:, 3] != P.NO_ACTION).any():
+                out.append(BatchCommand(rows.cmd.copy()))
+            for k in np.flatnonzero(rows.snapshot):
+                out.append(Snapshot(self._snapshot_header(k), rows.q[k].copy()))
             self._current = None
 
-    def _deltas(self, fresh) -> BatchDelta:
-        nan_row = [math.nan] * len(P.DELTA_FIELDS)
-        rows = [nan_row] * self.k
-        for k, deltas in fresh.items():
-            if deltas:      # one transition per robot and tick
-                rows[k] = P.pack(P.DELTA_FIELDS, deltas[0].fields)
-        return BatchDelta(rows)
-
-    def _commands(self, outs) -> list:
-        commands, snapshots = [], []
-        for core, msgs in zip(self.cores, outs):
-            cmd = next((m for m in msgs if isinstance(m, Command)), None)
-            if cmd is None:
-                commands.append([0.0, 0.0, float(core.trial or 0), float(P.NO_ACTION)])
-            else:
-                sec, nsec = P.split_stamp(cmd.stamp_ns)
-                commands.append([float(sec), float(nsec), float(core.trial), float(cmd.action)])
-            snapshots += [m for m in msgs if isinstance(m, Snapshot)]
-        acts = any(row[-1] != P.NO_ACTION for row in commands)
-        return ([BatchCommand(commands)] if acts else []) + snapshots
+    def _snapshot_header(self, k) -> dict:
+        ints = self.rows.ints[k]
+        return {"trial": int(ints[K.TRIAL]), "episode": int(ints[K.EPISODE]),
+                "robot": self.robot_id, "decisions": int(ints[K.DECISIONS]), "n_tables": 1}
 
 
 class BatchLoopback:
@@ -283,7 +313,7 @@ class BatchLoopback:
                     if self.world.ready() and not self.world.done:
                         self.world.step(self)
                 elif isinstance(msg, BatchDelta):
-                    flat = [v for row in msg.rows for v in row]
+                    flat = np.ravel(msg.rows)
                     for j in range(len(self.learners)):
                         if j != dest:
                             self.queue.append((j, "delta", dest, flat))
