@@ -1,6 +1,8 @@
 """Trial-batched lockstep (team/batch.py): K worlds per tick give every trial exactly the
 headless engine's episodes and Q-tables; K = 1 layouts are today's."""
 
+import random
+
 import numpy as np
 import pytest
 
@@ -8,6 +10,7 @@ from boxpush_ros.core.params import ALGORITHMS, ModelParams
 from boxpush_ros.core.trials import run_comparison
 from boxpush_ros.team import protocol as P
 from boxpush_ros.team.batch import BatchLoopback, BatchWorldSim
+from test_readings import LEVELS
 
 SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=60))
 
@@ -233,3 +236,66 @@ def test_batched_bag_keeps_the_snapshots_record_tables_says(tmp_path):
     for (i, t), table in data.trial_q_tables.items():
         assert np.array_equal(table, ref.q_tables[t, i])
     assert sorted(data.trial_q_tables) == [(i, t) for i in range(3) for t in range(2)]
+
+
+def assert_batched_equals_engine(params, algorithm, k, **loopback):
+    world, learners, finals = BatchLoopback(params, algorithm, k, **loopback).run()
+    assert world.done and all(l.done for l in learners)
+    ref = run_comparison(params, [algorithm], k, 0)
+    got = {f: np.array([[e[f] for e in w.episodes_done] for w in world.worlds])
+           for f in ("iterations", "rounds", "return", "reached_goal", "collisions")}
+    for f, values in got.items():
+        np.testing.assert_array_equal(values, ref.episodes[f], err_msg=f)
+    for trial in range(k):
+        for i in range(world.spec.n_robots):
+            np.testing.assert_array_equal(finals[(i, trial)],
+                                          ref.q_tables[trial, world.spec.table_of_robot[i]])
+    return world, learners, ref
+
+
+# the readings (test_readings.LEVELS) and the other model switches a learner reads
+READINGS = [("cooperative", levels) for levels in LEVELS] + [
+    ("cooperative", dict(coop_schedule="joint", coop_pool="own_pair",
+                         coop_reset_each_episode="false")),
+    ("cooperative", dict(coop_schedule="turns", coop_pool="own_pair",
+                         coop_reset_each_episode="false", terminal_at_goal="false")),
+    ("shared", dict(combine="sum")), ("separate", dict(combine="sum")),
+    ("single", dict(terminal_at_goal="false", eval_learn="true")),
+    ("shared", dict(iteration_unit="round", terminal_at_goal="false"))]
+
+
+@pytest.mark.parametrize("algorithm, levels", READINGS,
+                         ids=lambda v: v if isinstance(v, str)
+                         else ",".join(f"{k}={x}" for k, x in v.items()))
+def test_batched_team_equals_the_engine_at_every_reading(algorithm, levels):
+    """Every reading of the paper (iteration_unit, coop_pool, coop_schedule,
+    coop_reset_each_episode, combine, terminal_at_goal, ...) through the batched
+    learners, messages interleaved at random: each trial is train's."""
+    params = ModelParams().with_overrides(dict(episodes=3, max_iterations=60, **levels))
+    assert_batched_equals_engine(params, algorithm, 3, interleave=random.Random(5))
+
+
+@pytest.mark.parametrize("algorithm", ["cooperative", "shared"])
+def test_batched_learners_drop_duplicates_and_strays(algorithm):
+    """Every message delivered twice, a peer's delta also on the wrong topic, and one
+    with a stranger's identity: dropped and counted, and every trial is still train's."""
+    def tamper(dest, kind, src, data):
+        extra = [(dest, kind, src, data)]                   # a duplicate
+        if kind == "delta":
+            wrong = (src + 1) % 3
+            if wrong != dest:
+                extra.append((dest, kind, wrong, data))     # on another robot's topic
+            stranger = np.array(data, dtype=np.float64).reshape(3, -1)
+            stranger[:, P.DELTA_FIELDS.index("sender")] += 1.0
+            extra.append((dest, kind, src, stranger.ravel()))
+        return extra
+
+    _world, learners, _ref = assert_batched_equals_engine(
+        SHORT, algorithm, 3, interleave=random.Random(2), tamper=tamper)
+    total = {}
+    for l in learners:
+        for reason, n in l.dropped.items():
+            total[reason] = total.get(reason, 0) + n
+    assert total.get("duplicate", 0) > 0 and total.get("foreign", 0) > 0
+    assert total.get("stale", 0) + total.get("duplicate", 0) > 0
+    assert set(total) <= {"duplicate", "stale", "foreign"}

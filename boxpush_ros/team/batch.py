@@ -274,15 +274,22 @@ class BatchLearnerCore:
 
 class BatchLoopback:
     """A trial-batched team in memory (as :class:`~.loopback.Loopback`): messages are
-    delivered in order.  ``run()`` returns (world, learners, {(robot, trial): table})."""
+    delivered in order, or with ``interleave`` (a ``random.Random``) in a random order
+    that keeps each (receiver, topic) stream in order, as a reliable DDS topic does.
+    ``tamper(receiver, kind, source, data)`` may return extra (receiver, kind, source,
+    data) items to deliver next to each message (duplicates, strays).  ``run()`` returns
+    (world, learners, {(robot, trial): table})."""
 
-    def __init__(self, params, algorithm, trials: int, base_seed: int = 0):
+    def __init__(self, params, algorithm, trials: int, base_seed: int = 0,
+                 interleave=None, tamper=None):
         self.world = BatchWorldSim(params, algorithm, trials, base_seed=base_seed)
         n = self.world.spec.n_robots
         self.learners = [BatchLearnerCore(params, algorithm, i, trials, base_seed)
                          for i in range(n)]
         introduce(self.learners)
-        self.queue = deque()
+        self.interleave = interleave
+        self.tamper = tamper
+        self.queue = []
         self.episodes = []
         self.finals = {}
 
@@ -296,16 +303,26 @@ class BatchLoopback:
     def publish_scene(self, k):
         pass
 
+    def _take(self):
+        if self.interleave is None:
+            return self.queue.pop(0)
+        heads = {}
+        for k, (dest, kind, src, _data) in enumerate(self.queue):
+            heads.setdefault((dest, kind, src), k)
+        return self.queue.pop(self.interleave.choice(sorted(heads.values())))
+
     def run(self):
         self.publish_record(self.world.record())
         while self.queue:
-            dest, kind, src, data = self.queue.popleft()
-            learner = self.learners[dest]
-            if kind == "step":
-                learner.on_step(data)
-            else:
-                learner.on_delta(src, data)
-            for msg in learner.poll():
+            item = self._take()
+            deliveries = [item] + (list(self.tamper(*item) or []) if self.tamper else [])
+            for dest, kind, src, data in deliveries:
+                if kind == "step":
+                    self.learners[dest].on_step(data)
+                else:
+                    self.learners[dest].on_delta(src, data)
+            dest = item[0]
+            for msg in self.learners[dest].poll():
                 if isinstance(msg, BatchCommand):
                     status = self.world.submit(dest, msg.rows)
                     if any(s not in ("ok", "idle") for s in status):
