@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import qlearning, rng, schedule, state
+from ..core import qlearning, rng, schedule, state, world
 from ..core.algorithms import get_spec
 from ..core.engine import neighbor_matrix
 from ..core.params import constants
@@ -36,7 +36,6 @@ from ..core.world import N_ACTIONS
 from . import batch_kernel as K
 from . import protocol as P
 from .learner import Snapshot, introduce
-from .world_sim import WorldSim
 
 
 @dataclass
@@ -49,77 +48,126 @@ class BatchDelta:
     rows: np.ndarray     # (K, DELTA_FIELDS) values; a row of NaN: no transition
 
 
+class _WorldRow:
+    """Row k of a :class:`BatchWorldSim`, read like a one-trial WorldSim (its tick,
+    trial, episode, done, and the summaries of its finished episodes)."""
+
+    def __init__(self, batch, k):
+        self._b, self._k = batch, k
+        self.episodes_done = []
+
+    def _int(self, col):
+        return int(self._b.w.ints[self._k, col])
+
+    tick = property(lambda self: self._int(K.W_TICK))
+    trial = property(lambda self: self._int(K.W_TRIAL))
+    episode = property(lambda self: self._int(K.W_EPISODE))
+    done = property(lambda self: bool(self._int(K.W_DONE)))
+    over = property(lambda self: bool(self._int(K.W_OVER)))
+    episode_start_tick = property(lambda self: self._int(K.W_START_TICK))
+
+
 class BatchWorldSim:
-    """K worlds stepped together (see the module docstring)."""
+    """K worlds stepped together (see the module docstring): world k runs trial
+    ``first_trial + k``; the worlds are arrays and each tick's moves and record are one
+    compiled call each (team/batch_kernel.py), with WorldSim's rules."""
 
     def __init__(self, params, algorithm, trials: int, first_trial: int = 0,
                  base_seed: int = 0, tick_ns: int = 100_000_000):
         if trials < 1:
             raise ValueError(f"trials must be >= 1, got {trials}")
-        self.worlds = [WorldSim(params, algorithm, trials=1, first_trial=first_trial + k,
-                                base_seed=base_seed, tick_ns=tick_ns) for k in range(trials)]
-        self.spec = self.worlds[0].spec
+        self.params, self.algorithm = params, algorithm
+        self.spec = spec = get_spec(algorithm)
+        self.c = constants(params)
+        n = spec.n_robots
+        self.turn_taking = schedule.takes_turns(spec, params)
         self.k = trials
         self.tick = 0
-        self.row_length = P.step_length(self.spec.n_robots)
-        self.layout = P.batched_layout(P.step_layout(self.spec.n_robots), trials)
+        self.row_length = P.step_length(n)
+        self.layout = P.batched_layout(P.step_layout(n), trials)
+        n_eps = schedule.n_episodes(params)
+        self.wc = K.WorldConfig(
+            n, self.turn_taking, int(tick_ns), n_eps,
+            np.array([P.PHASE_EVAL if schedule.is_eval_episode(params, e) else P.PHASE_TRAIN
+                      for e in range(n_eps)], dtype=np.float64),
+            np.asarray(params.contacts(algorithm), dtype=np.float64).reshape(n, 2),
+            world.action_effects(params),
+            np.array([params.start_x, params.start_y, np.radians(params.start_phi_deg)],
+                     dtype=np.float64))
+        self.seeds = [trial_seeds(base_seed, first_trial + k) for k in range(trials)]
+        obstacles = np.zeros((trials, params.n_obstacles, 2))
+        for k, (layout_seed, _) in enumerate(self.seeds):
+            obstacles[k] = world.generate_obstacles(params, layout_seed)
+            world.check_start_pose(obstacles[k], params, self.c)
+        self.w = K.Worlds(np.zeros((trials, K.N_WORLD_INTS), dtype=np.int64),
+                          np.zeros((trials, K.N_WORLD_FLOATS)), obstacles,
+                          np.zeros((trials, n), dtype=np.int64),
+                          np.zeros((trials, n), dtype=np.bool_), np.zeros(trials, dtype=np.bool_))
+        self.w.ints[:, K.W_TRIAL] = first_trial + np.arange(trials)
+        for k in range(trials):
+            K.start_episode(self.wc, self.w, k)
+        self.worlds = [_WorldRow(self, k) for k in range(trials)]
+        self._record = np.empty((trials, self.row_length))
+        self._status = np.zeros(trials, dtype=np.int64)
 
     @property
     def done(self) -> bool:
-        return all(w.done for w in self.worlds)
+        return bool(self.w.ints[:, K.W_DONE].all())
 
-    def record(self) -> list:
-        """The batched step record of this tick: the K worlds' rows."""
-        data = []
-        for w in self.worlds:
-            o = w.observation()
-            data += P.pack_step(o.step, o.ranges)
-        return data
+    def record(self) -> np.ndarray:
+        """The batched step record of this tick: the K worlds' rows, flat."""
+        K.world_record(self.wc, self.c, self.w, self._record)
+        return self._record.ravel().copy()
 
     def submit(self, robot: int, rows) -> list:
         """Robot's batched command (K rows of BATCH_COMMAND_FIELDS): per row 'ok', 'idle'
         (no action in that row) or why world k dropped it."""
-        if len(rows) != self.k:
+        rows = np.asarray(rows, dtype=np.float64)
+        if rows.shape != (self.k, len(P.BATCH_COMMAND_FIELDS)):
             return ["malformed"] * self.k
-        out = []
-        for w, row in zip(self.worlds, rows):
-            f = dict(zip(P.BATCH_COMMAND_FIELDS, row))
-            if f["action"] == P.NO_ACTION:
-                out.append("idle")
-                continue
-            out.append(w.submit(robot, P.stamp_ns(int(f["stamp_sec"]), int(f["stamp_nanosec"])),
-                                int(f["action"])))
-        return out
+        K.world_submit(self.wc, self.w, int(robot), rows, self._status)
+        return [K.SUBMIT_STATUS[s] for s in self._status]
 
     def ready(self) -> bool:
         """Every world whose robots act this tick has all their actions."""
-        return all(w.ready() for w in self.worlds if w.acting_robots())
+        return K.world_ready(self.wc, self.w)[0]
 
     def waits_for_commands(self) -> bool:
-        return any(w.acting_robots() for w in self.worlds)
+        return K.world_ready(self.wc, self.w)[1]
 
     def step(self, sink) -> None:
         """One batched tick once ``ready()``: every active world moves (or crosses its
         episode boundary); then the record, then the summaries of the episodes that
         ended.  Ticks in which no world waits for a command follow at once."""
         while True:
-            summaries = []
-            for k, w in enumerate(self.worlds):
-                if w.done:
-                    continue
-                if w.over:
-                    if w.end_episode():
-                        sink.publish_scene(k)
-                else:
-                    summary = w.move()
-                    if summary is not None:
-                        summaries.append(summary)
+            late = K.world_tick(self.wc, self.c, self.w)
+            if late >= 0:
+                raise RuntimeError(f"world {late}: a robot has not acted at tick "
+                                   f"{self.worlds[late].tick}")
             self.tick += 1
+            summaries = [self._summary(k) for k in np.flatnonzero(self.w.ended)]
             sink.publish_record(self.record())
             for summary in summaries:
                 sink.publish_episode(summary)
             if self.done or self.waits_for_commands():
                 return
+
+    def _summary(self, k) -> dict:
+        """The episode row k just ended (WorldSim._move's summary)."""
+        ints, n = self.w.ints[k], self.spec.n_robots
+        moves, episode = int(ints[K.W_STEP]), int(ints[K.W_EPISODE])
+        layout_seed, learning_seed = self.seeds[k]
+        summary = {"trial": int(ints[K.W_TRIAL]), "episode": episode,
+                   "phase": P.PHASE_EVAL if schedule.is_eval_episode(self.params, episode)
+                   else P.PHASE_TRAIN,
+                   "iterations": schedule.iterations_of(moves, self.turn_taking, n,
+                                                        self.c.round_unit),
+                   "rounds": schedule.rounds_of(moves, self.turn_taking, n),
+                   "reached_goal": int(ints[K.W_REACHED]), "return": float(self.w.floats[k, K.W_RET]),
+                   "collisions": int(ints[K.W_COLL]), "layout_seed": layout_seed,
+                   "learning_seed": learning_seed}
+        self.worlds[k].episodes_done.append(summary)
+        return summary
 
 
 class DropCounts:

@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..core import qlearning, rng, schedule, state
+from ..core import qlearning, rng, schedule, state, world
 from ..core.jit import njit
 from . import protocol as P
 
@@ -38,6 +38,7 @@ S_SEC, S_NSEC, S_TICK, S_TRIAL = _S["stamp_sec"], _S["stamp_nanosec"], _S["tick"
 S_EPISODE, S_STEP, S_ACTING, S_REWARD = _S["episode"], _S["step"], _S["acting_robot"], _S["reward"]
 S_REACHED, S_OVER, S_DONE = _S["reached_goal"], _S["episode_over"], _S["done"]
 S_X, S_Y, S_QZ, S_QW = _S["x"], _S["y"], _S["qz"], _S["qw"]
+_S_PHASE, _S_COLLIDED = _S["phase"], _S["collided"]
 N_STEP = len(P.STEP_FIELDS)
 _D = {name: i for i, name in enumerate(P.DELTA_FIELDS)}
 D_SEC, D_NSEC, D_TRIAL, D_EPISODE, D_STEP = (_D[f] for f in ("stamp_sec", "stamp_nanosec",
@@ -722,3 +723,180 @@ def _send_delta(cfg, c, rows, k, rec, value):
     d[D_VALUE], d[D_SENDER] = value, cfg.identity
     rows.has_delta[k] = True
     ints[k, PEND_HAS] = 0
+
+
+# --- the worlds (team/batch.py BatchWorldSim): K WorldSims as arrays -------------------
+# a world row's ints
+(W_TICK, W_TRIAL, W_EPISODE, W_STEP, W_COLL, W_COLLIDED, W_REACHED, W_OVER, W_DONE,
+ W_START_TICK) = range(10)
+N_WORLD_INTS = 10
+W_X, W_Y, W_PHI, W_RET, W_REWARD = range(5)
+N_WORLD_FLOATS = 5
+# submit() outcomes, as WorldSim.submit names them
+SUBMIT_STATUS = ("ok", "idle", "unknown_robot", "stale", "future", "not_acting", "duplicate",
+                 "bad_action")
+SUB_OK, SUB_IDLE, SUB_UNKNOWN, SUB_STALE, SUB_FUTURE, SUB_NOT_ACTING, SUB_DUPLICATE, \
+    SUB_BAD = range(8)
+_C = {name: i for i, name in enumerate(P.BATCH_COMMAND_FIELDS)}
+C_SEC, C_NSEC, C_ACTION = _C["stamp_sec"], _C["stamp_nanosec"], _C["action"]
+
+
+class WorldConfig(NamedTuple):
+    n_robots: int
+    turn_taking: bool
+    tick_ns: int
+    n_episodes: int
+    phase: np.ndarray        # (n_episodes,) PHASE_TRAIN / PHASE_EVAL of each episode
+    contacts: np.ndarray     # (n_robots, 2)
+    effects: np.ndarray      # (6, 3)
+    start: np.ndarray        # (3,) start x, y, phi
+
+
+class Worlds(NamedTuple):
+    ints: np.ndarray         # (K, N_WORLD_INTS) int64
+    floats: np.ndarray       # (K, N_WORLD_FLOATS)
+    obstacles: np.ndarray    # (K, n_obstacles, 2)
+    actions: np.ndarray      # (K, n_robots) int64: submitted actions of the tick
+    submitted: np.ndarray    # (K, n_robots) bool
+    ended: np.ndarray        # (K,) bool: the row's episode ended in the last tick
+
+
+@njit
+def _acting(wc, w, k, robot):
+    """Robot acts in world row k's current step (WorldSim.acting_robots)."""
+    ints = w.ints
+    if ints[k, W_DONE] or ints[k, W_OVER]:
+        return False
+    return schedule.acts(robot, ints[k, W_STEP], wc.n_robots, wc.turn_taking)
+
+
+@njit
+def start_episode(wc, w, k):
+    """World row k at its episode's start pose (WorldSim._start_episode)."""
+    w.floats[k, W_X], w.floats[k, W_Y], w.floats[k, W_PHI] = wc.start[0], wc.start[1], \
+        wc.start[2]
+    w.floats[k, W_RET], w.floats[k, W_REWARD] = 0.0, 0.0
+    w.ints[k, W_STEP], w.ints[k, W_COLL] = 0, 0
+    w.ints[k, W_COLLIDED], w.ints[k, W_REACHED], w.ints[k, W_OVER] = 0, 0, 0
+    w.submitted[k] = False
+
+
+@njit
+def world_record(wc, c, w, out):
+    """The batched step record (K, row length) of the worlds' current tick: each row
+    WorldSim.observation() packed as protocol.pack_step does."""
+    ints, fl = w.ints, w.floats
+    n = wc.n_robots
+    for k in range(ints.shape[0]):
+        o = out[k]
+        stamp = ints[k, W_TICK] * wc.tick_ns
+        o[S_SEC], o[S_NSEC], o[S_TICK] = stamp // STAMP_NS, stamp % STAMP_NS, ints[k, W_TICK]
+        o[S_TRIAL], o[S_EPISODE], o[S_STEP] = ints[k, W_TRIAL], ints[k, W_EPISODE], \
+            ints[k, W_STEP]
+        episode = ints[k, W_EPISODE]
+        o[_S_PHASE] = wc.phase[min(episode, wc.phase.shape[0] - 1)]
+        who = P.NO_ROBOT
+        for r in range(n):
+            if _acting(wc, w, k, r):
+                who = r if wc.turn_taking else ALL_ROBOTS
+                break
+        o[S_ACTING] = who
+        o[S_REWARD], o[_S_COLLIDED], o[S_REACHED] = fl[k, W_REWARD], ints[k, W_COLLIDED], \
+            ints[k, W_REACHED]
+        o[S_OVER], o[S_DONE] = ints[k, W_OVER], ints[k, W_DONE]
+        x, y, phi = fl[k, W_X], fl[k, W_Y], fl[k, W_PHI]
+        qz, qw = state.quaternion_from_yaw(phi)
+        o[S_X], o[S_Y], o[S_QZ], o[S_QW] = x, y, qz, qw
+        for i in range(n):
+            px, py = state.contact_point(x, y, phi, wc.contacts[i, 0], wc.contacts[i, 1])
+            state.sector_ranges(px, py, phi, w.obstacles[k], c.obstacle_radius,
+                                c.sensing_radius, o[N_STEP + i * N_RANGES:N_STEP + (i + 1) * N_RANGES])
+
+
+@njit
+def world_submit(wc, w, robot, rows, status):
+    """Robot's batched command rows (K, BATCH_COMMAND_FIELDS): ``status[k]`` a
+    SUBMIT_STATUS index per row (WorldSim.submit's checks; NO_ACTION: idle)."""
+    ints = w.ints
+    for k in range(rows.shape[0]):
+        a = rows[k, C_ACTION]
+        if a == NO_ACTION:
+            status[k] = SUB_IDLE
+            continue
+        if not 0 <= robot < wc.n_robots:
+            status[k] = SUB_UNKNOWN
+            continue
+        if not (_is_int(rows[k, C_SEC]) and _is_int(rows[k, C_NSEC])):
+            status[k] = SUB_STALE
+            continue
+        stamp, now = _stamp(rows[k, C_SEC], rows[k, C_NSEC]), ints[k, W_TICK] * wc.tick_ns
+        if stamp != now:
+            status[k] = SUB_STALE if stamp < now else SUB_FUTURE
+        elif not _acting(wc, w, k, robot):
+            status[k] = SUB_NOT_ACTING
+        elif w.submitted[k, robot]:
+            status[k] = SUB_DUPLICATE
+        elif not (_is_int(a) and 0 <= a < wc.effects.shape[0]):
+            status[k] = SUB_BAD
+        else:
+            w.actions[k, robot], w.submitted[k, robot] = np.int64(a), True
+            status[k] = SUB_OK
+
+
+@njit
+def world_ready(wc, w):
+    """(every world whose robots act this tick has all their actions, some world waits
+    for commands)."""
+    ready, waits = True, False
+    for k in range(w.ints.shape[0]):
+        for r in range(wc.n_robots):
+            if _acting(wc, w, k, r):
+                waits = True
+                if not w.submitted[k, r]:
+                    ready = False
+    return ready, waits
+
+
+@njit
+def world_tick(wc, c, w):
+    """One batched tick: every active world moves (WorldSim.move) or crosses its episode
+    boundary (WorldSim.end_episode; a row holds one trial, so after its last episode it
+    is done).  ``ended[k]``: row k's episode ended with this move.  Returns -1, or the
+    first row whose acting robot had not acted."""
+    ints, fl = w.ints, w.floats
+    n = wc.n_robots
+    acting = np.zeros(n, dtype=np.bool_)
+    for k in range(ints.shape[0]):
+        w.ended[k] = False
+        if ints[k, W_DONE]:
+            continue
+        if ints[k, W_OVER]:
+            ints[k, W_EPISODE] += 1
+            if ints[k, W_EPISODE] < wc.n_episodes:
+                start_episode(wc, w, k)
+            else:
+                ints[k, W_TRIAL] += 1
+                ints[k, W_DONE], ints[k, W_OVER] = 1, 0
+            ints[k, W_TICK] += 1
+            ints[k, W_START_TICK] = ints[k, W_TICK]
+            continue
+        for r in range(n):
+            acting[r] = _acting(wc, w, k, r)
+            if acting[r] and not w.submitted[k, r]:
+                return k
+        tx, ty, rot = world.combined_effect(w.actions[k], acting, wc.effects, c.combine_mean)
+        x, y, phi, reward, collided, reached = world.step_world(
+            fl[k, W_X], fl[k, W_Y], fl[k, W_PHI], tx, ty, rot, w.obstacles[k], c)
+        fl[k, W_X], fl[k, W_Y], fl[k, W_PHI] = x, y, phi
+        ints[k, W_STEP] += 1
+        fl[k, W_RET] += reward
+        ints[k, W_COLL] += np.int64(collided)
+        fl[k, W_REWARD], ints[k, W_COLLIDED], ints[k, W_REACHED] = reward, collided, reached
+        w.submitted[k] = False
+        cap = schedule.move_cap(c.max_iterations, wc.turn_taking, n, c.round_unit)
+        if schedule.episode_over(ints[k, W_STEP], reached, cap):
+            ints[k, W_OVER] = 1
+            w.ended[k] = True
+        ints[k, W_TICK] += 1
+    return -1
+
