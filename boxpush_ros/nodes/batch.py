@@ -151,16 +151,14 @@ class BatchWorldSimNode(Node):
 
     def on_cmd(self, robot, data: bytes):
         self._record(P.robot_topic(robot, CMD_LEAF), data)
-        values = cdr.float64_array_values(data)
+        values = cdr.float64_array_view(data)
         if values is None or not self.started or self.world.done:
             self._count("malformed" if values is None else "stale")
             return
-        try:
-            rows = P.batch_rows(values, self.world.k, self.n_cmd, "batched command")
-        except P.MessageError:
+        if values.size != self.world.k * self.n_cmd:
             self._count("malformed")
             return
-        for status in self.world.submit(robot, rows):
+        for status in self.world.submit(robot, values.reshape(self.world.k, self.n_cmd)):
             if status not in ("ok", "idle"):
                 self._count(status)
         if self.world.ready():
@@ -338,13 +336,13 @@ class BatchLearnerNode(Node):
         self.known_peers.add(robot)
 
     def on_step(self, data: bytes):
-        values = cdr.float64_array_values(data)
+        values = cdr.float64_array_view(data)
         if values is not None:
             self.core.on_step(values)
         self.pump()
 
     def on_delta(self, robot, data: bytes):
-        values = cdr.float64_array_values(data)
+        values = cdr.float64_array_view(data)
         if values is not None:
             self.core.on_delta(robot, values)
         self.pump()
@@ -352,11 +350,9 @@ class BatchLearnerNode(Node):
     def pump(self):
         for out in self.core.poll():
             if isinstance(out, BatchCommand):
-                self.cmd_pub.publish(self.cmd_encoder.encode(
-                    [v for row in out.rows for v in row]))
+                self.cmd_pub.publish(self.cmd_encoder.encode(out.rows))   # (K, 4) array
             elif isinstance(out, BatchDelta):
-                self.delta_pub.publish(self.delta_encoder.encode(
-                    [v for row in out.rows for v in row]))
+                self.delta_pub.publish(self.delta_encoder.encode(out.rows))
             elif isinstance(out, Snapshot):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
         if self.core.done and not self.finished.done():

@@ -297,21 +297,20 @@ class BatchLearnerCore:
             if self._current is None:
                 if not self._records:
                     return out
-                self._current = self._records.popleft()
-                self._stream_keys(self._current[0])
-                K.begin_record(rows)
+                self._current = rec, present = self._records.popleft()
+                if K.begin_record(rows, rec, present, self._key_trial):
+                    self._stream_keys(rec)
             rec, present = self._current
-            waiting = K.advance(self.cfg, self.c, rows, rec, present)
-            if rows.has_delta.any():
-                delta = np.full((self.k, K.N_DELTA), np.nan)
-                delta[rows.has_delta] = rows.delta[rows.has_delta]
-                out.append(BatchDelta(delta))
+            waiting, made, acts = K.advance(self.cfg, self.c, rows, rec, present)
+            if made:
+                out.append(BatchDelta(rows.delta.copy()))
             if waiting:
                 return out      # a row waits for a peer's delta
-            if (rows.cmd[:, 3] != P.NO_ACTION).any():
+            if acts:
                 out.append(BatchCommand(rows.cmd.copy()))
-            for k in np.flatnonzero(rows.snapshot):
-                out.append(Snapshot(self._snapshot_header(k), rows.q[k].copy()))
+            if rows.snapshot.any():
+                for k in np.flatnonzero(rows.snapshot):
+                    out.append(Snapshot(self._snapshot_header(k), rows.q[k].copy()))
             self._current = None
 
     def _snapshot_header(self, k) -> dict:

@@ -165,7 +165,7 @@ def _stamp(sec, nsec):
     return np.int64(sec) * STAMP_NS + np.int64(nsec)
 
 
-@njit
+@njit(inline="always")
 def _is_stale(ints, k, trial, episode):
     """Deltas older than the previous episode can no longer be needed."""
     if ints[k, TRIAL] == NONE or ints[k, EPISODE] == NONE:
@@ -173,7 +173,7 @@ def _is_stale(ints, k, trial, episode):
     return _lt(trial, episode, 0, ints[k, TRIAL], ints[k, EPISODE] - 1, 0)
 
 
-@njit
+@njit(inline="always")
 def _start_slot(ints, k, trial, episode):
     """The kept episode start of (trial, episode), or -1."""
     for slot in range(2):
@@ -184,13 +184,13 @@ def _start_slot(ints, k, trial, episode):
     return -1
 
 
-@njit
+@njit(inline="always")
 def _epoch(ints, k, trial, episode):
     slot = _start_slot(ints, k, trial, episode)
     return -1 if slot < 0 else ints[k, START0 + 5 * slot + ST_EPOCH]
 
 
-@njit
+@njit(inline="always")
 def _find(rows, k, j, trial, episode, step):
     """Ring slot holding robot j's delta of (trial, episode, step) in row k, or -1."""
     ring = rows.ring
@@ -202,13 +202,13 @@ def _find(rows, k, j, trial, episode, step):
     return -1
 
 
-@njit
+@njit(inline="always")
 def _free(rows, k, j, r):
     rows.ring[k, j, r, D_ROBOT] = np.nan
     rows.ring_applied[k, j, r] = False
 
 
-@njit
+@njit(inline="always")
 def _file(rows, cfg, k, j, values):
     """Put robot j's delta ``values`` (N_DELTA) into row k's ring: a free slot, a stale
     one, else the oldest (an own_pair replica's unapplied delta is counted: overflow)."""
@@ -320,7 +320,7 @@ def accept_deltas(cfg, rows, topic_robot, rec, peer_identity):
 
 
 # --- recovery (LearnerCore._restart_point, _save_start, _rewind) ------------------------
-@njit
+@njit(inline="always")
 def _restart_point(cfg, ints, k, rec, stamp):
     if rec[k, S_DONE] != 0 or rec[k, S_OVER] != 0 or rec[k, S_STEP] != 0:
         return POINT_SKIP if ints[k, LAST_TICK] == NONE and rec[k, S_DONE] == 0 else POINT_NONE
@@ -410,54 +410,66 @@ def _rewind(cfg, rows, k, rec, stamp):
 
 # --- the stages ---------------------------------------------------------------------
 @njit
-def begin_record(rows):
-    """A new record in progress: every unfinished row has it to do."""
+def begin_record(rows, rec, present, key_trial):
+    """A new record in progress: every unfinished row has it to do.  Returns how many of
+    its rows start a trial other than ``key_trial`` (their stream keys are made first)."""
     ints = rows.ints
+    new_trials = 0
     for k in range(ints.shape[0]):
         rows.row_done[k] = ints[k, STAGE] == DONE
         rows.cmd[k, 0], rows.cmd[k, 1], rows.cmd[k, 2] = 0.0, 0.0, 0.0
         rows.cmd[k, 3] = NO_ACTION
         rows.snapshot[k] = False
+        if present[k] and rec[k, S_TRIAL] != key_trial[k]:
+            new_trials += 1
+    return new_trials
 
 
 @njit
 def advance(cfg, c, rows, rec, present):
     """Take every row of the record in progress as far as it goes now: a row either
     finishes the record (``row_done``) or waits for a peer's delta (resumed at its stage
-    by the next call).  Deltas made go to ``delta``/``has_delta``; the command rows to
-    ``cmd``; a finished episode sets ``snapshot``.  Returns the rows still waiting."""
+    by the next call).  Deltas made go to ``delta`` (NaN rows elsewhere), the command
+    rows to ``cmd``; a finished episode sets ``snapshot``.  Returns (rows still waiting,
+    a delta was made, a row has a command)."""
     ints = rows.ints
     n = cfg.n_robots
     values = np.zeros(n)
     have = np.zeros(n, dtype=np.bool_)
-    waiting = 0
+    waiting, made = 0, False
     for k in range(ints.shape[0]):
         rows.has_delta[k] = False
-        if rows.row_done[k]:
-            continue
-        if not present[k] or _stamp(rec[k, S_SEC], rec[k, S_NSEC]) < ints[k, MIN_STAMP]:
-            rows.row_done[k] = _finish(rows, k)      # nothing new for this row
-            continue
-        if _run_row(cfg, c, rows, k, rec, values, have):
-            rows.row_done[k] = _finish(rows, k)
+        if not rows.row_done[k]:
+            if not present[k] or _stamp(rec[k, S_SEC], rec[k, S_NSEC]) < ints[k, MIN_STAMP]:
+                rows.row_done[k] = _finish(rows, k)      # nothing new for this row
+            elif _run_row(cfg, c, rows, k, rec, values, have):
+                rows.row_done[k] = _finish(rows, k)
+            else:
+                waiting += 1
+        if rows.has_delta[k]:
+            made = True
         else:
-            waiting += 1
-    return waiting
+            rows.delta[k, :] = np.nan
+    acts = False
+    for k in range(ints.shape[0]):
+        if rows.cmd[k, 3] != NO_ACTION:
+            acts = True
+    return waiting, made, acts
 
 
-@njit
+@njit(inline="always")
 def _finish(rows, k):
     if rows.cmd[k, 3] == NO_ACTION:
         rows.cmd[k, 2] = max(rows.ints[k, TRIAL], 0)
     return True
 
 
-@njit
+@njit(inline="always")
 def _learning(cfg, episode):
     return cfg.learn[min(episode, cfg.learn.shape[0] - 1)]
 
 
-@njit
+@njit(inline="always")
 def _run_row(cfg, c, rows, k, rec, values, have):
     """LearnerCore.poll for row k's observation: True once it is processed (or dropped),
     False while a stage waits for a peer's delta."""
@@ -501,7 +513,7 @@ def _run_row(cfg, c, rows, k, rec, values, have):
             return True
 
 
-@njit
+@njit(inline="always")
 def _observe(cfg, c, rows, k, rec, stamp):
     """A new observation: trial/episode roll-over, my state; what comes next."""
     ints = rows.ints
@@ -525,12 +537,12 @@ def _observe(cfg, c, rows, k, rec, stamp):
     return SHARE if cfg.shared else TD
 
 
-@njit
+@njit(inline="always")
 def _terminal(c, rec, k):
     return rec[k, S_REACHED] != 0 and c.terminal_at_goal
 
 
-@njit
+@njit(inline="always")
 def _td(cfg, c, rows, k, rec):
     """TD update of my pending action on my own table (its result is observed)."""
     ints = rows.ints
@@ -542,7 +554,7 @@ def _td(cfg, c, rows, k, rec):
     return DECIDE
 
 
-@njit
+@njit(inline="always")
 def _pool(cfg, c, rows, k, rec, values, have):
     """Eq. 4 with the neighbours' latest values; -1 until their deltas are in."""
     ints = rows.ints
@@ -561,7 +573,7 @@ def _pool(cfg, c, rows, k, rec, values, have):
     return DECIDE
 
 
-@njit
+@njit(inline="always")
 def _collect_neighbors(cfg, rows, k, my_step):
     """Each neighbour's delta of its latest turn before ``my_step`` (without the
     per-episode reset possibly the previous episode's last); False while one is missing."""
@@ -590,7 +602,7 @@ def _collect_neighbors(cfg, rows, k, my_step):
     return True
 
 
-@njit
+@njit(inline="always")
 def _pool_own_pair(cfg, rows, k, step, s, a, values, have):
     """coop_pool = own_pair: bring each neighbour's replica up to its last turn before my
     step (its deltas in order), then pool the replicas at my (s, a)."""
@@ -621,7 +633,7 @@ def _pool_own_pair(cfg, rows, k, step, s, a, values, have):
         values[j] = rows.replicas[k, j, s, a]
 
 
-@njit
+@njit(inline="always")
 def _share(cfg, c, rows, k, rec):
     """Shared: publish my transition; the replica takes every robot's transition of the
     step, in robot order, before the next action (or the episode's snapshot)."""
@@ -630,7 +642,7 @@ def _share(cfg, c, rows, k, rec):
     return SYNC if rec[k, S_OVER] != 0 else DECIDE
 
 
-@njit
+@njit(inline="always")
 def _apply_shared(cfg, c, rows, k, trial, episode, step):
     """Apply every robot's transition of ``step`` to the replica, in robot order."""
     ints = rows.ints
@@ -652,7 +664,7 @@ def _apply_shared(cfg, c, rows, k, trial, episode, step):
     return True
 
 
-@njit
+@njit(inline="always")
 def _decide(cfg, c, rows, k, rec, stamp):
     """My action if I act in this step, or the episode's end (my table's snapshot)."""
     ints = rows.ints
@@ -681,7 +693,7 @@ def _decide(cfg, c, rows, k, rec, stamp):
     return IDLE
 
 
-@njit
+@njit(inline="always")
 def _new_trial(cfg, rows, k, trial):
     ints = rows.ints
     ints[k, TRIAL] = trial
@@ -700,7 +712,7 @@ def _new_trial(cfg, rows, k, trial):
                 _free(rows, k, j, r)
 
 
-@njit
+@njit(inline="always")
 def _new_episode(cfg, rows, k, episode):
     rows.ints[k, EPISODE] = episode
     rows.ints[k, PEND_HAS] = 0
@@ -708,7 +720,7 @@ def _new_episode(cfg, rows, k, episode):
         rows.lat_have[k] = False
 
 
-@njit
+@njit(inline="always")
 def _send_delta(cfg, c, rows, k, rec, value):
     """My pending transition's delta (``value``: the updated Q(s, a), NaN for a shared
     replica's); the pending action is then complete."""
@@ -761,7 +773,7 @@ class Worlds(NamedTuple):
     ended: np.ndarray        # (K,) bool: the row's episode ended in the last tick
 
 
-@njit
+@njit(inline="always")
 def _acting(wc, w, k, robot):
     """Robot acts in world row k's current step (WorldSim.acting_robots)."""
     ints = w.ints

@@ -15,6 +15,8 @@ from __future__ import annotations
 import struct
 from typing import Optional, Tuple
 
+import numpy as np
+
 _HEADER = b"\x00\x01\x00\x00"   # CDR little endian, no options
 _STAMP = struct.Struct("<iI")    # builtin_interfaces/Time: sec, nanosec
 
@@ -112,6 +114,16 @@ def float64_array_head(buf: bytes, n: int) -> Optional[tuple]:
     return struct.unpack_from(f"{order}{min(n, count)}d", buf, start)
 
 
+def float64_array_view(buf: bytes):
+    """``data`` of a serialized Float64MultiArray as a read-only float64 numpy array (a
+    view of the bytes when little-endian), or None: the trial-batched nodes' reader."""
+    walked = _walk_float64_array(buf)
+    if walked is None:
+        return None
+    _, start, count, _, order = walked
+    return np.frombuffer(buf, dtype=order + "f8", count=count, offset=start)
+
+
 def float64_array_prefix(dims, count: int) -> bytes:
     """The bytes before ``data[0]`` of a Float64MultiArray with layout ``dims``
     ((label, size, stride), ...), ``data_offset`` 0 and ``count`` values."""
@@ -136,6 +148,12 @@ class Float64ArrayEncoder:
         self._pack = struct.Struct(f"<{count}d").pack
 
     def encode(self, values) -> bytes:
+        """The record of ``values``: a sequence of ``count`` floats, or a float64 numpy
+        array of that size (any shape, row-major: one copy, no per-value packing)."""
+        if isinstance(values, np.ndarray):
+            if values.size != self.count:
+                raise ValueError(f"expected {self.count} values, got {values.size}")
+            return self.prefix + np.ascontiguousarray(values, dtype="<f8").tobytes()
         return self.prefix + self._pack(*values)
 
 
