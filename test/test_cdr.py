@@ -166,3 +166,31 @@ def test_tf_message_bytes_are_what_a_cdr_serializer_writes(n_robots):
     back = store.deserialize_cdr(data, "tf2_msgs/msg/TFMessage")
     assert [t.child_frame_id for t in back.transforms] == ["box"] + [
         f"robot_{i}" for i in range(n_robots)]
+
+
+def test_snapshot_and_array_encoding_equal_rclpys():
+    """A batch learner's raw snapshot (data_offset = the header) decodes as the K = 1
+    node's snapshot_message, and an array encodes as its values; the numpy view reads
+    the values back."""
+    import numpy as np
+
+    from boxpush_ros.nodes.learner import snapshot_message
+    tables = np.arange(P.N_STATES * 6, dtype=np.float64).reshape(1, P.N_STATES, 6) * 0.25
+    header = {"trial": 3, "episode": 2, "robot": 1, "decisions": 77, "n_tables": 1}
+    n_head = len(P.SNAPSHOT_HEADER)
+    enc = cdr.Float64ArrayEncoder(P.snapshot_layout(1), n_head + tables.size, data_offset=n_head)
+    mine = enc.encode(P.pack_snapshot(tables, header))
+    theirs = serialize_message(snapshot_message(header, tables))
+    assert len(mine) == len(theirs)
+    start = cdr.float64_array_layout(theirs)[1]
+    assert mine[start:] == theirs[start:]
+    back = deserialize_message(mine, Float64MultiArray)
+    assert back.layout.data_offset == n_head
+    assert [(d.label, d.size, d.stride) for d in back.layout.dim] == P.snapshot_layout(1)
+    h, t = P.unpack_snapshot(cdr.float64_array_view(mine), expected_tables=1)
+    assert h == {k: float(v) for k, v in header.items()} and np.array_equal(t, tables)
+    rows = np.arange(12.0).reshape(3, 4)
+    flat = cdr.Float64ArrayEncoder([("x", 12, 12)], 12)
+    assert flat.encode(rows) == flat.encode(rows.ravel().tolist())
+    with pytest.raises(ValueError):
+        flat.encode(np.zeros(5))

@@ -33,6 +33,8 @@ from std_msgs.msg import Float64MultiArray, Header
 
 from ..core.params import ModelParams
 from ..core.schedule import n_episodes
+from ..core.state import N_STATES
+from ..core.world import N_ACTIONS
 from ..team import cdr
 from ..team import protocol as P
 from ..team.batch import BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim
@@ -41,7 +43,6 @@ from . import qos
 from . import world_sim as single_world
 from .handshake import announce_ready, endpoints_matched, learners_matched, ready_identity
 from . import learner as single_learner
-from .learner import snapshot_message
 from .recording import open_world_bag, write_record
 from .ros_params import NodeParam, read_config, team_parameters
 from .runner import spin_node
@@ -309,6 +310,9 @@ class BatchLearnerNode(Node):
             P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * n_cmd)
         self.delta_encoder = cdr.Float64ArrayEncoder(
             P.batched_layout(P.DELTA_LAYOUT, cfg.trials), cfg.trials * n_delta)
+        self.snapshot_encoder = cdr.Float64ArrayEncoder(
+            P.snapshot_layout(1), len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS,
+            data_offset=len(P.SNAPSHOT_HEADER))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
         self.get_logger().info(f"robot {me} ({cfg.algorithm}, {cfg.trials} trials per tick) "
@@ -353,8 +357,9 @@ class BatchLearnerNode(Node):
                 self.cmd_pub.publish(self.cmd_encoder.encode(out.rows))   # (K, 4) array
             elif isinstance(out, BatchDelta):
                 self.delta_pub.publish(self.delta_encoder.encode(out.rows))
-            elif isinstance(out, Snapshot):
-                self.table_pub.publish(snapshot_message(out.header, out.tables))
+            elif isinstance(out, Snapshot):   # raw: rclpy's data setter checks each value
+                self.table_pub.publish(self.snapshot_encoder.encode(
+                    P.pack_snapshot(out.tables, out.header)))
         if self.core.done and not self.finished.done():
             self.table_pub.wait_for_all_acked(Duration(seconds=5))
             self.get_logger().info(f"robot {self.robot_id} done; "

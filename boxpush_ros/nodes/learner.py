@@ -46,10 +46,8 @@ def snapshot_message(header: dict, tables: np.ndarray) -> Float64MultiArray:
     msg = Float64MultiArray()
     n_head = len(P.SNAPSHOT_HEADER)
     msg.layout.data_offset = n_head
-    msg.layout.dim = [
-        MultiArrayDimension(label="tables", size=tables.shape[0], stride=tables.size),
-        MultiArrayDimension(label="states", size=N_STATES, stride=N_STATES * N_ACTIONS),
-        MultiArrayDimension(label="actions", size=N_ACTIONS, stride=N_ACTIONS)]
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride)
+                      for label, size, stride in P.snapshot_layout(tables.shape[0])]
     msg.data = P.pack_snapshot(tables, header)
     return msg
 

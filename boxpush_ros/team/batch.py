@@ -104,8 +104,9 @@ class BatchWorldSim:
                           np.zeros((trials, n), dtype=np.int64),
                           np.zeros((trials, n), dtype=np.bool_), np.zeros(trials, dtype=np.bool_))
         self.w.ints[:, K.W_TRIAL] = first_trial + np.arange(trials)
+        self._wc_t, self._c_t, self._w_t = tuple(self.wc), tuple(self.c), tuple(self.w)
         for k in range(trials):
-            K.start_episode(self.wc, self.w, k)
+            K.start_episode(self._wc_t, self._w_t, k)
         self.worlds = [_WorldRow(self, k) for k in range(trials)]
         self._record = np.empty((trials, self.row_length))
         self._status = np.zeros(trials, dtype=np.int64)
@@ -116,7 +117,7 @@ class BatchWorldSim:
 
     def record(self) -> np.ndarray:
         """The batched step record of this tick: the K worlds' rows, flat."""
-        K.world_record(self.wc, self.c, self.w, self._record)
+        K.world_record(self._wc_t, self._c_t, self._w_t, self._record)
         return self._record.ravel().copy()
 
     def submit(self, robot: int, rows) -> list:
@@ -125,22 +126,22 @@ class BatchWorldSim:
         rows = np.asarray(rows, dtype=np.float64)
         if rows.shape != (self.k, len(P.BATCH_COMMAND_FIELDS)):
             return ["malformed"] * self.k
-        K.world_submit(self.wc, self.w, int(robot), rows, self._status)
+        K.world_submit(self._wc_t, self._w_t, int(robot), rows, self._status)
         return [K.SUBMIT_STATUS[s] for s in self._status]
 
     def ready(self) -> bool:
         """Every world whose robots act this tick has all their actions."""
-        return K.world_ready(self.wc, self.w)[0]
+        return K.world_ready(self._wc_t, self._w_t)[0]
 
     def waits_for_commands(self) -> bool:
-        return K.world_ready(self.wc, self.w)[1]
+        return K.world_ready(self._wc_t, self._w_t)[1]
 
     def step(self, sink) -> None:
         """One batched tick once ``ready()``: every active world moves (or crosses its
         episode boundary); then the record, then the summaries of the episodes that
         ended.  Ticks in which no world waits for a command follow at once."""
         while True:
-            late = K.world_tick(self.wc, self.c, self.w)
+            late = K.world_tick(self._wc_t, self._c_t, self._w_t)
             if late >= 0:
                 raise RuntimeError(f"world {late}: a robot has not acted at tick "
                                    f"{self.worlds[late].tick}")
@@ -238,7 +239,11 @@ class BatchLearnerCore:
         self._key_trial = np.full(trials, -1.0)   # the trial each row's next_keys is for
         self._records = deque()      # (rows, present) of batched step records to process
         self._current = None         # the record in progress
+        self._done = None
         self.dropped = DropCounts(self.rows.dropped)
+        # the bundles as plain tuples, as the compiled entry points take them (the arrays
+        # are updated in place, so these stay valid)
+        self._cfg_t, self._c_t, self._rows_t = tuple(self.cfg), tuple(self.c), tuple(self.rows)
 
     def set_peer_identity(self, robot: int, identity: float) -> bool:
         """A peer's progress record announced its identity; False if it is not one."""
@@ -251,7 +256,9 @@ class BatchLearnerCore:
 
     @property
     def done(self) -> bool:
-        return bool((self.rows.ints[:, K.STAGE] == K.DONE).all())
+        if self._done is None:      # cached between records
+            self._done = bool((self.rows.ints[:, K.STAGE] == K.DONE).all())
+        return self._done
 
     @property
     def tables(self) -> np.ndarray:
@@ -265,7 +272,7 @@ class BatchLearnerCore:
             return
         rec = rec.reshape(self.k, self.row_length)
         present = np.zeros(self.k, dtype=np.bool_)
-        K.accept_steps(self.cfg, self.rows, rec, present)
+        K.accept_steps(self._cfg_t, self._rows_t, rec, present)
         if present.any():
             self._records.append((rec, present))
 
@@ -274,14 +281,16 @@ class BatchLearnerCore:
         if rec.size != self.k * K.N_DELTA:
             self.dropped.add("malformed")
             return
-        K.accept_deltas(self.cfg, self.rows, int(topic_robot),
+        K.accept_deltas(self._cfg_t, self._rows_t, int(topic_robot),
                         rec.reshape(self.k, K.N_DELTA), self.peer_identity)
 
-    def _stream_keys(self, rec):
+    def _stream_keys(self, rec, present):
         """The stream key of each row's trial in ``rec`` (a new trial's: rare)."""
         trials = rec[:, K.S_TRIAL]
-        for k in np.flatnonzero((trials != self._key_trial) & np.isfinite(trials)
-                                & (trials >= 0) & (trials == np.floor(trials))):
+        new = present & (trials != self._key_trial)
+        if not new.any():
+            return
+        for k in np.flatnonzero(new & (trials >= 0) & (trials == np.floor(trials))):
             seed = trial_seeds(self.base_seed, int(trials[k]))[1]
             self.rows.next_keys[k] = rng.stream_key(np.uint64(seed), np.uint64(self.robot_id))
             self._key_trial[k] = trials[k]
@@ -294,14 +303,15 @@ class BatchLearnerCore:
         out = []
         rows = self.rows
         while True:
-            if self._current is None:
+            begin = self._current is None
+            if begin:
                 if not self._records:
                     return out
-                self._current = rec, present = self._records.popleft()
-                if K.begin_record(rows, rec, present, self._key_trial):
-                    self._stream_keys(rec)
+                self._current = self._records.popleft()
+                self._stream_keys(*self._current)
             rec, present = self._current
-            waiting, made, acts = K.advance(self.cfg, self.c, rows, rec, present)
+            waiting, made, acts = K.advance(self._cfg_t, self._c_t, self._rows_t, rec, present,
+                                            begin)
             if made:
                 out.append(BatchDelta(rows.delta.copy()))
             if waiting:
@@ -312,6 +322,7 @@ class BatchLearnerCore:
                 for k in np.flatnonzero(rows.snapshot):
                     out.append(Snapshot(self._snapshot_header(k), rows.q[k].copy()))
             self._current = None
+            self._done = None
 
     def _snapshot_header(self, k) -> dict:
         ints = self.rows.ints[k]

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..core import qlearning, rng, schedule, state, world
 from ..core.jit import njit
+from ..core.params import Constants
 from . import protocol as P
 
 # --- record columns (protocol.py is part of the compiled-code hash: core/jit.py) -----
@@ -235,7 +236,7 @@ def _file(rows, cfg, k, j, values):
 
 # --- inputs -----------------------------------------------------------------------------
 @njit
-def accept_steps(cfg, rows, rec, present):
+def _accept_steps(cfg, rows, rec, present):
     """A batched step record ``rec`` (K, row length): ``present[k]`` = row k is a new
     observation for its learner (LearnerCore.on_step's checks, counted in ``dropped``);
     a row that starts an episode the row kept the start of goes back there (recovery:
@@ -270,7 +271,7 @@ def accept_steps(cfg, rows, rec, present):
 
 
 @njit
-def accept_deltas(cfg, rows, topic_robot, rec, peer_identity):
+def _accept_deltas(cfg, rows, topic_robot, rec, peer_identity):
     """Peer ``topic_robot``'s batched Q-delta ``rec`` (K, N_DELTA); a row whose robot is
     NaN carries no transition.  LearnerCore.on_delta's checks per row."""
     ints = rows.ints
@@ -409,29 +410,26 @@ def _rewind(cfg, rows, k, rec, stamp):
 
 
 # --- the stages ---------------------------------------------------------------------
-@njit
-def begin_record(rows, rec, present, key_trial):
-    """A new record in progress: every unfinished row has it to do.  Returns how many of
-    its rows start a trial other than ``key_trial`` (their stream keys are made first)."""
-    ints = rows.ints
-    new_trials = 0
-    for k in range(ints.shape[0]):
-        rows.row_done[k] = ints[k, STAGE] == DONE
+@njit(inline="always")
+def _begin_record(rows):
+    """A new record in progress: every unfinished row has it to do."""
+    for k in range(rows.ints.shape[0]):
+        rows.row_done[k] = rows.ints[k, STAGE] == DONE
         rows.cmd[k, 0], rows.cmd[k, 1], rows.cmd[k, 2] = 0.0, 0.0, 0.0
         rows.cmd[k, 3] = NO_ACTION
         rows.snapshot[k] = False
-        if present[k] and rec[k, S_TRIAL] != key_trial[k]:
-            new_trials += 1
-    return new_trials
 
 
 @njit
-def advance(cfg, c, rows, rec, present):
-    """Take every row of the record in progress as far as it goes now: a row either
+def _advance(cfg, c, rows, rec, present, begin):
+    """Take every row of the record in progress (``begin``: a new one) as far as it goes
+    now: a row either
     finishes the record (``row_done``) or waits for a peer's delta (resumed at its stage
     by the next call).  Deltas made go to ``delta`` (NaN rows elsewhere), the command
     rows to ``cmd``; a finished episode sets ``snapshot``.  Returns (rows still waiting,
     a delta was made, a row has a command)."""
+    if begin:
+        _begin_record(rows)
     ints = rows.ints
     n = cfg.n_robots
     values = np.zeros(n)
@@ -783,7 +781,7 @@ def _acting(wc, w, k, robot):
 
 
 @njit
-def start_episode(wc, w, k):
+def _start_episode(wc, w, k):
     """World row k at its episode's start pose (WorldSim._start_episode)."""
     w.floats[k, W_X], w.floats[k, W_Y], w.floats[k, W_PHI] = wc.start[0], wc.start[1], \
         wc.start[2]
@@ -794,7 +792,7 @@ def start_episode(wc, w, k):
 
 
 @njit
-def world_record(wc, c, w, out):
+def _world_record(wc, c, w, out):
     """The batched step record (K, row length) of the worlds' current tick: each row
     WorldSim.observation() packed as protocol.pack_step does."""
     ints, fl = w.ints, w.floats
@@ -826,7 +824,7 @@ def world_record(wc, c, w, out):
 
 
 @njit
-def world_submit(wc, w, robot, rows, status):
+def _world_submit(wc, w, robot, rows, status):
     """Robot's batched command rows (K, BATCH_COMMAND_FIELDS): ``status[k]`` a
     SUBMIT_STATUS index per row (WorldSim.submit's checks; NO_ACTION: idle)."""
     ints = w.ints
@@ -856,7 +854,7 @@ def world_submit(wc, w, robot, rows, status):
 
 
 @njit
-def world_ready(wc, w):
+def _world_ready(wc, w):
     """(every world whose robots act this tick has all their actions, some world waits
     for commands)."""
     ready, waits = True, False
@@ -870,7 +868,7 @@ def world_ready(wc, w):
 
 
 @njit
-def world_tick(wc, c, w):
+def _world_tick(wc, c, w):
     """One batched tick: every active world moves (WorldSim.move) or crosses its episode
     boundary (WorldSim.end_episode; a row holds one trial, so after its last episode it
     is done).  ``ended[k]``: row k's episode ended with this move.  Returns -1, or the
@@ -885,7 +883,7 @@ def world_tick(wc, c, w):
         if ints[k, W_OVER]:
             ints[k, W_EPISODE] += 1
             if ints[k, W_EPISODE] < wc.n_episodes:
-                start_episode(wc, w, k)
+                _start_episode(wc, w, k)
             else:
                 ints[k, W_TRIAL] += 1
                 ints[k, W_DONE], ints[k, W_OVER] = 1, 0
@@ -912,3 +910,40 @@ def world_tick(wc, c, w):
         ints[k, W_TICK] += 1
     return -1
 
+
+# --- entry points: the bundles come in as plain tuples (numba types a plain tuple of
+# arrays in C, a NamedTuple field by field in Python: ~100x slower per call) and are
+# rebuilt as NamedTuples here -------------------------------------------------------
+
+@njit
+def accept_steps(cfg_t, rows_t, rec, present):
+    return _accept_steps(Config(*cfg_t), Rows(*rows_t), rec, present)
+
+@njit
+def accept_deltas(cfg_t, rows_t, topic_robot, rec, peer_identity):
+    return _accept_deltas(Config(*cfg_t), Rows(*rows_t), topic_robot, rec, peer_identity)
+
+
+@njit
+def advance(cfg_t, c_t, rows_t, rec, present, begin):
+    return _advance(Config(*cfg_t), Constants(*c_t), Rows(*rows_t), rec, present, begin)
+
+@njit
+def world_record(wc_t, c_t, w_t, out):
+    return _world_record(WorldConfig(*wc_t), Constants(*c_t), Worlds(*w_t), out)
+
+@njit
+def world_submit(wc_t, w_t, robot, rows, status):
+    return _world_submit(WorldConfig(*wc_t), Worlds(*w_t), robot, rows, status)
+
+@njit
+def world_ready(wc_t, w_t):
+    return _world_ready(WorldConfig(*wc_t), Worlds(*w_t))
+
+@njit
+def world_tick(wc_t, c_t, w_t):
+    return _world_tick(WorldConfig(*wc_t), Constants(*c_t), Worlds(*w_t))
+
+@njit
+def start_episode(wc_t, w_t, k):
+    return _start_episode(WorldConfig(*wc_t), Worlds(*w_t), k)

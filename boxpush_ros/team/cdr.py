@@ -124,9 +124,9 @@ def float64_array_view(buf: bytes):
     return np.frombuffer(buf, dtype=order + "f8", count=count, offset=start)
 
 
-def float64_array_prefix(dims, count: int) -> bytes:
+def float64_array_prefix(dims, count: int, data_offset: int = 0) -> bytes:
     """The bytes before ``data[0]`` of a Float64MultiArray with layout ``dims``
-    ((label, size, stride), ...), ``data_offset`` 0 and ``count`` values."""
+    ((label, size, stride), ...), ``data_offset`` and ``count`` values."""
     out = bytearray(_HEADER)
     out += struct.pack("<I", len(dims))
     for label, size, stride in dims:
@@ -134,7 +134,7 @@ def float64_array_prefix(dims, count: int) -> bytes:
         out += struct.pack("<I", len(text)) + text
         out += b"\x00" * (_align(len(out), 4) - len(out))
         out += struct.pack("<II", size, stride)
-    out += struct.pack("<II", 0, count)            # data_offset, len(data)
+    out += struct.pack("<II", data_offset, count)  # data_offset, len(data)
     out += b"\x00" * (_align(len(out), 8) - len(out))  # as Fast CDR aligns, even for 0
     return bytes(out)
 
@@ -142,9 +142,9 @@ def float64_array_prefix(dims, count: int) -> bytes:
 class Float64ArrayEncoder:
     """Serialized Float64MultiArray records of one fixed layout and length."""
 
-    def __init__(self, dims, count: int):
+    def __init__(self, dims, count: int, data_offset: int = 0):
         self.count = count
-        self.prefix = float64_array_prefix(dims, count)
+        self.prefix = float64_array_prefix(dims, count, data_offset)
         self._pack = struct.Struct(f"<{count}d").pack
 
     def encode(self, values) -> bytes:

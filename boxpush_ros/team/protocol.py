@@ -195,6 +195,14 @@ def as_int(values: dict, name: str) -> int:
     return int(v)
 
 
+def snapshot_layout(n_tables: int) -> list:
+    """layout.dim of a Q-table snapshot of ``n_tables`` tables (data_offset: the
+    SNAPSHOT_HEADER values before them)."""
+    size = N_STATES * N_ACTIONS
+    return [("tables", n_tables, n_tables * size), ("states", N_STATES, size),
+            ("actions", N_ACTIONS, N_ACTIONS)]
+
+
 def pack_snapshot(q_tables: np.ndarray, header: dict) -> list:
     """Header values (data_offset of them) followed by the tables, row-major."""
     head = np.array(pack(SNAPSHOT_HEADER, header))
