@@ -39,10 +39,12 @@ def warm_kernels() -> None:
     """Load every compiled function a world or a learner calls (numba's cache loads
     happen on a function's first call): one tiny in-memory team per algorithm."""
     from ..core.params import ALGORITHMS, ModelParams
+    from ..team.batch import BatchLoopback
     from ..team.loopback import run_loopback
     params = ModelParams(episodes=1, max_iterations=3)
     for algorithm in ALGORITHMS:
         run_loopback(params, algorithm)
+        BatchLoopback(params, algorithm, 2).run()      # the trial-batched nodes' kernels
 
 
 def warm_node_creation() -> None:

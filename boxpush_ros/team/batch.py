@@ -123,7 +123,7 @@ class BatchWorldSim:
     def submit(self, robot: int, rows) -> list:
         """Robot's batched command (K rows of BATCH_COMMAND_FIELDS): per row 'ok', 'idle'
         (no action in that row) or why world k dropped it."""
-        rows = np.asarray(rows, dtype=np.float64)
+        rows = np.array(rows, dtype=np.float64)     # writable (as on_step's)
         if rows.shape != (self.k, len(P.BATCH_COMMAND_FIELDS)):
             return ["malformed"] * self.k
         K.world_submit(self._wc_t, self._w_t, int(robot), rows, self._status)
@@ -266,7 +266,9 @@ class BatchLearnerCore:
         return self.rows.q[:, 0]
 
     def on_step(self, data):
-        rec = np.asarray(data, dtype=np.float64)
+        # a writable copy: a read-only view (the node's bytes) would be another compiled
+        # signature of every entry point
+        rec = np.array(data, dtype=np.float64)
         if rec.size != self.k * self.row_length:
             self.dropped.add("malformed")          # counted once, in row 0's
             return
@@ -277,7 +279,7 @@ class BatchLearnerCore:
             self._records.append((rec, present))
 
     def on_delta(self, topic_robot: int, data):
-        rec = np.asarray(data, dtype=np.float64)
+        rec = np.array(data, dtype=np.float64)
         if rec.size != self.k * K.N_DELTA:
             self.dropped.add("malformed")
             return
