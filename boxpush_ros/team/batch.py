@@ -65,6 +65,7 @@ class _WorldRow:
     done = property(lambda self: bool(self._int(K.W_DONE)))
     over = property(lambda self: bool(self._int(K.W_OVER)))
     episode_start_tick = property(lambda self: self._int(K.W_START_TICK))
+    tick_ns = property(lambda self: self._b.tick_ns)
 
 
 class BatchWorldSim:
@@ -83,6 +84,7 @@ class BatchWorldSim:
         self.turn_taking = schedule.takes_turns(spec, params)
         self.k = trials
         self.tick = 0
+        self.tick_ns = int(tick_ns)
         self.row_length = P.step_length(n)
         self.layout = P.batched_layout(P.step_layout(n), trials)
         n_eps = schedule.n_episodes(params)
