@@ -8,6 +8,7 @@ import pytest
 
 from boxpush_ros.core.params import ALGORITHMS, ModelParams
 from boxpush_ros.core.trials import run_comparison
+from boxpush_ros.team import batch_kernel as K
 from boxpush_ros.team import protocol as P
 from boxpush_ros.team.batch import BatchLoopback, BatchWorldSim
 from test_readings import LEVELS
@@ -238,8 +239,8 @@ def test_batched_bag_keeps_the_snapshots_record_tables_says(tmp_path):
     assert sorted(data.trial_q_tables) == [(i, t) for i in range(3) for t in range(2)]
 
 
-def assert_batched_equals_engine(params, algorithm, k, **loopback):
-    world, learners, finals = BatchLoopback(params, algorithm, k, **loopback).run()
+def assert_batched_equals_engine(params, algorithm, k, loopback=BatchLoopback, **options):
+    world, learners, finals = loopback(params, algorithm, k, **options).run()
     assert world.done and all(l.done for l in learners)
     ref = run_comparison(params, [algorithm], k, 0)
     got = {f: np.array([[e[f] for e in w.episodes_done] for w in world.worlds])
@@ -299,3 +300,26 @@ def test_batched_learners_drop_duplicates_and_strays(algorithm):
     assert total.get("duplicate", 0) > 0 and total.get("foreign", 0) > 0
     assert total.get("stale", 0) + total.get("duplicate", 0) > 0
     assert set(total) <= {"duplicate", "stale", "foreign"}
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_a_replayed_episode_takes_its_rows_back_to_the_episode_start(algorithm):
+    """Recovery per row: world 1 replays its current episode from its start (at a later
+    tick) while the others run on; each learner's row 1 returns to the memory it kept
+    at that episode's start, the abandoned attempt's deltas are dropped, and every
+    trial still equals train's."""
+    class Replay(BatchLoopback):
+        records = 0
+
+        def publish_record(self, data):
+            self.records += 1
+            w = self.world.worlds[1]
+            if self.records == 100 and not w.done and not w.over:
+                assert w.episode >= 1 and self.world.w.ints[1, K.W_STEP] > 0
+                self.world.rewind_row(1, w.episode, w.tick + 50)
+                data = self.world.record()
+            super().publish_record(data)
+
+    world, learners, _ref = assert_batched_equals_engine(SHORT, algorithm, 3, loopback=Replay)
+    assert all(l.rows.ints[1, K.REWINDS] == 1 for l in learners)
+    assert all(l.rows.ints[0, K.REWINDS] == 0 for l in learners)

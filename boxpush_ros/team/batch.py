@@ -14,10 +14,13 @@ carry K trials at once (msg_docs/step_protocol.md, "Trial-batched lockstep"):
   (the K actions, ``NO_ACTION`` in rows where it does not act), one batched delta (the
   K transitions, NaN rows where it has none) and the per-trial snapshots.
 
-The worlds and learners are the single-trial classes, so every rule (schedules, TD,
-Eq. 4, the shared replica) keeps its one home and K = 1 is today's protocol.  Not done
-yet: the learners' K updates are a Python loop over the K LearnerCores (one compiled
-batch kernel per tick is the next step).  The nodes carrying it are nodes/batch.py.
+Both hold their K rows as arrays and do each tick's work for all K in a few compiled
+calls (team/batch_kernel.py): the learner's stages (observe, TD, Eq. 4, the shared
+replica, the epsilon-greedy decision) are ``LearnerCore``'s, the worlds' moves and
+records ``WorldSim``'s, each calling the same ``core`` rules as the headless engine, so
+every trial equals ``train``'s and K = 1 is today's protocol.  Python only moves the
+arrays between the messages and the compiled calls.  The nodes carrying it are
+nodes/batch.py.
 """
 
 from __future__ import annotations
@@ -154,6 +157,20 @@ class BatchWorldSim:
                 sink.publish_episode(summary)
             if self.done or self.waits_for_commands():
                 return
+
+    def rewind_row(self, k: int, episode: int, tick: int) -> None:
+        """World k back to the start of its ``episode``, its first observation at ``tick``
+        (later than any published), as WorldSim.rewind_to (recovery: the learners' rows
+        return to their saved start of that episode when its first record comes)."""
+        ints = self.w.ints[k]
+        if not 0 <= episode < self.wc.n_episodes:
+            raise ValueError(f"cannot rewind world {k} to episode {episode}")
+        trial = int(ints[K.W_TRIAL]) - (1 if ints[K.W_DONE] else 0)
+        ints[K.W_TRIAL], ints[K.W_EPISODE], ints[K.W_DONE] = trial, episode, 0
+        K.start_episode(self._wc_t, self._w_t, k)
+        ints[K.W_TICK] = ints[K.W_START_TICK] = tick
+        done = self.worlds[k].episodes_done
+        done[:] = [e for e in done if e["episode"] < episode]
 
     def _summary(self, k) -> dict:
         """The episode row k just ended (WorldSim._move's summary)."""
