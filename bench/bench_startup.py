@@ -118,17 +118,25 @@ def experiment_phases(env) -> dict:
 def read_trace(path, t0) -> tuple[dict, dict]:
     """({mark: s from the command (the first of that label)}, {process kind: CPU s at
     its last mark}) from a BOXPUSH_STARTUP_TRACE file (none from a tree without it)."""
-    marks, last = {}, {}
+    marks, last, at_mark = {}, {}, {}
     if not os.path.exists(path):
         return marks, {}
     for line in open(path):
         stamp, pid, cpu, label = line.rstrip("\n").split(" ", 3)
         marks.setdefault(label, float(stamp) - t0)
+        at_mark.setdefault(label, float(cpu))
         last[pid] = (label.split(":")[0], float(cpu))
     cpu_of = {}
     for kind, cpu in last.values():
         cpu_of.setdefault(kind, []).append(cpu)
-    return marks, {kind: sum(v) / len(v) for kind, v in cpu_of.items()}
+    cpu_of = {kind: sum(v) / len(v) for kind, v in cpu_of.items()}
+    # the chain the first tick waits for: the command until it starts the forkserver,
+    # the forkserver's preload, the world's construction (forked last)
+    chain = ("experiment: interpreter up", "forkserver: node creation warm",
+             "world_sim: node created")
+    if all(k in at_mark for k in chain):
+        cpu_of["critical path to the first tick (CPU s)"] = sum(at_mark[k] for k in chain)
+    return marks, cpu_of
 
 
 PIECES = [
@@ -236,7 +244,8 @@ def main():
             for label in sorted(labels, key=at.get):
                 print(f"  {label:<44} {at[label]:6.2f}")
             kinds = list(dict.fromkeys(k for r in runs[name] for k in r["_cpu_of"]))
-            print(f"{name}: CPU s per process at its last mark (median; nodes: per node)")
+            print(f"{name}: CPU s per process at its last mark (median; nodes: per node), "
+                  f"and the CPU s of the chain the first tick waits for")
             for kind in kinds:
                 print(f"  {kind:<44} "
                       f"{median([r['_cpu_of'][kind] for r in runs[name] if kind in r['_cpu_of']]):6.2f}")

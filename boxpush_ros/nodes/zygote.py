@@ -85,6 +85,17 @@ def preload() -> None:
     startup_mark("forkserver: node creation warm")
 
 
+def exit_at_once() -> None:
+    """The forkserver's exit (its caller has gone, so has its alive pipe): skip the
+    interpreter's teardown of numba, LLVM and rclpy (~0.4 CPU-s); the server has nothing
+    to flush (its stdio is /dev/null, the nodes leave through os._exit themselves).
+    Not while coverage measures the server (it saves its data at exit)."""
+    coverage = sys.modules.get("coverage")
+    if coverage is not None and coverage.Coverage.current() is not None:
+        return
+    os._exit(0)
+
+
 def _main(name: str):
     module, func = FORKABLE[name].split(":")
     return getattr(importlib.import_module(f"{__package__}.{module}"), func)
