@@ -125,6 +125,7 @@ def read_trace(path, t0) -> tuple[dict, dict]:
         stamp, pid, cpu, label = line.rstrip("\n").split(" ", 3)
         marks.setdefault(label, float(stamp) - t0)
         at_mark.setdefault(label, float(cpu))
+        marks.setdefault(f"{label} [CPU]", float(cpu))
         last[pid] = (label.split(":")[0], float(cpu))
     cpu_of = {}
     for kind, cpu in last.values():
@@ -235,14 +236,16 @@ def main():
         print(f"  CPU s of the command and all its descendants: "
               f"{median([r['_cpu'] for r in runs[name]]):.2f}"
               + ("" if counted else " (no subreaper: forkserver and nodes not counted)"))
-        labels = list(dict.fromkeys(k for r in runs[name] for k in r["_marks"]))
+        labels = list(dict.fromkeys(k for r in runs[name] for k in r["_marks"]
+                                    if not k.endswith(" [CPU]")))
         if labels:
             print(f"{name}: the processes' own marks (BOXPUSH_STARTUP_TRACE), s from the "
-                  f"command, median")
-            at = {k: median([r["_marks"][k] for r in runs[name] if k in r["_marks"]])
-                  for k in labels}
-            for label in sorted(labels, key=at.get):
-                print(f"  {label:<44} {at[label]:6.2f}")
+                  f"command / CPU s of that process then, median")
+
+            def at(key):
+                return median([r["_marks"][key] for r in runs[name] if key in r["_marks"]])
+            for label in sorted(labels, key=at):
+                print(f"  {label:<44} {at(label):6.2f} / {at(label + ' [CPU]'):5.2f}")
             kinds = list(dict.fromkeys(k for r in runs[name] for k in r["_cpu_of"]))
             print(f"{name}: CPU s per process at its last mark (median; nodes: per node), "
                   f"and the CPU s of the chain the first tick waits for")
