@@ -438,6 +438,10 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             from .zygote import start_server
             start_server()     # preloads while this process starts its monitor
             startup_mark("launcher: forkserver requested")
+        if batch:
+            from .zygote import warm_kernels
+            warm_kernels(batch=True)    # compiled once here if the cache is cold
+            startup_mark("launcher: batched kernels warm")
         if wrap is not None:
             commands = [list(wrap(k, c)) for k, c in enumerate(commands)]
         apply_discovery_defaults(os.environ)   # the monitor here, as the children

@@ -35,16 +35,25 @@ FORKABLE = {"world_sim": "world_sim:main", "learner": "learner:main",
             "batch_world_sim": "batch:world_main", "batch_learner": "batch:learner_main"}
 
 
-def warm_kernels() -> None:
+def warm_kernels(batch: bool = False) -> None:
     """Load every compiled function a world or a learner calls (numba's cache loads
-    happen on a function's first call): one tiny in-memory team per algorithm."""
+    happen on a function's first call, and a cold cache compiles): one tiny in-memory
+    team per algorithm, single-trial (``batch`` False) or trial-batched (True).
+
+    The forkserver warms the single-trial kernels only: every team's first tick waits
+    for its preload, and the batched kernels would add ~0.5 CPU-s to it.  A batched
+    team's launcher warms those itself (``run_team_processes``) before its nodes start,
+    so that a cold cache is compiled once, not by each node at the same time."""
     from ..core.params import ALGORITHMS, ModelParams
-    from ..team.batch import BatchLoopback
-    from ..team.loopback import run_loopback
     params = ModelParams(episodes=1, max_iterations=3)
-    for algorithm in ALGORITHMS:
-        run_loopback(params, algorithm)
-        BatchLoopback(params, algorithm, 2).run()      # the trial-batched nodes' kernels
+    if batch:
+        from ..team.batch import BatchLoopback
+        for algorithm in ALGORITHMS:
+            BatchLoopback(params, algorithm, 2).run()
+    else:
+        from ..team.loopback import run_loopback
+        for algorithm in ALGORITHMS:
+            run_loopback(params, algorithm)
 
 
 def warm_node_creation() -> None:
