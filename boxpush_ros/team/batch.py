@@ -38,7 +38,7 @@ from ..core.trials import trial_seeds
 from ..core.world import N_ACTIONS
 from . import batch_kernel as K
 from . import protocol as P
-from .learner import Snapshot, introduce
+from .learner import Snapshot, introduce, snapshot_gap
 
 
 @dataclass
@@ -172,6 +172,35 @@ class BatchWorldSim:
         done = self.worlds[k].episodes_done
         done[:] = [e for e in done if e["episode"] < episode]
 
+    def replay_for_restarted(self, kept: dict) -> tuple[dict, str | None]:
+        """A learner came back with a new identity (msg_docs/recovery.md, "A batched
+        learner restarts"): ``kept`` maps a trial to the header of the restarted robot's
+        last snapshot of it that the world holds.  Every active row k goes back to the
+        episode after that snapshot (a trial's first episode without one), all at one
+        fresh tick.  Returns ({row: episode}, None), or ({}, reason) when a row cannot
+        be replayed exactly: its episode is not the current or previous one (the other
+        learners keep only those two starts), or a snapshot does not hold all it carries
+        (``snapshot_gap``).  Nothing changes in that case."""
+        targets = {}
+        for k, row in enumerate(self.worlds):
+            if row.done:
+                continue
+            head = kept.get(row.trial)
+            episode = 0 if head is None else int(head["episode"]) + 1
+            if not row.episode - 1 <= episode <= row.episode:
+                return {}, (f"trial {row.trial} is in episode {row.episode}, and the world "
+                            f"holds its snapshot of episode {episode - 1}: the other learners "
+                            "keep only the current and the previous episode's start")
+            gap = snapshot_gap(self.params, self.algorithm, episode) if head else None
+            if gap:
+                return {}, f"cannot rejoin trial {row.trial} episode {episode} exactly: {gap}"
+            targets[k] = episode
+        tick = max([self.tick] + [self.worlds[k].tick for k in targets]) + 1  # a fresh stamp
+        for k, episode in targets.items():
+            self.rewind_row(k, episode, tick)
+        self.tick = tick
+        return targets, None
+
     def _summary(self, k) -> dict:
         """The episode row k just ended (WorldSim._move's summary)."""
         ints, n = self.w.ints[k], self.spec.n_robots
@@ -283,6 +312,29 @@ class BatchLearnerCore:
     def tables(self) -> np.ndarray:
         """(K, 8192, 6): each row's table, a view."""
         return self.rows.q[:, 0]
+
+    def restore(self, header: dict, table) -> bool:
+        """Row ``trial`` continues from the snapshot (a restarted learner; the world hands
+        back its last snapshot of each trial, msg_docs/recovery.md): its table, decision
+        counter, trial and episode, as LearnerCore.restore.  Only a row that has not
+        observed anything yet takes it (a snapshot sent again changes nothing); False
+        when ignored."""
+        trial = int(header["trial"])
+        ints = self.rows.ints
+        if not 0 <= trial < self.k or ints[trial, K.LAST_TICK] != K.NONE:
+            return False
+        k = trial
+        ints[k, K.TRIAL], ints[k, K.EPISODE] = trial, int(header["episode"])
+        ints[k, K.DECISIONS] = int(header["decisions"])
+        ints[k, K.PREV_HAS] = ints[k, K.APP_HAS] = 0
+        ints[k, K.START0 + K.ST_VALID] = ints[k, K.START0 + 5 + K.ST_VALID] = 0
+        self.rows.q[k, 0] = table
+        self.rows.lat_have[k] = False
+        seed = trial_seeds(self.base_seed, trial)[1]
+        self.rows.keys[k] = self.rows.next_keys[k] = rng.stream_key(np.uint64(seed),
+                                                                    np.uint64(self.robot_id))
+        self._key_trial[k] = trial
+        return True
 
     def on_step(self, data):
         # a writable copy: a read-only view (the node's bytes) would be another compiled
@@ -403,16 +455,22 @@ class BatchLoopback:
             dest = item[0]
             for msg in self.learners[dest].poll():
                 if isinstance(msg, BatchCommand):
-                    status = self.world.submit(dest, msg.rows)
-                    if any(s not in ("ok", "idle") for s in status):
-                        raise RuntimeError(f"world rejected robot {dest}'s command: {status}")
-                    if self.world.ready() and not self.world.done:
-                        self.world.step(self)
+                    self.on_command(dest, msg.rows)
                 elif isinstance(msg, BatchDelta):
                     flat = np.ravel(msg.rows)
                     for j in range(len(self.learners)):
                         if j != dest:
                             self.queue.append((j, "delta", dest, flat))
                 elif isinstance(msg, Snapshot):
-                    self.finals[(dest, int(msg.header["trial"]))] = msg.tables[0]
+                    self.on_snapshot(dest, msg)
         return self.world, self.learners, self.finals
+
+    def on_command(self, robot, rows):
+        status = self.world.submit(robot, rows)
+        if any(s not in ("ok", "idle") for s in status):
+            raise RuntimeError(f"world rejected robot {robot}'s command: {status}")
+        if self.world.ready() and not self.world.done:
+            self.world.step(self)
+
+    def on_snapshot(self, robot, snapshot):
+        self.finals[(robot, int(snapshot.header["trial"]))] = snapshot.tables[0]

@@ -1,0 +1,107 @@
+"""Recovery in trial-batched teams (msg_docs/recovery.md, "A batched learner restarts"):
+a batched learner lost and restarted gets back each trial's last snapshot from the
+world, every active world replays its own current episode, and every trial equals the
+headless engine's.  In memory here; over ROS in test_recovery_batch_ros (same file)."""
+
+import random
+
+import numpy as np
+import pytest
+
+from boxpush_ros.core.params import ALGORITHMS, ModelParams
+from boxpush_ros.team import batch_kernel as K
+from boxpush_ros.team.batch import BatchLearnerCore, BatchLoopback
+from boxpush_ros.team.learner import introduce
+from test_batch import assert_batched_equals_engine
+
+SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=60))
+
+
+class CrashingBatchLoopback(BatchLoopback):
+    """A batched team in memory with one crash: at step record ``at`` learner ``victim``
+    is replaced by a new BatchLearnerCore (a new identity, nothing kept); messages in
+    flight to it are lost; the world hands it its last snapshot of each trial and
+    replays every active world's episode (BatchWorldSim.replay_for_restarted)."""
+
+    victim, at = 1, 100
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.records = 0
+        self.kept = {}          # the world's copy of the victim's last snapshot per trial
+        self.targets = None
+        self.refused = None
+
+    def on_snapshot(self, robot, snapshot):
+        super().on_snapshot(robot, snapshot)
+        if robot == self.victim:
+            self.kept[int(snapshot.header["trial"])] = snapshot
+
+    def on_command(self, robot, rows):
+        if self.targets is not None:     # answers to an abandoned attempt: stale
+            stamps = rows[:, 0] * 1e9 + rows[:, 1]
+            now = self.world.w.ints[:, K.W_TICK] * self.world.tick_ns
+            rows = rows.copy()
+            rows[(stamps != now), 3] = -1
+        super().on_command(robot, rows)
+
+    def publish_record(self, data):
+        self.records += 1
+        if self.records == self.at and self.targets is None and not self.world.done:
+            self.crash()
+            data = self.world.record()
+        super().publish_record(data)
+
+    def crash(self):
+        v = self.victim
+        self.queue = [m for m in self.queue if m[0] != v]
+        old = self.learners[v]
+        fresh = BatchLearnerCore(old.params, old.algorithm, v, old.k, old.base_seed)
+        self.learners[v] = fresh
+        introduce(self.learners)
+        self.targets, self.refused = self.world.replay_for_restarted(
+            {t: s.header for t, s in self.kept.items()})
+        if self.refused:
+            raise RuntimeError(self.refused)
+        for t, s in self.kept.items():
+            if t in self.targets and self.targets[t] > 0:
+                fresh.restore(s.header, s.tables[0])
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+@pytest.mark.parametrize("at", [40, 130])
+def test_batched_learner_restarted_in_memory_equals_the_engine(algorithm, at):
+    """Any member, mid-episode or near a boundary, rows in different episodes: the
+    restarted learner's rows restart from the world's snapshots, the others rewind,
+    and every trial equals train's (the last version of each episode)."""
+    n = 4 if algorithm in ("cooperative", "shared", "separate") else 1
+    victim = at % n
+
+    class Crash(CrashingBatchLoopback):
+        pass
+    Crash.victim, Crash.at = victim, at
+    team = {}
+
+    def make(*a, **kw):
+        team["t"] = Crash(*a, interleave=random.Random(at), **kw)
+        return team["t"]
+    world, learners, _ref = assert_batched_equals_engine(SHORT, algorithm, 3, loopback=make)
+    t = team["t"]
+    assert t.targets, "the crash came after every trial had finished"
+    # rows replayed from a later episode than the first had their snapshot handed back
+    assert any(e > 0 for e in t.targets.values()) or at < 60
+    others = [l for i, l in enumerate(learners) if i != victim]
+    for k in t.targets:
+        assert all(l.rows.ints[k, K.REWINDS] == 1 for l in others)
+
+
+def test_a_row_the_others_cannot_return_to_is_refused():
+    """A snapshot older than the previous episode (the other learners keep only two
+    starts): the world refuses with the reason and changes nothing."""
+    from boxpush_ros.team.batch import BatchWorldSim
+    w = BatchWorldSim(SHORT, "cooperative", 2)
+    w.w.ints[:, K.W_EPISODE] = 2
+    before = w.w.ints.copy()
+    targets, reason = w.replay_for_restarted({})
+    assert targets == {} and "keep only the current and the previous" in reason
+    np.testing.assert_array_equal(w.w.ints, before)
