@@ -140,27 +140,20 @@ def test_batched_experiment_records_with_executables_and_analyze_reads_it(tmp_pa
     assert any((tmp_path / "analysis").iterdir())
 
 
-@pytest.mark.parametrize("args, batch, line", [
-    (["--trials", "3"], True, False),
-    (["--trials", "3", "--batch"], True, False),
-    (["--trials", "3", "--no-batch"], False, False),
-    (["--trials", "1"], False, False),
-    (["--trials", "3", "--respawn", "0"], True, False),
-    (["--trials", "3", "--respawn", "2"], False, True),     # recovery: K = 1, a line says so
-    (["--trials", "1", "--respawn", "2"], False, False),
+@pytest.mark.parametrize("args, batch", [
+    (["--trials", "3"], True),
+    (["--trials", "3", "--batch"], True),
+    (["--trials", "3", "--no-batch"], False),
+    (["--trials", "1"], False),
+    (["--trials", "3", "--respawn", "0"], True),
+    (["--trials", "3", "--respawn", "2"], True),     # batched recovery: the learners
+    (["--trials", "3", "--batch", "--respawn", "1"], True),
+    (["--trials", "1", "--respawn", "2"], False),
 ])
-def test_experiment_chooses_the_batched_team_unless_told(args, batch, line, capsys):
+def test_experiment_chooses_the_batched_team_unless_told(args, batch, capsys):
     from boxpush_ros.cli.experiment import build_parser, choose_batch
     assert choose_batch(build_parser().parse_args(args)) is batch
-    err = capsys.readouterr().err
-    assert ("K = 1" in err and "no recovery" in err) if line else err == ""
-
-
-def test_experiment_refuses_batch_with_respawn(tmp_path):
-    from boxpush_ros.cli.common import CliError
-    from boxpush_ros.cli.experiment import build_parser, choose_batch
-    with pytest.raises(CliError, match="no recovery"):
-        choose_batch(build_parser().parse_args(["--trials", "3", "--batch", "--respawn", "1"]))
+    assert capsys.readouterr().err == ""
 
 
 @pytest.mark.ros

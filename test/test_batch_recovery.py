@@ -105,3 +105,37 @@ def test_a_row_the_others_cannot_return_to_is_refused():
     targets, reason = w.replay_for_restarted({})
     assert targets == {} and "keep only the current and the previous" in reason
     np.testing.assert_array_equal(w.w.ints, before)
+
+
+# --- over ROS: separate processes ---------------------------------------------------
+ROS_SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["by_hand", "respawn"])
+def test_batched_learner_killed_and_restarted_equals_train(how, tmp_path):
+    """SIGKILL of one learner of a batched cooperative team (K = 2) mid-run; the same
+    command starts it again (by hand, or the launcher's respawn); the world hands it its
+    last snapshot of each trial, every world replays its episode, and every trial's
+    episodes and final tables equal train's."""
+    import glob
+
+    from boxpush_ros.nodes.launch import run_team_processes
+    from test_recovery import KillOnce
+    from test_ros_team import assert_matches_engine
+    # by hand: late enough that both trials' first snapshots are with the world
+    fault = KillOnce(1, after=3 if how == "by_hand" else 1, restart=how == "by_hand")
+    run = run_team_processes(ROS_SHORT, "cooperative", trials=2, timeout=240, batch=True,
+                             log_dir=str(tmp_path), fault=fault,
+                             respawn=1 if how == "respawn" else 0)
+    assert fault.killed_at is not None, "the run ended before the fault"
+    assert_matches_engine(run, ROS_SHORT, "cooperative", 2)
+    if how == "respawn":
+        assert run.restarts == {"batch_learner_1": 1}
+    log = "".join(open(p).read() for p in glob.glob(str(tmp_path / "*world_sim*.log")))
+    assert "robot 1 restarted (new identity): replaying 2 trial(s)" in log
+    if how == "by_hand":
+        assert "(2 snapshot(s) handed back)" in log
+        restored = open(tmp_path / "batch_learner_1.log").read()
+        assert restored.count("from the world's snapshot") == 2

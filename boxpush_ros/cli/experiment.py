@@ -7,9 +7,8 @@ Every algorithm runs as its own team: world_sim and the learners as separate OS
 processes started as ``ros2 run`` starts them (or, with ``--in-process``, all nodes on
 one executor here), in a ROS domain of its own.  With ``--trials N`` > 1 a team runs
 its N trials together, N worlds per lockstep tick (the trial-batched nodes,
-nodes/batch.py; msg_docs/step_protocol.md section 11); ``--no-batch`` (or
-``--respawn``, which needs the single-trial team's recovery) keeps one world per tick,
-the trials in sequence.  Writes the same episodes.csv and run.json as ``train``; for
+nodes/batch.py; msg_docs/step_protocol.md section 11); ``--no-batch`` keeps one world
+per tick, the trials in sequence.  Writes the same episodes.csv and run.json as ``train``; for
 the same options the numbers are identical.
 """
 
@@ -50,9 +49,9 @@ def build_parser() -> Parser:
     p.add_argument("--respawn", type=int, default=None,
                    help="times each team process (world_sim, a learner) that dies is started "
                         "again, like launch's respawn; the team replays the episode it was in "
-                        f"(default: {DEFAULT_RESPAWN} in a single-trial team; 0 = a death ends "
-                        "the run). A trial-batched team has no recovery: giving --respawn "
-                        "N > 0 with --trials > 1 runs the trials one per tick (as --no-batch)")
+                        f"(default: {DEFAULT_RESPAWN}; 0 = a death ends the run). In a "
+                        "trial-batched team only the learners are respawned (each world "
+                        "replays its own episode); a batched world's death ends the run")
     p.add_argument("--record", action="store_true",
                    help="record each algorithm's run to its own bag, OUT/bags/<algorithm> "
                         "(a batched team: one bag with every trial)")
@@ -114,7 +113,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     received (progress from the episode topic, not from log lines).  ``domain``: the ROS
     domain of every team (default: a free one leased per team); each team's domain is
     printed on stderr in any case, so a user can watch the live run.  ``batch``: each
-    team runs its ``trials`` together (K = trials per tick; no respawn), its bag keeping
+    team runs its ``trials`` together (K = trials per tick; only learners respawned), its bag keeping
     the snapshots ``record_tables`` says.
 
     When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the
@@ -194,7 +193,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                         params, alg, trials, seed, timeout, log_dir=log_dir,
                         step_timeout=step_timeout, world_extra=extra, progress=bar,
                         domain_id=domain, on_domain=announce, batch=batch,
-                        respawn=0 if batch else respawn)
+                        respawn=respawn)
         except BaseException as e:
             got = getattr(e, "team_run", None)
             if got is not None and got.episodes:
@@ -268,19 +267,8 @@ def experiment(argv=None) -> int:
 
 def choose_batch(args) -> bool:
     """Whether the teams run their trials together (K = --trials per tick): by default
-    with --trials > 1, unless --no-batch, or --respawn N > 0 (recovery is the
-    single-trial team's; a line says so).  CliError for --batch with --respawn N > 0."""
-    respawn = args.respawn is not None and args.respawn > 0
-    if args.batch and respawn:
-        raise CliError("--batch and --respawn: a trial-batched team has no recovery "
-                       "(respawn); drop one")
-    if args.trials == 1 or args.batch is False:
-        return False
-    if respawn:
-        print(f"{PROG}: --respawn {args.respawn}: the trials run one per tick (K = 1, in "
-              "sequence): a trial-batched team has no recovery", file=sys.stderr, flush=True)
-        return False
-    return True
+    with --trials > 1, unless --no-batch."""
+    return not (args.trials == 1 or args.batch is False)
 
 
 def bag_metadata(params, algorithm, trials: int, seed: int) -> str:

@@ -21,6 +21,7 @@ rule but the warning.  The start handshake is the K = 1 nodes' (nodes/handshake.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -50,6 +51,7 @@ from .status import DropReport
 from .world_sim import labelled_array
 
 CMD_LEAF = "cmd_batch"
+REJOIN_RESEND_S = 0.5      # a replay's first record again, until a command comes
 _SINGLE = {p.name: p for p in single_world.PARAMETERS}
 _TRIALS = NodeParam("trials", 2, "trials stepped together (K): world k runs trial k", 1, 100000)
 
@@ -61,6 +63,14 @@ def table_qos(k: int) -> QoSProfile:
     return QoSProfile(depth=max(1, k), history=qos.LATCHED_QOS.history,
                       reliability=qos.LATCHED_QOS.reliability,
                       durability=qos.LATCHED_QOS.durability)
+
+
+def restore_qos(k: int) -> QoSProfile:
+    """The restore writer QoS of a batched world: as RESTORE_QOS, K deep (it hands a
+    restarted learner up to K snapshots at once, one per trial)."""
+    return QoSProfile(depth=max(1, k), history=qos.RESTORE_QOS.history,
+                      reliability=qos.RESTORE_QOS.reliability,
+                      durability=qos.RESTORE_QOS.durability)
 
 
 def batch_topics(n_robots: int) -> dict:
@@ -111,6 +121,14 @@ class BatchWorldSimNode(Node):
         self.ready_robots = set()
         self.dropped = {}
         self.last_publish = time.monotonic()
+        # recovery (msg_docs/recovery.md, "A batched learner restarts"): each learner's
+        # identity (its ready stamp) and its last snapshot of each trial (bytes)
+        self.identity = {}
+        self.snapshots = {}         # (robot, trial) -> (header, bytes)
+        self.restarted = set()
+        self.handed_back = {}       # robot -> snapshot bytes sent on its restore topic
+        self.last_record = None
+        self.rejoining = False
         self.step_pub = self.create_publisher(Float64MultiArray, P.STEP_TOPIC, qos.STEP_QOS)
         self.episode_pub = self.create_publisher(Float64MultiArray, P.EPISODE_TOPIC,
                                                  qos.EPISODE_QOS)
@@ -124,6 +142,12 @@ class BatchWorldSimNode(Node):
             self.create_subscription(Header, P.robot_topic(i, "ready"),
                                      lambda msg, i=i: self.on_ready(i, msg),
                                      qos.LATCHED_READER_QOS)
+            self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
+                                     lambda data, i=i: self.on_table(i, data),
+                                     qos.LATCHED_READER_QOS, raw=True)
+        self.restore_pubs = [self.create_publisher(Float64MultiArray, P.robot_topic(i, "restore"),
+                                                   restore_qos(cfg.trials))
+                             for i in range(self.n_robots)]
         self.bag = None
         if cfg.record:
             self._open_bag()
@@ -134,11 +158,53 @@ class BatchWorldSimNode(Node):
 
     def on_ready(self, robot, msg):
         self._record(P.robot_topic(robot, "ready"), msg)
-        if ready_identity(robot, msg) is None:
+        identity = ready_identity(robot, msg)
+        if identity is None:
             self._count("foreign")
             return
+        known = self.identity.get(robot)
+        self.identity[robot] = identity
         self.ready_robots.add(robot)
+        if self.started and known is not None and known != identity \
+                and not self.world.done:
+            self.restarted.add(robot)
+            self.replay_for_restarted()
         self.try_start()
+
+    def replay_for_restarted(self):
+        """A learner came back (new identity): once its readers are matched here, hand
+        it its last snapshot of each trial and replay every active world's episode
+        from its start (BatchWorldSim.replay_for_restarted)."""
+        if not self.restarted or self.step_pub.get_subscription_count() < self.n_robots \
+                or any(self.restore_pubs[r].get_subscription_count() < 1
+                       for r in self.restarted):
+            return
+        robot = min(self.restarted)
+        self.restarted.discard(robot)
+        kept = {t: v for (r, t), v in self.snapshots.items() if r == robot}
+        targets, reason = self.world.replay_for_restarted({t: h for t, (h, _) in kept.items()})
+        if reason:
+            self.stop(f"robot {robot} restarted (new identity): {reason}")
+            return
+        sent = [kept[self.world.worlds[k].trial][1] for k, e in targets.items() if e > 0]
+        for data in sent:
+            self.restore_pubs[robot].publish(data)
+        self.handed_back[robot] = sent
+        self.get_logger().warn(
+            f"robot {robot} restarted (new identity): replaying {len(targets)} trial(s) from "
+            f"the start of their episodes ({len(sent)} snapshot(s) handed back), tick "
+            f"{self.world.tick}")
+        self.rejoining = True
+        self.publish_record(self.world.record())
+
+    def stop(self, reason):
+        """Exit 1 with one line: the reason, where, what is complete."""
+        if self.finished.done():
+            return
+        done = sum(len(w.episodes_done) for w in self.world.worlds)
+        self.get_logger().error(f"giving up at tick {self.world.tick}: {reason}; {done} "
+                                f"episodes completed; dropped: {self.drop_report.close()}")
+        self.finished.set_result(1)
 
     def try_start(self):
         if self.started or not learners_matched(self, self.cfg.observers):
@@ -160,7 +226,9 @@ class BatchWorldSimNode(Node):
             self._count("malformed")
             return
         for status in self.world.submit(robot, values.reshape(self.world.k, self.n_cmd)):
-            if status not in ("ok", "idle"):
+            if status == "ok":
+                self.rejoining = False
+            elif status != "idle":
                 self._count(status)
         if self.world.ready():
             self.world.step(self)
@@ -180,15 +248,30 @@ class BatchWorldSimNode(Node):
             self.finished.set_result(0)
 
     def on_timer(self):
+        self.replay_for_restarted()
         if not self.started:
             self.try_start()
+        elif self.rejoining and time.monotonic() - self.last_publish > REJOIN_RESEND_S:
+            self.resend()
         elif not self.world.done and time.monotonic() - self.last_publish > self.cfg.step_timeout:
             self.get_logger().warn(f"tick {self.world.tick}: still waiting for commands",
                                    throttle_duration_sec=self.cfg.step_timeout)
 
     # --- the sink of BatchWorldSim.step ----------------------------------------------
+    def resend(self):
+        """While a restarted learner rejoins: the replay's first record (and the
+        snapshots handed back) again; it may precede the match of a new reader here.
+        Receivers drop what they have (duplicate; a row already started ignores a
+        restore)."""
+        self.step_pub.publish(self.last_record)
+        for robot, sent in self.handed_back.items():
+            for data in sent:
+                self.restore_pubs[robot].publish(data)
+        self.last_publish = time.monotonic()
+
     def publish_record(self, data):
         data = self.step_encoder.encode(data)
+        self.last_record = data
         self.step_pub.publish(data)
         self._record(P.STEP_TOPIC, data)
         self.last_publish = time.monotonic()
@@ -213,10 +296,6 @@ class BatchWorldSimNode(Node):
         self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
                                   batch_topics(self.n_robots), listen, self._record)
         self.finals_recorded = {i: 0 for i in range(self.n_robots)}
-        for i in range(self.n_robots):
-            self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
-                                     lambda data, i=i: self.on_table(i, data),
-                                     qos.LATCHED_READER_QOS, raw=True)
 
     def on_table(self, robot, data: bytes):
         """A learner's per-trial snapshot: into the bag as ``record_tables`` says."""
@@ -224,7 +303,15 @@ class BatchWorldSimNode(Node):
         if values is None or len(values) < len(P.SNAPSHOT_HEADER):
             self._count("bad_table")
             return
-        header = dict(zip(P.SNAPSHOT_HEADER, values))
+        header = dict(zip(P.SNAPSHOT_HEADER, (float(v) for v in values)))
+        if header["robot"] != robot or not math.isfinite(header["trial"] + header["episode"]):
+            self._count("bad_table")
+            return
+        old = self.snapshots.get((robot, int(header["trial"])))
+        if old is None or old[0]["episode"] <= header["episode"]:
+            self.snapshots[(robot, int(header["trial"]))] = (header, bytes(data))
+        if self.bag is None:
+            return
         final = header["episode"] == self.last_episode
         if self.cfg.record_tables == "all" or (final and self.cfg.record_tables == "last"):
             self._record(P.robot_topic(robot, "q_table"), data)
@@ -289,6 +376,10 @@ class BatchLearnerNode(Node):
                                                qos.LATCHED_QOS)
         self.step_sub = self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step,
                                                  qos.STEP_READER_QOS, raw=True)
+        # a restarted learner's snapshots, handed back by the world (msg_docs/recovery.md)
+        self.restore_sub = self.create_subscription(
+            Float64MultiArray, P.robot_topic(me, "restore"), self.on_restore,
+            qos.RESTORE_READER_QOS, raw=True)
         self.peer_subs = [self.create_subscription(
             Float64MultiArray, P.robot_topic(j, "q_delta"),
             lambda data, j=j: self.on_delta(j, data), qos.STEP_READER_QOS, raw=True)
@@ -325,7 +416,7 @@ class BatchLearnerNode(Node):
                 readers=[(self.cmd_pub, 1),
                          (self.delta_pub, len(self.peers) + self.cfg.delta_observers),
                          (self.table_pub, self.cfg.observers)],
-                writers=[(s, 1) for s in (self.step_sub, *self.peer_subs)]) \
+                writers=[(s, 1) for s in (self.step_sub, self.restore_sub, *self.peer_subs)]) \
                 and self.known_peers >= set(self.peers):
             announce_ready(self, self.ready_pub, self.robot_id, self.core.identity,
                            self.ready_timer, f"robot {self.robot_id} ({self.cfg.trials} trials)")
@@ -343,6 +434,22 @@ class BatchLearnerNode(Node):
         values = cdr.float64_array_view(data)
         if values is not None:
             self.core.on_step(values)
+        self.pump()
+
+    def on_restore(self, data: bytes):
+        values = cdr.float64_array_values(data)
+        try:
+            if values is None:
+                raise P.MessageError("not a Float64MultiArray")
+            header, tables = P.unpack_snapshot(values, 1)
+        except P.MessageError:
+            self.core.dropped.add("malformed")
+            return
+        if header["robot"] != self.robot_id or not self.core.restore(header, tables[0]):
+            self.core.dropped.add("stale")
+            return
+        self.get_logger().info(f"restored trial {int(header['trial'])} after episode "
+                               f"{int(header['episode'])} from the world's snapshot")
         self.pump()
 
     def on_delta(self, robot, data: bytes):

@@ -408,7 +408,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     run together, K = ``trials`` per tick (nodes/batch.py: batch_learner, batch_world_sim).
     ``respawn``: like launch's ``respawn``, a team process (world_sim, a learner) that
     dies (non-zero exit or signal) is started again with the same command, up to that
-    many times each; the team then recovers (msg_docs/recovery.md; not for ``batch``).
+    many times each; the team then recovers (msg_docs/recovery.md; ``batch``: the
+    learners only).
     ``fault(team, monitor)`` is called while the run goes (tests inject faults with it).
     ``checkpoint_dir``: where the learners keep their state (a respawned learner finds
     it); None: a folder of this run's own, removed at the end, so that no other run
@@ -421,8 +422,6 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
 
     spec = get_spec(algorithm)
     expected = trials * n_episodes(params)
-    if batch and respawn:
-        raise ValueError("a trial-batched team has no recovery: respawn must be 0")
     own = tempfile.TemporaryDirectory(prefix="boxpush_state_") \
         if checkpoint_dir is None and not batch else None
     commands = team_commands(params, algorithm, trials, seed, step_timeout, world_extra,
@@ -464,6 +463,9 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             startup_mark("launcher: team spawned")
             last = len(commands) - 1       # world_sim
             team_members = set(range(spec.n_robots)) | {last}
+            # a batched world does not resume after a restart (msg_docs/recovery.md):
+            # only its learners are respawned
+            respawnable = set(range(spec.n_robots)) | (set() if batch else {last})
             while time.monotonic() - t0 < timeout:
                 # once every episode is in, the world's exit is near: look more often
                 ex.spin_once(timeout_sec=0.02 if len(monitor.episodes) >= expected else 0.1)
@@ -475,7 +477,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                     code = p.poll()
                     if code in (None, 0) or not (extras_required or k in team_members):
                         continue
-                    if k in team_members and team.restarts[k] < respawn:
+                    if k in respawnable and team.restarts[k] < respawn:
                         print(f"{team.names[k]} exited with code {code}: respawning "
                               f"({team.restarts[k] + 1} of {respawn})", file=sys.stderr,
                               flush=True)
