@@ -139,3 +139,49 @@ def test_batched_learner_killed_and_restarted_equals_train(how, tmp_path):
         assert "(2 snapshot(s) handed back)" in log
         restored = open(tmp_path / "batch_learner_1.log").read()
         assert restored.count("from the world's snapshot") == 2
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path, ros_env):
+    """``experiment --trials 2`` (a batched team, as a user runs it; respawn by default):
+    one of its learners is SIGKILLed from outside, respawned, every world replays its
+    episode, and episodes.csv is byte-identical to train's."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from test_recovery import _child_with
+    base = ["--algorithm", "cooperative", "--trials", "2", "--episodes", "3",
+            "--max-iterations", "250", "--quiet"]
+    out = tmp_path / "ros"
+    p = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", *base,
+                          "--out", str(out)],
+                         env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "logs" / "cooperative" / "batch_learner_1.log"
+    end = time.monotonic() + 180
+    # the kill comes once learner 1 has finished a few ticks of the first episodes
+    while time.monotonic() < end and p.poll() is None and not (
+            log.exists() and "waiting for the world" in log.read_text(errors="replace")):
+        time.sleep(0.1)
+    time.sleep(2.0)
+    victim = _child_with(p.pid, "__node:=learner_1")
+    assert victim is not None, p.communicate()[1][-2000:]
+    os.kill(victim, signal.SIGKILL)
+    _, err = p.communicate(timeout=240)
+    assert p.returncode == 0, err[-2000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "ok" and run["trials_per_tick"] == 2
+    assert run["restarts"] == {"cooperative": {"batch_learner_1": 1}}, run["restarts"]
+    world_log = (out / "logs" / "cooperative" / "batch_world_sim_3.log").read_text()
+    assert "robot 1 restarted (new identity)" in world_log
+    tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--out",
+                         str(tmp_path / "headless")], env=ros_env, capture_output=True,
+                        text=True, timeout=300)
+    assert tr.returncode == 0, tr.stderr[-2000:]
+    assert (out / "episodes.csv").read_bytes() == \
+        (tmp_path / "headless" / "episodes.csv").read_bytes()
