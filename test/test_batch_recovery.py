@@ -185,3 +185,51 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
     assert tr.returncode == 0, tr.stderr[-2000:]
     assert (out / "episodes.csv").read_bytes() == \
         (tmp_path / "headless" / "episodes.csv").read_bytes()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_batched_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp_path,
+                                                                              ros_env):
+    """No restart: the batched world names the missing robot and the tick in one line,
+    exits 1 after give_up_after, and its bag holds the completed episodes (equal to
+    train's); the other learners, whose world is then gone, give up after world_timeout."""
+    import time
+
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.core.trials import run_comparison
+    from boxpush_ros.nodes.launch import Team, team_commands
+    bag = tmp_path / "bag"
+    commands = team_commands(ROS_SHORT, "cooperative", trials=2, step_timeout=0.5, batch=True,
+                             world_extra={"record": str(bag), "record_metadata": "{}",
+                                          "give_up_after": 8.0, "observers": 0},
+                             learner_extra={"observers": 0, "world_timeout": 20.0})
+    team = Team(commands, ros_env, str(tmp_path))
+    try:
+        log = tmp_path / "batch_world_sim_3.log"
+        deadline = time.monotonic() + 90
+        while "episode 0:" not in log.read_text() and team.procs[-1].poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+        team.procs[0].kill()
+        killed = time.monotonic()
+        code = team.procs[-1].wait(timeout=60)
+        waited = time.monotonic() - killed
+        others = [team.procs[k].wait(timeout=90) for k in (1, 2)]
+    finally:
+        team.close()
+    assert code == 1 and waited >= 8.0
+    lines = [ln for ln in log.read_text().splitlines() if "giving up" in ln]
+    assert len(lines) == 1 and "robot(s) [0]" in lines[0] and "at tick" in lines[0], lines
+    assert others == [1, 1]
+    for k in (1, 2):
+        gave_up = [ln for ln in (tmp_path / f"batch_learner_{k}.log").read_text().splitlines()
+                   if "giving up" in ln]
+        assert len(gave_up) == 1 and "world_timeout" in gave_up[0]
+    data = load_bag(str(bag))           # closed on the way out: all of it readable
+    done = len(data.table["episode"])
+    assert done >= 1
+    ref = run_comparison(ROS_SHORT, ["cooperative"], 2, 0)
+    for trial, episode, iterations in zip(data.table["trial"], data.table["episode"],
+                                          data.table["iterations"]):
+        assert iterations == ref.episodes["iterations"][trial, episode]

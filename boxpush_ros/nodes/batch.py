@@ -14,9 +14,11 @@ team, so the monitor and ``experiment`` read them unchanged.
 
 Scope (msg_docs/step_protocol.md section 11): dropped-message counts on /boxpush/status
 and ``record:=`` (one bag: the batched records, the summaries, the per-trial snapshots,
-the batched deltas and commands) as the K = 1 nodes; no tool topics (/clock, box pose,
-/tf, scans, scene), no checkpoints, no recovery (respawn, replay, give-up), no timeout
-rule but the warning.  The start handshake is the K = 1 nodes' (nodes/handshake.py).
+the batched deltas and commands) as the K = 1 nodes; a learner restarted with the same
+command gets its last snapshot of each trial back from the world and every world
+replays its own episode (msg_docs/recovery.md); liveness (``give_up_after``,
+``world_timeout``).  No tool topics (/clock, box pose, /tf, scans, scene), no
+checkpoint files, no resume of a restarted world.  The start handshake is the K = 1 nodes' (nodes/handshake.py).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from ..core.params import ModelParams
 from ..core.schedule import n_episodes
 from ..core.state import N_STATES
 from ..core.world import N_ACTIONS
+from ..team import batch_kernel as K
 from ..team import cdr
 from ..team import protocol as P
 from ..team.batch import BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim
@@ -89,6 +92,7 @@ class BatchWorldConfig:
     trials: int
     tick_period: float
     step_timeout: float
+    give_up_after: float
     observers: int
     record: str
     record_metadata: str
@@ -100,8 +104,9 @@ class BatchWorldConfig:
 
 WORLD_PARAMETERS = (
     _TRIALS, _SINGLE["tick_period"],
-    NodeParam("step_timeout", 5.0, "seconds without a tick before a warning", 0.001, 1e6),
-    _SINGLE["observers"], _SINGLE["record"], _SINGLE["record_metadata"],
+    NodeParam("step_timeout", 5.0, "seconds without a tick before a warning and the last "
+              "step record re-sent", 0.001, 1e6),
+    _SINGLE["give_up_after"], _SINGLE["observers"], _SINGLE["record"], _SINGLE["record_metadata"],
     NodeParam("record_tables", "last", "Q-table snapshots a recording world writes: all (every "
               "trial's at each of its episode ends; costs more than 10% of the step rate, "
               "BENCHMARKS.md), last (each trial's final one, what the analysis reads), none",
@@ -120,7 +125,7 @@ class BatchWorldSimNode(Node):
         self.started = False
         self.ready_robots = set()
         self.dropped = {}
-        self.last_publish = time.monotonic()
+        self.last_publish = self.last_progress = time.monotonic()
         # recovery (msg_docs/recovery.md, "A batched learner restarts"): each learner's
         # identity (its ready stamp) and its last snapshot of each trial (bytes)
         self.identity = {}
@@ -165,6 +170,7 @@ class BatchWorldSimNode(Node):
         known = self.identity.get(robot)
         self.identity[robot] = identity
         self.ready_robots.add(robot)
+        self.last_progress = time.monotonic()
         if self.started and known is not None and known != identity \
                 and not self.world.done:
             self.restarted.add(robot)
@@ -228,6 +234,7 @@ class BatchWorldSimNode(Node):
         for status in self.world.submit(robot, values.reshape(self.world.k, self.n_cmd)):
             if status == "ok":
                 self.rejoining = False
+                self.last_progress = time.monotonic()
             elif status != "idle":
                 self._count(status)
         if self.world.ready():
@@ -249,13 +256,24 @@ class BatchWorldSimNode(Node):
 
     def on_timer(self):
         self.replay_for_restarted()
-        if not self.started:
+        if self.finished.done() or self.world.done:
+            return
+        stalled = time.monotonic() - self.last_progress
+        if stalled >= self.cfg.give_up_after:
+            missing = self.world.missing() if self.started else \
+                sorted(set(range(self.n_robots)) - self.ready_robots)
+            self.stop(f"no progress for {stalled:.0f} s (give_up_after), waiting for "
+                      f"robot(s) {missing}")
+        elif not self.started:
             self.try_start()
         elif self.rejoining and time.monotonic() - self.last_publish > REJOIN_RESEND_S:
             self.resend()
-        elif not self.world.done and time.monotonic() - self.last_publish > self.cfg.step_timeout:
-            self.get_logger().warn(f"tick {self.world.tick}: still waiting for commands",
-                                   throttle_duration_sec=self.cfg.step_timeout)
+        elif time.monotonic() - self.last_publish > self.cfg.step_timeout:
+            self._count("timeouts")
+            self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) "
+                                   f"{self.world.missing()} ({stalled:.1f} s; re-sending the "
+                                   "step record)", throttle_duration_sec=self.cfg.step_timeout)
+            self.resend()
 
     # --- the sink of BatchWorldSim.step ----------------------------------------------
     def resend(self):
@@ -278,6 +296,10 @@ class BatchWorldSimNode(Node):
 
     def publish_episode(self, summary):
         msg = labelled_array(",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary))
+        self.get_logger().info(
+            f"trial {summary['trial']} episode {summary['episode']}: {summary['iterations']} "
+            f"iterations, goal {'reached' if summary['reached_goal'] else 'not reached'}",
+            throttle_duration_sec=1.0)
         if self.bag is None:
             self.episode_pub.publish(msg)
             return
@@ -340,6 +362,7 @@ class BatchLearnerConfig:
     robot_id: int
     observers: int
     delta_observers: int
+    world_timeout: float
     algorithm: str
     seed: int
     params: ModelParams
@@ -350,7 +373,7 @@ LEARNER_PARAMETERS = (
     _TRIALS, _LEARNER["robot_id"],
     NodeParam("observers", 0, "subscribers of this robot's q_table (monitors; the world when "
               "it records) to wait for before ready", 0, 1000),
-    _LEARNER["delta_observers"],
+    _LEARNER["delta_observers"], _LEARNER["world_timeout"],
 ) + team_parameters("base seed, as given to batch_world_sim")
 
 
@@ -405,6 +428,8 @@ class BatchLearnerNode(Node):
             P.snapshot_layout(1), len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS,
             data_offset=len(P.SNAPSHOT_HEADER))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
+        self.last_step_time = time.monotonic()
+        self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
         self.drop_report = DropReport(self, self.core.dropped)
         self.get_logger().info(f"robot {me} ({cfg.algorithm}, {cfg.trials} trials per tick) "
                                "waiting for the world and its peers")
@@ -430,7 +455,22 @@ class BatchLearnerNode(Node):
         self.core.set_peer_identity(robot, identity)
         self.known_peers.add(robot)
 
+    def check_world(self):
+        """Liveness: a learner whose world is gone gives up.  It keeps no file: a
+        restarted batched learner gets its snapshots from the world."""
+        waited = time.monotonic() - self.last_step_time
+        if waited < self.cfg.world_timeout or self.finished.done():
+            return
+        rows = self.core.rows.ints
+        at = ", ".join(f"{int(t)}:{int(e)}" for t, e in rows[:, [K.TRIAL, K.EPISODE]])
+        self.get_logger().error(
+            f"robot {self.robot_id}: no step record from batch_world_sim for {waited:.0f} s "
+            f"(world_timeout), giving up with its trials at (trial:episode) {at}; no state "
+            f"saved (the world keeps its snapshots); dropped: {self.drop_report.close()}")
+        self.finished.set_result(1)
+
     def on_step(self, data: bytes):
+        self.last_step_time = time.monotonic()
         values = cdr.float64_array_view(data)
         if values is not None:
             self.core.on_step(values)

@@ -141,6 +141,14 @@ class BatchWorldSim:
     def waits_for_commands(self) -> bool:
         return K.world_ready(self._wc_t, self._w_t)[1]
 
+    def missing(self) -> list:
+        """The robots whose command some active world waits for (liveness reports)."""
+        n, ints = self.spec.n_robots, self.w.ints
+        return sorted({r for k in range(self.k) for r in range(n)
+                       if not (ints[k, K.W_DONE] or ints[k, K.W_OVER])
+                       and schedule.acts(r, ints[k, K.W_STEP], n, self.turn_taking)
+                       and not self.w.submitted[k, r]})
+
     def step(self, sink) -> None:
         """One batched tick once ``ready()``: every active world moves (or crosses its
         episode boundary); then the record, then the summaries of the episodes that
