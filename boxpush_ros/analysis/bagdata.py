@@ -260,6 +260,7 @@ class BagContent:
     # (robot, trial) -> the last snapshot of that trial
     last_table: Dict[Tuple[int, int], bytes] = field(default_factory=dict)
     truncated: bool = False
+    steps: Optional["StepRecords"] = None    # the step records, when decoded in bulk
 
 
 @dataclass
@@ -291,7 +292,8 @@ def _load(path: str) -> BagRun:
         warnings = list(reader.warnings)
         content = _read(reader, path)
         params = _params_from_custom(content.custom, warnings, path)
-        steps = _decode_steps(content.step_blobs, content.step_times, warnings, path)
+        steps = content.steps if content.steps is not None else \
+            _decode_steps(content.step_blobs, content.step_times, warnings, path)
         if steps is not None and steps.legacy and P.BOX_POSE_TOPIC in content.types:
             # step records without the pose (older layout): a second pass for box_pose
             pose_msgs = [(ty, d) for _t, ty, d, _ns in reader.messages([P.BOX_POSE_TOPIC])]
@@ -342,8 +344,29 @@ def _read(reader: BagReader, path: str) -> BagContent:
         if types.get(name) not in ("", FLOAT64_ARRAY):
             raise BagError(f"{path}: topic {name} has type {types[name]}, expected {FLOAT64_ARRAY}")
     c = BagContent(types, robots, reader.custom_data, truncated=reader.truncated)
-    for topic, type_name, data, t_ns in reader.messages(
-            [P.STEP_TOPIC, P.EPISODE_TOPIC, P.SCENE_TOPIC, *table_topics]):
+    topics = [P.STEP_TOPIC, P.EPISODE_TOPIC, P.SCENE_TOPIC, *table_topics]
+    blocks = reader.message_blocks(topics)
+    if blocks is not None:
+        # chunk by chunk: the step records decoded in bulk, the few others as bytes
+        gather, others = _StepGather(), []
+        for n, b in blocks:
+            is_step = b.cid == 0
+            if is_step.any():
+                gather.add(n, b, is_step)
+            for i in np.flatnonzero(~is_step).tolist():
+                others.append((int(b.time[i]), n, b.chunk_offset, int(b.rec[i]),
+                               topics[int(b.cid[i])], b.buf[b.start[i]:b.start[i] + b.length[i]]))
+        others.sort(key=lambda m: m[:4])            # log-time order, as messages() gives
+        c.steps = gather.records()
+        if c.steps is None and gather.n:            # not one layout: message by message
+            for m in reader.messages([P.STEP_TOPIC]):
+                c.step_blobs.append(m.data)
+                c.step_times.append(m.log_time_ns)
+        messages = ((topic, types.get(topic, ""), data, t_ns)
+                    for t_ns, _n, _c, _r, topic, data in others)
+    else:
+        messages = reader.messages(topics)
+    for topic, type_name, data, t_ns in messages:
         if topic == P.STEP_TOPIC:
             c.step_blobs.append(data)
             c.step_times.append(t_ns)
@@ -356,6 +379,71 @@ def _read(reader: BagReader, path: str) -> BagContent:
             trial = head[0] if head and math.isfinite(head[0]) else -1
             c.last_table[(table_topics[topic], int(trial))] = data
     return c
+
+
+class _StepGather:
+    """The step records of a bag's chunks (:meth:`BagReader.message_blocks`), decoded in
+    bulk when they all have the first record's length and layout (byte for byte, less
+    the serializer's unset padding): per chunk one numpy gather of the STEP_FIELDS of
+    the K rows of every record, no per-record Python.  ``records()`` is None when some
+    record differs (the caller then decodes message by message: :func:`_decode_steps`)."""
+
+    def __init__(self):
+        self.n = 0
+        self.ok = True
+        self.parts = []          # (values (m, k * n_fields), times, file, chunk, rec)
+
+    def _first(self, blob: bytes) -> None:
+        lay = float64_array_layout(blob)
+        self.k = _trials_per_record(blob)
+        if lay is None or lay[2] % self.k or lay[2] == _LEGACY_STEP_LEN \
+                or lay[2] not in _step_widths(self.k):
+            self.ok = False
+            return
+        self.length = len(blob)
+        self.prefix, self.data_at, count = lay
+        significant = np.ones(self.prefix, dtype=bool)
+        for a, b in float64_array_padding(blob):
+            significant[a:b] = False
+        self.sig = np.flatnonzero(significant)
+        self.ref = np.frombuffer(blob, dtype=np.uint8)[self.sig]
+        n_full, row = len(P.STEP_FIELDS), count // self.k
+        self.cols = (np.arange(self.k)[:, None] * row + np.arange(n_full)).ravel()
+
+    def add(self, file_no: int, b, mask: np.ndarray) -> None:
+        start, length = b.start[mask], b.length[mask]
+        if not self.n:
+            s0 = int(start[0])
+            self._first(b.buf[s0:s0 + int(length[0])])
+        self.n += int(start.size)
+        if not self.ok:
+            return
+        u8 = np.frombuffer(b.buf, dtype=np.uint8)
+        if not (length == self.length).all() or \
+                not (u8[start[:, None] + self.sig] == self.ref).all():
+            self.ok = False
+            return
+        at = start + self.data_at                     # byte offset of each record's data[0]
+        vals = np.empty((start.size, self.cols.size))
+        for a in np.unique(at % 8).tolist():          # a float64 view per alignment
+            view = np.frombuffer(b.buf, dtype="<f8", offset=a, count=(len(b.buf) - a) // 8)
+            sel = at % 8 == a
+            vals[sel] = view[((at[sel] - a) // 8)[:, None] + self.cols]
+        self.parts.append((vals, b.time[mask], file_no, b.chunk_offset, b.rec[mask]))
+
+    def records(self) -> Optional["StepRecords"]:
+        if not self.ok or not self.n:
+            return None
+        vals = np.concatenate([p[0] for p in self.parts])
+        times = np.concatenate([p[1] for p in self.parts])
+        files = np.concatenate([np.full(len(p[1]), p[2]) for p in self.parts])
+        chunks = np.concatenate([np.full(len(p[1]), p[3]) for p in self.parts])
+        recs = np.concatenate([p[4] for p in self.parts])
+        order = np.lexsort((recs, chunks, files, times))   # log-time order, as messages()
+        if not (order == np.arange(order.size)).all():
+            vals, times = vals[order], times[order]
+        m = vals.reshape(vals.shape[0] * self.k, len(P.STEP_FIELDS))
+        return StepRecords(_as_records(m, STEP_DTYPE), np.repeat(times, self.k), False, self.k)
 
 
 def _q_tables(last_table: Dict[Tuple[int, int], bytes], warnings, path):
@@ -573,9 +661,14 @@ def _paths(steps: StepRecords, groups=None) -> Dict[Tuple[int, int], np.ndarray]
     if not steps.n:
         return {}
     idx, starts, ends = groups if groups is not None else _episode_groups(steps.rec)
-    r = steps.rec[idx]
-    xyphi = np.column_stack([r["x"], r["y"], 2.0 * np.arctan2(r["qz"], r["qw"])])
-    return {(int(r["trial"][a]), int(r["episode"][a])): xyphi[a:b] for a, b in zip(starts, ends)}
+    rec = steps.rec
+    xyphi = np.empty((idx.size, 3))
+    xyphi[:, 0], xyphi[:, 1] = rec["x"][idx], rec["y"][idx]
+    xyphi[:, 2] = 2.0 * np.arctan2(rec["qz"][idx], rec["qw"][idx])
+    first = idx[starts]
+    keys = zip(rec["trial"][first].astype(np.int64).tolist(),
+               rec["episode"][first].astype(np.int64).tolist())
+    return {key: xyphi[a:b] for key, a, b in zip(keys, starts.tolist(), ends.tolist())}
 
 
 def _rebuilt_summary(rec: np.ndarray, spec, seeds, per_round=False, turns=False):
@@ -610,11 +703,13 @@ def _episode_table(summaries: np.ndarray, steps, alg, warnings, path, params=Non
         seeds = {int(s["trial"]): (s["layout_seed"], s["learning_seed"]) for s in summaries}
         spec = get_spec(alg) if alg in ALGORITHMS else None
         rebuilt = 0
-        for a, b in zip(starts, ends):
-            rec = steps.rec[idx[a:b]]
-            key = (int(rec["trial"][0]), int(rec["episode"][0]))
+        first = idx[starts]
+        keys = zip(steps.rec["trial"][first].astype(np.int64).tolist(),
+                   steps.rec["episode"][first].astype(np.int64).tolist())
+        for key, a, b in zip(keys, starts.tolist(), ends.tolist()):
             if key in rows:
                 continue
+            rec = steps.rec[idx[a:b]]
             s = _rebuilt_summary(rec, spec, seeds,
                                  params is not None and params.iteration_unit == "round",
                                  takes_turns(spec, params) if spec else False)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from typing import Dict, NamedTuple, Tuple
+from typing import Dict, NamedTuple, Optional, Tuple
 
 from ..util import one_line
 
@@ -53,6 +53,26 @@ class ChunkRef(NamedTuple):
     end: int        # message_end_time
     offset: int     # file offset of the chunk record (opcode byte)
     length: int     # total record length including the 9-byte record header
+    # channel id -> file offset of its MessageIndex record (from the summary's chunk
+    # index); None when unknown (a recovered file)
+    index_offsets: Optional[Dict[int, int]] = None
+    index_length: int = 0     # bytes of the MessageIndex records after the chunk
+
+
+def parse_chunk_index(body) -> ChunkRef:
+    """A ChunkIndex record's body as a :class:`ChunkRef` (with its message index map)."""
+    s, e, c_off, c_len = struct.unpack_from("<QQQQ", body, 0)
+    (n,) = U32.unpack_from(body, 32)
+    off, stop = 36, 36 + n
+    if stop + 8 > len(body) or n % 10:
+        raise Corrupt("chunk index map runs past its record")
+    offsets = {}
+    while off < stop:
+        cid, where = struct.unpack_from("<HQ", body, off)
+        offsets[cid] = where
+        off += 10
+    (index_length,) = U64.unpack_from(body, stop)
+    return ChunkRef(s, e, c_off, c_len, offsets, index_length)
 
 
 def read_bytes(buf, off: int, what: str = "byte array") -> Tuple[bytes, int]:

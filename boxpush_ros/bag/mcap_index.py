@@ -13,7 +13,7 @@ from typing import BinaryIO, Dict, List, Optional, Tuple
 
 from .mcap_format import (FOOTER, FOOTER_AND_MAGIC, MCAP_MAGIC, OP_CHANNEL, OP_CHUNK_INDEX,
                           OP_FOOTER, OP_METADATA_INDEX, OP_SCHEMA, OP_STATISTICS, REC_HDR,
-                          U64, Channel, ChunkRef, Corrupt, Schema, parse_channel, parse_schema,
+                          U64, Channel, Corrupt, Schema, parse_channel, parse_chunk_index, parse_schema,
                           parse_statistics, read_str)
 
 
@@ -70,10 +70,10 @@ def read_summary(f: BinaryIO, size: int, data_start: int) -> Optional[FileIndex]
             elif op == OP_STATISTICS:
                 stats = parse_statistics(body)
             elif op == OP_CHUNK_INDEX:
-                s, e, c_off, c_len = struct.unpack_from("<QQQQ", body, 0)
-                if c_off < data_start or c_off + c_len > summary_start:
+                ref = parse_chunk_index(body)
+                if ref.offset < data_start or ref.offset + ref.length > summary_start:
                     return None
-                idx.chunks.append(ChunkRef(s, e, c_off, c_len))
+                idx.chunks.append(ref)
             elif op == OP_METADATA_INDEX:
                 m_off, = U64.unpack_from(body, 0)
                 m_len, = U64.unpack_from(body, 8)

@@ -29,9 +29,11 @@ import heapq
 import os
 from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Tuple
 
+import numpy as np
+
 from .bag_dir import bag_files, parse_metadata_yaml, read_metadata_yaml
 from .errors import BagError
-from .mcap_file import McapFile
+from .mcap_file import Block, McapFile
 
 __all__ = ["BagMessage", "BagReader", "TopicInfo"]
 
@@ -209,6 +211,29 @@ class BagReader:
                 # message on a channel never declared: unusable, skip it
                 continue
             yield BagMessage(info[0], info[1], data, log_time)
+
+    def message_blocks(self, topics: List[str]) -> Optional[Iterator[Tuple[int, Block]]]:
+        """The messages of ``topics`` chunk by chunk, as arrays (:class:`~.mcap_file.Block`,
+        for decoding many messages at once): (file number, block) pairs, file by file,
+        each file's chunks in start-time order, with ``block.cid`` replaced by the topic's
+        position in ``topics``.  Not in log-time order: sort by (time, file number,
+        ``chunk_offset``, ``rec``) for the order of :meth:`messages`.  None when a file
+        has messages outside chunks (then use :meth:`messages`)."""
+        if any(f.index.loose_messages for f in self._files):
+            return None
+        pos = {t: k for k, t in enumerate(topics)}
+        return self._blocks(pos)
+
+    def _blocks(self, pos: Dict[str, int]) -> Iterator[Tuple[int, Block]]:
+        for n, (f, cmap) in enumerate(zip(self._files, self._chan_maps)):
+            wanted = {c: pos[t] for c, (t, _ty) in cmap.items() if t in pos}
+            if not wanted:
+                continue
+            lut = np.full(max(wanted) + 1, -1, dtype=np.int64)
+            for c, k in wanted.items():
+                lut[c] = k
+            for b in f.iter_blocks(set(wanted)):
+                yield n, b._replace(cid=lut[b.cid])
 
     def __iter__(self) -> Iterator[BagMessage]:
         return self.messages()
