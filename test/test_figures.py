@@ -164,6 +164,31 @@ def test_greedy_path_titles_say_whether_the_goal_was_reached():
     assert F._reached(t, 0, None) is None and F._reached(t, 7, 0) is None
 
 
+def test_path_figures_draw_each_outline_and_each_episode():
+    """The box outline every ``every`` moves and at the last pose (one collection), the
+    path line and its start; Fig. 8: one line per episode with that episode's vertices."""
+    rng = np.random.default_rng(1)
+    path = np.column_stack([np.cumsum(rng.random(26)), np.cumsum(rng.random(26)),
+                            rng.random(26)])
+    fig = F.path_figure(path, None, np.zeros((0, 2)), (800.0, 700.0, 30.0), box=(12.0, 8.0),
+                        every=10)
+    ax = fig.axes[0]
+    outlines = [p.vertices[:4] for c in ax.collections if isinstance(c, PolyCollection)
+                for p in c.get_paths()]
+    assert len(outlines) == 4                            # poses 0, 10, 20 and the last, 25
+    for got, k in zip(outlines, (0, 10, 20, 25)):
+        assert np.allclose(got, F.box_corners(*path[k], 12.0, 8.0))
+    assert any(np.array_equal(l.get_xydata(), path[:, :2]) for l in ax.lines)
+    paths = [path[:n] for n in (5, 9, 26)]
+    fig = F.all_paths_figure([("run", paths, np.zeros((0, 2)), (800.0, 700.0, 30.0))])
+    (lines,) = [c for c in fig.axes[0].collections if not isinstance(c, PolyCollection)]
+    segs = lines.get_segments()
+    assert len(segs) == 3 and all(np.array_equal(s, p[:, :2]) for s, p in zip(segs, paths))
+    colors = lines.get_colors()
+    assert len(colors) == 3 and not np.allclose(colors[0], colors[-1])   # by episode
+    assert fig.axes[0].get_title() == "run: all 3 episodes (dark = early, yellow = late)"
+
+
 def test_shared_table_coverage_counts_one_table():
     rng = np.random.default_rng(2)
     q = np.zeros((8192, 6))

@@ -348,7 +348,8 @@ def _read(reader: BagReader, path: str) -> BagContent:
     blocks = reader.message_blocks(topics)
     if blocks is not None:
         # chunk by chunk: the step records decoded in bulk, the few others as bytes
-        gather, others = _StepGather(), []
+        counts = {t.name: t.count for t in reader.topics}
+        gather, others = _StepGather(counts.get(P.STEP_TOPIC, 0)), []
         for n, b in blocks:
             is_step = b.cid == 0
             if is_step.any():
@@ -388,10 +389,11 @@ class _StepGather:
     the K rows of every record, no per-record Python.  ``records()`` is None when some
     record differs (the caller then decodes message by message: :func:`_decode_steps`)."""
 
-    def __init__(self):
-        self.n = 0
+    def __init__(self, capacity: int = 0):
+        self.n = self.filled = 0
         self.ok = True
-        self.parts = []          # (values (m, k * n_fields), times, file, chunk, rec)
+        self.capacity = capacity     # the records expected (the bag's count)
+        self.parts = []              # (values (m, k * n_fields), times, file, chunk, rec)
 
     def _first(self, blob: bytes) -> None:
         lay = float64_array_layout(blob)
@@ -407,8 +409,9 @@ class _StepGather:
             significant[a:b] = False
         self.sig = np.flatnonzero(significant)
         self.ref = np.frombuffer(blob, dtype=np.uint8)[self.sig]
-        n_full, row = len(P.STEP_FIELDS), count // self.k
-        self.cols = (np.arange(self.k)[:, None] * row + np.arange(n_full)).ravel()
+        self.row = count // self.k
+        self.vals = np.empty((self.capacity, self.k * len(P.STEP_FIELDS)))
+        self.keys = [np.empty(self.capacity, dtype=np.int64) for _ in range(4)]
 
     def add(self, file_no: int, b, mask: np.ndarray) -> None:
         start, length = b.start[mask], b.length[mask]
@@ -418,27 +421,44 @@ class _StepGather:
         self.n += int(start.size)
         if not self.ok:
             return
-        u8 = np.frombuffer(b.buf, dtype=np.uint8)
-        if not (length == self.length).all() or \
-                not (u8[start[:, None] + self.sig] == self.ref).all():
+        if not (length == self.length).all():
             self.ok = False
             return
-        at = start + self.data_at                     # byte offset of each record's data[0]
-        vals = np.empty((start.size, self.cols.size))
-        for a in np.unique(at % 8).tolist():          # a float64 view per alignment
-            view = np.frombuffer(b.buf, dtype="<f8", offset=a, count=(len(b.buf) - a) // 8)
-            sel = at % 8 == a
-            vals[sel] = view[((at[sel] - a) // 8)[:, None] + self.cols]
-        self.parts.append((vals, b.time[mask], file_no, b.chunk_offset, b.rec[mask]))
+        size, buf = self.length, b.buf
+        # the chunk's step records side by side (one memcpy each), then numpy views
+        raw = np.frombuffer(b"".join([buf[s:s + size] for s in start.tolist()]),
+                            dtype=np.uint8).reshape(start.size, size)
+        if not (raw[:, self.sig] == self.ref).all():
+            self.ok = False
+            return
+        k, row, n_full = self.k, self.row, len(P.STEP_FIELDS)
+        vals = raw[:, self.data_at:self.data_at + 8 * k * row].view("<f8")
+        out = np.empty((start.size, k, n_full))
+        out[...] = vals.reshape(start.size, k, row)[:, :, :n_full]
+        self._put(out.reshape(start.size, k * n_full), b.time[mask], file_no, b.chunk_offset,
+                  b.rec[mask])
+
+    def _put(self, vals, times, file_no, chunk, rec) -> None:
+        """Into the matrix of the expected count (the bag's index), else into parts."""
+        at, n = self.filled, vals.shape[0]
+        if self.parts or at + n > self.capacity:
+            if not self.parts and at:
+                self.parts.append(tuple(a[:at] for a in (self.vals, *self.keys)))
+            self.parts.append((vals, times, np.full(n, file_no), np.full(n, chunk), rec))
+        else:
+            self.vals[at:at + n] = vals
+            for a, v in zip(self.keys, (times, file_no, chunk, rec)):
+                a[at:at + n] = v
+        self.filled = at + n
 
     def records(self) -> Optional["StepRecords"]:
         if not self.ok or not self.n:
             return None
-        vals = np.concatenate([p[0] for p in self.parts])
-        times = np.concatenate([p[1] for p in self.parts])
-        files = np.concatenate([np.full(len(p[1]), p[2]) for p in self.parts])
-        chunks = np.concatenate([np.full(len(p[1]), p[3]) for p in self.parts])
-        recs = np.concatenate([p[4] for p in self.parts])
+        if self.parts:
+            vals, times, files, chunks, recs = (np.concatenate(a) for a in zip(*self.parts))
+        else:
+            vals = self.vals[:self.filled]
+            times, files, chunks, recs = (a[:self.filled] for a in self.keys)
         order = np.lexsort((recs, chunks, files, times))   # log-time order, as messages()
         if not (order == np.arange(order.size)).all():
             vals, times = vals[order], times[order]

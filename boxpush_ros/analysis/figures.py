@@ -32,7 +32,8 @@ matplotlib.use("Agg")
 
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Circle, Polygon, Wedge  # noqa: E402
+from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+from matplotlib.patches import Circle, Wedge  # noqa: E402
 
 from ..core.algorithms import get_spec  # noqa: E402
 from ..core.params import ALGORITHMS  # noqa: E402
@@ -186,9 +187,10 @@ def draw_path(ax, path, box, every, color, label):
         marks = list(range(0, len(path), max(int(every), 1)))
         if marks and marks[-1] != len(path) - 1:
             marks.append(len(path) - 1)
-        for k in marks:
-            ax.add_patch(Polygon(box_corners(*path[k], length, width), closed=True, fill=False,
-                                 ec=color, lw=0.6, alpha=0.55, zorder=2))
+        # one collection of outlines (an artist per outline cost ~4 ms each to add)
+        ax.add_collection(PolyCollection([box_corners(*path[k], length, width) for k in marks],
+                                         closed=True, facecolors="none", edgecolors=color,
+                                         linewidths=0.6, alpha=0.55, zorder=2))
     ax.plot(path[:, 0], path[:, 1], color=color, lw=1.4, zorder=4, label=label)
     ax.plot(path[0, 0], path[0, 1], "o", color=color, ms=4, zorder=5)
 
@@ -246,10 +248,12 @@ def all_paths_figure(runs, obstacle_radius=10.0, arena=(1000.0, 700.0)) -> Figur
         cmap = matplotlib.colormaps["viridis"]
         n = max(len(paths), 1)
         pts = [np.array([[goal[0], goal[1]]])] if goal is not None else []
-        for e, p in enumerate(paths):
-            p = np.asarray(p)
-            ax.plot(p[:, 0], p[:, 1], color=cmap(e / max(n - 1, 1)), lw=0.7, alpha=0.8, zorder=2)
-            pts.append(p[:, :2])
+        lines = [np.asarray(p)[:, :2] for p in paths]
+        # one collection: an episode per line, coloured by episode
+        ax.add_collection(LineCollection(lines, colors=[cmap(e / max(n - 1, 1))
+                                                        for e in range(len(lines))],
+                                         linewidths=0.7, alpha=0.8, zorder=2))
+        pts += lines
         ax.set_title(f"{title}: all {len(paths)} episodes (dark = early, yellow = late)", fontsize=9)
         finish_map(ax, pts, arena, pad=60.0)
     return fig
