@@ -245,3 +245,38 @@ def test_batch_bag_holds_the_bytes_the_batched_world_records(tmp_path, batch_bag
             [unpadded(d) for d, _t in ours[topic]], topic
         if topic in (P.STEP_TOPIC, P.EPISODE_TOPIC):
             assert [t for _d, t in node[topic]] == [t for _d, t in ours[topic]], topic
+
+
+def test_chunk_groups_keep_a_readers_topics_apart(tmp_path, monkeypatch):
+    """Topics of chunk group 1 in chunks of their own: every reader gets all messages in
+    log-time order, and a reader of group-0 topics decompresses no group-1 chunk."""
+    from boxpush_ros.bag import mcap_file
+    from boxpush_ros.nodes.recording import chunk_group
+    assert [chunk_group(t) for t in (P.STEP_TOPIC, P.EPISODE_TOPIC, P.robot_topic(0, "q_table"),
+                                     P.robot_topic(1, "cmd_batch"), P.robot_topic(2, "q_delta"),
+                                     P.robot_topic(0, "cmd"))] == [0, 0, 0, 1, 1, 1]
+    path = tmp_path / "g"
+    with BagWriter(path, chunk_size=2000) as w:
+        w.add_topic("/a", "std_msgs/msg/Float64MultiArray")
+        w.add_topic("/t", "std_msgs/msg/Float64MultiArray", chunk_group=1)
+        for i in range(300):
+            w.write("/a", bytes([i % 200]) * 40, 10 * i)
+            w.write("/t", bytes([i % 100]) * 90, 10 * i + 5)
+    with BagReader(path) as r:
+        every = [(m.topic, m.data, m.log_time_ns) for m in r.messages()]
+        assert [t for _p, _d, t in every] == sorted(t for _p, _d, t in every)
+        assert len(every) == 600
+        chunks = r._files[0].index.chunks
+        cids = [set(c.index_offsets) for c in chunks]
+        assert {1} in cids and {2} in cids and {1, 2} not in cids   # never mixed
+        read = []
+        real = mcap_file.chunk_records
+        monkeypatch.setattr(mcap_file, "chunk_records",
+                            lambda body, off, crc=True: read.append(off) or real(body, off, crc))
+        assert _messages_of_blocks(r, ["/a"]) == [m for m in every if m[0] == "/a"]
+        assert sorted(read) == sorted(c.offset for c, ids in zip(chunks, cids) if 1 in ids)
+    import mcap.reader
+    with open(path / "g_0.mcap", "rb") as f:       # the mcap package reads it too
+        got = [(ch.topic, m.data, m.log_time) for _s, ch, m in
+               mcap.reader.make_reader(f).iter_messages(log_time_order=True)]
+    assert got == every

@@ -433,22 +433,20 @@ class _StepGather:
             return
         k, row, n_full = self.k, self.row, len(P.STEP_FIELDS)
         vals = raw[:, self.data_at:self.data_at + 8 * k * row].view("<f8")
-        out = np.empty((start.size, k, n_full))
-        out[...] = vals.reshape(start.size, k, row)[:, :, :n_full]
-        self._put(out.reshape(start.size, k * n_full), b.time[mask], file_no, b.chunk_offset,
-                  b.rec[mask])
-
-    def _put(self, vals, times, file_no, chunk, rec) -> None:
-        """Into the matrix of the expected count (the bag's index), else into parts."""
-        at, n = self.filled, vals.shape[0]
+        # straight into the matrix of the expected count (the bag's index), else a part
+        at, n = self.filled, start.size
+        keys = (b.time[mask], file_no, b.chunk_offset, b.rec[mask])
         if self.parts or at + n > self.capacity:
             if not self.parts and at:
                 self.parts.append(tuple(a[:at] for a in (self.vals, *self.keys)))
-            self.parts.append((vals, times, np.full(n, file_no), np.full(n, chunk), rec))
+            out = np.empty((n, k * n_full))
+            self.parts.append((out, keys[0], np.full(n, file_no), np.full(n, b.chunk_offset),
+                               keys[3]))
         else:
-            self.vals[at:at + n] = vals
-            for a, v in zip(self.keys, (times, file_no, chunk, rec)):
+            out = self.vals[at:at + n]
+            for a, v in zip(self.keys, keys):
                 a[at:at + n] = v
+        out.reshape(n, k, n_full)[...] = vals.reshape(n, k, row)[:, :, :n_full]
         self.filled = at + n
 
     def records(self) -> Optional["StepRecords"]:

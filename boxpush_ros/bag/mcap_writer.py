@@ -56,6 +56,16 @@ def _compressor(compression: str):
     return None
 
 
+class _OpenChunk:
+    """A chunk in progress: its records, per channel its index entries, its time range."""
+    __slots__ = ("data", "index", "times")
+
+    def __init__(self):
+        self.data = bytearray()
+        self.index: Dict[int, List[int]] = {}      # channel -> [t0, off0, t1, off1, ...]
+        self.times: Tuple[int, int] | None = None
+
+
 class ChunkedMcapWriter:
     """Write an MCAP file to ``sink`` (an object with ``write(bytes)``)."""
 
@@ -67,9 +77,9 @@ class ChunkedMcapWriter:
         self._compress = _compressor(compression)
         self._schemas: List[Schema] = []
         self._channels: List[Channel] = []
-        self._chunk = bytearray()
-        self._index: Dict[int, List[int]] = {}       # channel -> [t0, off0, t1, off1, ...]
-        self._chunk_times: Tuple[int, int] | None = None
+        # the chunks in progress, one per chunk group (register_channel's ``group``)
+        self._open: List[_OpenChunk] = [_OpenChunk()]
+        self._group_of: Dict[int, int] = {}          # channel -> its chunk group
         self._chunk_indexes: List[ChunkIndex] = []
         self._metadata_indexes: List[MetadataIndex] = []
         self._counts: Dict[int, int] = {}
@@ -87,15 +97,22 @@ class ChunkedMcapWriter:
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
-        self._chunk += _record_bytes(schema)
+        self._open[0].data += _record_bytes(schema)
         return schema.id
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                         metadata: Dict[str, str]) -> int:
+                         metadata: Dict[str, str], group: int = 0) -> int:
+        """A channel; its messages go into chunks of chunk ``group`` (0 unless told): the
+        groups' chunks are written side by side at each flush, so a reader that wants only
+        some groups' channels decompresses only their chunks (the chunk index says which
+        channels a chunk holds)."""
         channel = Channel(id=len(self._channels) + 1, topic=topic, schema_id=schema_id,
                           message_encoding=message_encoding, metadata=dict(metadata))
         self._channels.append(channel)
-        self._chunk += _record_bytes(channel)
+        self._open[0].data += _record_bytes(channel)
+        while len(self._open) <= group:
+            self._open.append(_OpenChunk())
+        self._group_of[channel.id] = group
         return channel.id
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
@@ -105,20 +122,21 @@ class ChunkedMcapWriter:
         self._counts[channel_id] = count
         if sequence is None:
             sequence = count & 0xFFFFFFFF
-        chunk = self._chunk
-        entries = self._index.get(channel_id)
+        oc = self._open[self._group_of.get(channel_id, 0)]
+        chunk = oc.data
+        entries = oc.index.get(channel_id)
         if entries is None:
-            entries = self._index[channel_id] = []
+            entries = oc.index[channel_id] = []
         entries += (log_time, len(chunk))
         chunk += _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id,
                                     sequence, log_time, publish_time)
         chunk += data
         self._message_count += 1
-        times = self._chunk_times
+        times = oc.times
         if times is None:
-            self._chunk_times = (log_time, log_time)
+            oc.times = (log_time, log_time)
         elif log_time < times[0] or log_time > times[1]:
-            self._chunk_times = (min(times[0], log_time), max(times[1], log_time))
+            oc.times = (min(times[0], log_time), max(times[1], log_time))
         if len(chunk) > self._chunk_size:
             self.flush()
 
@@ -131,41 +149,47 @@ class ChunkedMcapWriter:
 
     def time_range(self) -> Tuple[int, int] | None:
         """(first, last) log time of every message added so far, or None."""
-        ranges = [r for r in (self._times, self._chunk_times) if r is not None]
+        ranges = [r for r in (self._times, *(oc.times for oc in self._open)) if r is not None]
         if not ranges:
             return None
         return min(r[0] for r in ranges), max(r[1] for r in ranges)
 
     def flush(self) -> None:
-        """Write the chunk in progress (if it holds a message) and its indexes."""
-        if self._chunk_times is None:
-            return
-        data = bytes(self._chunk)
+        """Write the chunks in progress (those holding a message) and their indexes, in
+        one write."""
+        out = bytearray()
+        for oc in self._open:
+            if oc.times is not None:
+                out += self._finish_chunk(oc, self._pos + len(out))
+        if out:
+            self._emit(bytes(out))            # one write: a kill leaves whole chunks
+
+    def _finish_chunk(self, oc: "_OpenChunk", pos: int) -> bytes:
+        """The chunk record of ``oc`` at file offset ``pos`` and its message indexes."""
+        data = bytes(oc.data)
         body = self._compress(data) if self._compress else data
-        start, end = self._chunk_times
+        start, end = oc.times
         chunk = _record_bytes(Chunk(message_start_time=start, message_end_time=end,
                                     uncompressed_size=len(data),
                                     uncompressed_crc=zlib.crc32(data),
                                     compression=self._compression, data=body))
         indexes = bytearray()
         offsets = {}
-        for channel_id, entries in self._index.items():
-            offsets[channel_id] = self._pos + len(chunk) + len(indexes)
+        for channel_id, entries in oc.index.items():
+            offsets[channel_id] = pos + len(chunk) + len(indexes)
             n = 8 * len(entries)
             indexes += _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + n, channel_id, n)
             indexes += struct.pack(f"<{len(entries)}Q", *entries)
         self._chunk_indexes.append(ChunkIndex(
-            message_start_time=start, message_end_time=end, chunk_start_offset=self._pos,
+            message_start_time=start, message_end_time=end, chunk_start_offset=pos,
             chunk_length=len(chunk), message_index_offsets=offsets,
             message_index_length=len(indexes), compression=self._compression,
             compressed_size=len(body), uncompressed_size=len(data)))
-        self._emit(chunk + indexes)            # one write: a kill leaves whole chunks
         self._times = (start, end) if self._times is None else (
             min(self._times[0], start), max(self._times[1], end))
         self._chunk_count += 1
-        self._chunk = bytearray()
-        self._index = {}
-        self._chunk_times = None
+        oc.data, oc.index, oc.times = bytearray(), {}, None
+        return chunk + indexes
 
     def add_metadata(self, name: str, data: Dict[str, str]) -> None:
         """A Metadata record, written now (before the chunk in progress, as mcap's)."""

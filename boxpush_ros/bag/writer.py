@@ -177,8 +177,13 @@ class BagWriter:
         self._closed = False
 
     # -- topics --------------------------------------------------------------
-    def add_topic(self, name: str, type_name: str, qos_profiles_yaml: Any = None) -> int:
+    def add_topic(self, name: str, type_name: str, qos_profiles_yaml: Any = None,
+                  chunk_group: int = 0) -> int:
         """Register a topic; returns its MCAP channel id.
+
+        ``chunk_group``: topics of another group go into chunks of their own, written
+        beside the group-0 chunks at each flush (a reader of some topics then skips the
+        other groups' chunks; rosbag2 and mcap readers read both).
 
         ``qos_profiles_yaml``: rosbag2 offered_qos_profiles YAML string, or QoS
         profile object(s)/mapping(s) (see :func:`.metadata.qos_profiles_yaml`);
@@ -207,6 +212,7 @@ class BagWriter:
             message_encoding="cdr",
             schema_id=self._schemas[full_type],
             metadata={"offered_qos_profiles": qos, "topic_type_hash": type_hash},
+            group=int(chunk_group),
         )
         self._topics[name] = {
             "channel_id": channel_id, "type": full_type, "qos": qos, "hash": type_hash,

@@ -17,6 +17,17 @@ from ..bag import BagError, BagWriter
 from . import qos
 
 
+# the learners' traffic (commands and Q deltas): half a batched bag's bytes, which the
+# analysis (analysis/bagdata.py) does not read
+_TRAFFIC = ("cmd", "cmd_batch", "q_delta")
+
+
+def chunk_group(topic: str) -> int:
+    """The bag chunk group of a recorded topic: 1 for the learners' commands and deltas
+    (chunks of their own, which the analysis then does not decompress), 0 for the rest."""
+    return 1 if topic.rsplit("/", 1)[-1] in _TRAFFIC else 0
+
+
 def open_world_bag(node, path: str, metadata: str, topics: dict, listen: dict,
                    record) -> BagWriter:
     """The bag at ``path`` (appended to if it exists: a restarted world continues it),
@@ -36,7 +47,7 @@ def open_world_bag(node, path: str, metadata: str, topics: dict, listen: dict,
     except (BagError, OSError) as e:
         raise ValueError(f"parameter 'record': {e}") from None
     for topic, (type_name, qos_name) in topics.items():
-        bag.add_topic(topic, type_name, getattr(qos, qos_name))
+        bag.add_topic(topic, type_name, getattr(qos, qos_name), chunk_group=chunk_group(topic))
     for topic, profile in listen.items():
         node.create_subscription(Float64MultiArray, topic,
                                  lambda data, topic=topic: record(topic, data), profile,
