@@ -233,3 +233,35 @@ def test_batched_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp
     for trial, episode, iterations in zip(data.table["trial"], data.table["episode"],
                                           data.table["iterations"]):
         assert iterations == ref.episodes["iterations"][trial, episode]
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_restarted_batched_world_stops_within_give_up_after(tmp_path, ros_env):
+    """Not built: a batched world's resume.  A batched world SIGKILLed and started again
+    with the same command starts at tick 0, whose records the learners drop as stale;
+    it does not hang: it gives up after give_up_after with the one line (exit 1), and
+    the learners, their world gone, after world_timeout."""
+    import time
+
+    from boxpush_ros.nodes.launch import Team, team_commands
+    commands = team_commands(ROS_SHORT, "cooperative", trials=2, step_timeout=0.5, batch=True,
+                             world_extra={"give_up_after": 8.0, "observers": 0},
+                             learner_extra={"observers": 0, "world_timeout": 20.0})
+    team = Team(commands, ros_env, str(tmp_path))
+    try:
+        log = tmp_path / "batch_world_sim_3.log"
+        deadline = time.monotonic() + 90
+        while "episode 0:" not in log.read_text() and team.procs[-1].poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+        team.procs[-1].kill()
+        team.procs[-1].wait(timeout=10)
+        team.restart(len(commands) - 1)
+        code = team.procs[-1].wait(timeout=90)
+        learners = [team.procs[k].wait(timeout=90) for k in range(3)]
+    finally:
+        team.close()
+    assert code == 1 and learners == [1, 1, 1]
+    lines = [ln for ln in log.read_text().splitlines() if "giving up" in ln]
+    assert len(lines) == 1 and "give_up_after" in lines[0], lines
