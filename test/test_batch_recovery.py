@@ -187,6 +187,24 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
         (tmp_path / "headless" / "episodes.csv").read_bytes()
 
 
+def _team_past_its_first_episode(tmp_path, ros_env, world_extra):
+    """A batched cooperative team (K = 2) as separate processes, short timeouts
+    (give_up_after 8 s, world_timeout 20 s), once the world logged its first episode end."""
+    import time
+
+    from boxpush_ros.nodes.launch import Team, team_commands
+    commands = team_commands(ROS_SHORT, "cooperative", trials=2, step_timeout=0.5, batch=True,
+                             world_extra={"give_up_after": 8.0, "observers": 0, **world_extra},
+                             learner_extra={"observers": 0, "world_timeout": 20.0})
+    team = Team(commands, ros_env, str(tmp_path))
+    log = tmp_path / "batch_world_sim_3.log"
+    deadline = time.monotonic() + 90
+    while "episode 0:" not in log.read_text() and team.procs[-1].poll() is None \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return team, log
+
+
 @pytest.mark.ros
 @pytest.mark.slow
 def test_batched_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp_path,
@@ -198,19 +216,10 @@ def test_batched_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp
 
     from boxpush_ros.analysis.bagdata import load_bag
     from boxpush_ros.core.trials import run_comparison
-    from boxpush_ros.nodes.launch import Team, team_commands
     bag = tmp_path / "bag"
-    commands = team_commands(ROS_SHORT, "cooperative", trials=2, step_timeout=0.5, batch=True,
-                             world_extra={"record": str(bag), "record_metadata": "{}",
-                                          "give_up_after": 8.0, "observers": 0},
-                             learner_extra={"observers": 0, "world_timeout": 20.0})
-    team = Team(commands, ros_env, str(tmp_path))
+    team, log = _team_past_its_first_episode(tmp_path, ros_env, {
+        "record": str(bag), "record_metadata": "{}"})
     try:
-        log = tmp_path / "batch_world_sim_3.log"
-        deadline = time.monotonic() + 90
-        while "episode 0:" not in log.read_text() and team.procs[-1].poll() is None \
-                and time.monotonic() < deadline:
-            time.sleep(0.05)
         team.procs[0].kill()
         killed = time.monotonic()
         code = team.procs[-1].wait(timeout=60)
@@ -242,22 +251,11 @@ def test_a_restarted_batched_world_stops_within_give_up_after(tmp_path, ros_env)
     with the same command starts at tick 0, whose records the learners drop as stale;
     it does not hang: it gives up after give_up_after with the one line (exit 1), and
     the learners, their world gone, after world_timeout."""
-    import time
-
-    from boxpush_ros.nodes.launch import Team, team_commands
-    commands = team_commands(ROS_SHORT, "cooperative", trials=2, step_timeout=0.5, batch=True,
-                             world_extra={"give_up_after": 8.0, "observers": 0},
-                             learner_extra={"observers": 0, "world_timeout": 20.0})
-    team = Team(commands, ros_env, str(tmp_path))
+    team, log = _team_past_its_first_episode(tmp_path, ros_env, {})
     try:
-        log = tmp_path / "batch_world_sim_3.log"
-        deadline = time.monotonic() + 90
-        while "episode 0:" not in log.read_text() and team.procs[-1].poll() is None \
-                and time.monotonic() < deadline:
-            time.sleep(0.05)
         team.procs[-1].kill()
         team.procs[-1].wait(timeout=10)
-        team.restart(len(commands) - 1)
+        team.restart(len(team.procs) - 1)
         code = team.procs[-1].wait(timeout=90)
         learners = [team.procs[k].wait(timeout=90) for k in range(3)]
     finally:
