@@ -7,6 +7,7 @@ Ctrl-C, SIGTERM or external shutdown destroy the node before the context.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import signal
@@ -152,7 +153,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
     except Exception as e:  # noqa: BLE001 - rcl rejects the arguments: one line, exit 2
         print(f"{prog}: error: {rcl_error_line(e)}", file=sys.stderr)
         return 2
-    node = None
+    node = spinner = None
     if signals:
         # from here a signal is recorded, not raised: raised inside the node's __init__
         # it would lose the node (and, for the recorder, leave its bag unclosed)
@@ -168,12 +169,12 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         if signals and signals.received:
             return signals.exit_code(finite)
         startup_mark(f"{prog}: node created")
-        executor = make_executor(executor_kind)
-        executor.add_node(node)
+        spinner = make_executor(executor_kind)
+        spinner.add_node(node)
         # EventsExecutor busy-waits without ever running callbacks when
         # spin_until_future_complete has no timeout: spin in bounded slices instead.
         while rclpy.ok() and not node.finished.done():
-            executor.spin_until_future_complete(node.finished, timeout_sec=1.0)
+            spinner.spin_until_future_complete(node.finished, timeout_sec=1.0)
         if node.finished.done():
             startup_mark(f"{prog}: finished")
             return int(node.finished.result() or 0)
@@ -191,6 +192,14 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         report = getattr(node, "drop_report", None)
         if report is not None and not report.closed:   # stopped before its end
             print(f"{prog}: stopped; dropped: {report.close()}", file=sys.stderr, flush=True)
+        if spinner is not None:
+            # the events executor aborts the process (SIGABRT, "Destroying callback manager
+            # with callbacks remaining") if it is freed while a node's callbacks are still
+            # registered with it: take the node off and stop it before anything is freed
+            with contextlib.suppress(Exception):
+                spinner.remove_node(node)
+            with contextlib.suppress(Exception):
+                spinner.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
