@@ -148,13 +148,10 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
     one of its learners is SIGKILLed from outside, respawned, every world replays its
     episode, and episodes.csv is byte-identical to train's."""
     import json
-    import os
-    import signal
     import subprocess
     import sys
-    import time
 
-    from test_recovery import _child_with
+    from test_recovery import kill_child_once_logged
     base = ["--algorithm", "cooperative", "--trials", "2", "--episodes", "3",
             "--max-iterations", "250", "--quiet"]
     out = tmp_path / "ros"
@@ -162,17 +159,9 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
                           "--out", str(out)],
                          env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = out / "logs" / "cooperative" / "batch_learner_1.log"
-    end = time.monotonic() + 180
     # the kill comes once learner 1 has finished a few ticks of the first episodes
-    while time.monotonic() < end and p.poll() is None and not (
-            log.exists() and "waiting for the world" in log.read_text(errors="replace")):
-        time.sleep(0.1)
-    time.sleep(2.0)
-    victim = _child_with(p.pid, "__node:=learner_1")
-    assert victim is not None, p.communicate()[1][-2000:]
-    os.kill(victim, signal.SIGKILL)
-    _, err = p.communicate(timeout=240)
+    err = kill_child_once_logged(p, out / "logs" / "cooperative" / "batch_learner_1.log",
+                                 "waiting for the world", "__node:=learner_1", settle=2.0)
     assert p.returncode == 0, err[-2000:]
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "ok" and run["trials_per_tick"] == 2

@@ -368,6 +368,20 @@ def _child_with(parent_pid: int, needle: str):
     return None
 
 
+def kill_child_once_logged(p, log, marker: str, needle: str, settle: float = 0.0):
+    """SIGKILL the child of ``p`` whose command line holds ``needle`` once ``log`` holds
+    ``marker`` (and ``settle`` seconds later); then wait for ``p`` (its stderr returned)."""
+    end = time.monotonic() + 180
+    while time.monotonic() < end and p.poll() is None and not (
+            log.exists() and marker in log.read_text(errors="replace")):
+        time.sleep(0.1)
+    time.sleep(settle)
+    victim = _child_with(p.pid, needle)
+    assert victim is not None, p.communicate()[1][-2000:]
+    os.kill(victim, signal.SIGKILL)
+    return p.communicate(timeout=240)[1]
+
+
 @pytest.mark.ros
 @pytest.mark.slow
 def test_experiment_respawns_a_killed_learner_and_equals_train(tmp_path, ros_env):
@@ -385,15 +399,8 @@ def test_experiment_respawns_a_killed_learner_and_equals_train(tmp_path, ros_env
                           "--quiet", "--out", str(out)],
                          env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = out / "logs" / "cooperative" / "world_sim_3.log"
-    end = time.monotonic() + 180
-    while time.monotonic() < end and p.poll() is None and not (
-            log.exists() and "episode 0:" in log.read_text(errors="replace")):
-        time.sleep(0.1)
-    victim = _child_with(p.pid, "__node:=learner_1")
-    assert victim is not None, p.communicate()[1][-2000:]
-    os.kill(victim, signal.SIGKILL)
-    _, err = p.communicate(timeout=240)
+    err = kill_child_once_logged(p, out / "logs" / "cooperative" / "world_sim_3.log",
+                                 "episode 0:", "__node:=learner_1")
     assert p.returncode == 0, err[-2000:]
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "ok" and run["restarts"] == {"cooperative": {"learner_1": 1}}
