@@ -178,10 +178,16 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
 
 def _team_past_its_first_episode(tmp_path, ros_env, world_extra):
     """A batched cooperative team (K = 2) as separate processes, short timeouts
-    (give_up_after 8 s, world_timeout 20 s), once the world logged its first episode end."""
+    (give_up_after 8 s, world_timeout 20 s), once the world logged its first episode end.
+
+    The batched kernels are compiled first, as run_team_processes does: on a fresh
+    clone's cold numba cache the learners' first tick would otherwise take longer than
+    give_up_after and the world would give up before the fault (seen in CI)."""
     import time
 
     from boxpush_ros.nodes.launch import Team, team_commands
+    from boxpush_ros.nodes.zygote import warm_kernels
+    warm_kernels(batch=True)
     commands = team_commands(ROS_SHORT, "cooperative", trials=2, step_timeout=0.5, batch=True,
                              world_extra={"give_up_after": 8.0, "observers": 0, **world_extra},
                              learner_extra={"observers": 0, "world_timeout": 20.0})
@@ -191,6 +197,10 @@ def _team_past_its_first_episode(tmp_path, ros_env, world_extra):
     while "episode 0:" not in log.read_text() and team.procs[-1].poll() is None \
             and time.monotonic() < deadline:
         time.sleep(0.05)
+    if "episode 0:" not in log.read_text():
+        team.close()
+        pytest.fail("the batched team did not finish a first episode before the fault: "
+                    + log.read_text()[-1500:])
     return team, log
 
 
