@@ -20,6 +20,7 @@ EXECUTABLES = {
     "report": "boxpush_ros.cli.report:main",
     "recorder": "boxpush_ros.nodes.recorder:main",
     "replay": "boxpush_ros.cli.replay:main",
+    "extract": "boxpush_ros.cli.extract:main",
     "explore": "boxpush_ros.cli.explore:main",
     "foxglove_bridge": "boxpush_ros.nodes.foxglove_bridge:main",
 }

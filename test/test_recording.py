@@ -140,30 +140,38 @@ def test_rosbags_reads_the_bag(recorded):
         assert first.data[P.STEP_FIELDS.index("x")] == SHORT.start_x
 
 
-def test_replay_publishes_what_the_bag_holds(recorded, ros_env, monkeypatch):
-    bag, _ = recorded
-    expected = [m.data for m in BagReader(bag).messages(topics=[P.STEP_TOPIC])]
-    domain = int(ros_env["ROS_DOMAIN_ID"])
+def receive_replay(ros_env, msg_type, topic, convert, count, replay_args):
+    """Run ``replay`` with ``replay_args`` (its --topics ``topic``, waiting for one
+    subscriber) while a keep-all reliable subscriber takes up to ``count`` messages of
+    ``topic``: (the ``convert``ed messages, replay's exit code, its stderr)."""
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain)
+    rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
     got = []
     node = Node("replay_sink", context=ctx)
     keep_all = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-    node.create_subscription(Float64MultiArray, P.STEP_TOPIC, lambda m: got.append(list(m.data)),
-                             keep_all)
+    node.create_subscription(msg_type, topic, lambda m: got.append(convert(m)), keep_all)
     ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    proc = subprocess.Popen([executable_path("replay"), bag, "--fast", "--topics", P.STEP_TOPIC,
-                             "--wait-subscribers", "1"], env=ros_env, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([executable_path("replay"), *replay_args, "--topics", topic,
+                             "--wait-subscribers", "1"], env=ros_env, stderr=subprocess.PIPE,
+                            text=True)
     try:
         end = time.monotonic() + 60
-        while len(got) < len(expected) and time.monotonic() < end:
+        while len(got) < count and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
-        proc.wait(timeout=30)
+        _out, err = proc.communicate(timeout=30)
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-    assert proc.returncode == 0
+    return got, proc.returncode, err
+
+
+def test_replay_publishes_what_the_bag_holds(recorded, ros_env, monkeypatch):
+    bag, _ = recorded
+    expected = [m.data for m in BagReader(bag).messages(topics=[P.STEP_TOPIC])]
+    got, code, err = receive_replay(ros_env, Float64MultiArray, P.STEP_TOPIC,
+                                    lambda m: list(m.data), len(expected), [bag, "--fast"])
+    assert code == 0, err
     # compare decoded values: CDR padding bytes are not initialised by the serializer
     assert got == [list(deserialize_message(e, Float64MultiArray).data) for e in expected]
 

@@ -177,7 +177,7 @@ def is_bag_path(path: str) -> bool:
     return False
 
 
-def _params_from_custom(cd: dict, warnings: list, path: str) -> Optional[ModelParams]:
+def params_from_custom(cd: dict, warnings: list, path: str) -> Optional[ModelParams]:
     raw = cd.get("params", cd.get("parameters"))
     if raw is None:
         return None
@@ -291,7 +291,7 @@ def _load(path: str) -> BagRun:
     with BagReader(path) as reader:
         warnings = list(reader.warnings)
         content = _read(reader, path)
-        params = _params_from_custom(content.custom, warnings, path)
+        params = params_from_custom(content.custom, warnings, path)
         steps = content.steps if content.steps is not None else \
             _decode_steps(content.step_blobs, content.step_times, warnings, path)
         if steps is not None and steps.legacy and P.BOX_POSE_TOPIC in content.types:

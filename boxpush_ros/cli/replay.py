@@ -30,6 +30,9 @@ def build_parser() -> Parser:
     timing.add_argument("--rate", type=float, default=1.0, help="speed factor (default: 1)")
     timing.add_argument("--fast", action="store_true", help="as fast as possible")
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    p.add_argument("--trial", type=int, metavar="N",
+                   help="a trial-batched bag: play trial N as a single-trial world would "
+                        "have published it, tool topics included (see `extract`)")
     p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
                    help="before publishing, wait (up to --wait-timeout) until every replayed "
                         "topic has N subscribers")
@@ -77,11 +80,18 @@ def replay(argv=None) -> int:
     if not (math.isfinite(args.wait_timeout) and args.wait_timeout >= 0):
         raise CliError(f"--wait-timeout must be a finite number >= 0, got {args.wait_timeout}")
     from ..bag import BagError, BagReader
-    try:
-        reader = BagReader(args.bag)
-        types = reader.topic_types
-    except BagError as e:
-        raise CliError(str(e)) from None
+    if args.trial is not None:
+        from .extract import open_view, view_messages
+        view = open_view(args.bag, args.trial)
+        types = view.topic_types
+        stream = view_messages(view)
+    else:
+        try:
+            reader = BagReader(args.bag)
+            types = reader.topic_types
+        except BagError as e:
+            raise CliError(str(e)) from None
+        stream = None       # read once the topics are known (a filtered read skips chunks)
     wanted = args.topics or list(types)
     missing = [t for t in wanted if t not in types]
     if missing:
@@ -112,15 +122,19 @@ def replay(argv=None) -> int:
             while time.monotonic() < end and any(
                     p.get_subscription_count() < args.wait_subscribers for p in pubs.values()):
                 time.sleep(0.02)
+        if stream is None:
+            stream = ((m.topic, m.log_time_ns, m.data) for m in reader.messages(topics=wanted))
         t_wall = time.monotonic()
         t_bag = None
-        for msg in reader.messages(topics=wanted):
+        for topic, log_time, data in stream:
+            if topic not in pubs:
+                continue
             if not args.fast:
-                t_bag = msg.log_time_ns if t_bag is None else t_bag
-                delay = (msg.log_time_ns - t_bag) / 1e9 / args.rate - (time.monotonic() - t_wall)
+                t_bag = log_time if t_bag is None else t_bag
+                delay = (log_time - t_bag) / 1e9 / args.rate - (time.monotonic() - t_wall)
                 if delay > 0:
                     time.sleep(delay)
-            pubs[msg.topic].publish(bytes(msg.data))   # serialized: published as recorded
+            pubs[topic].publish(bytes(data))   # serialized: published as recorded
             count += 1
         for p in pubs.values():
             p.wait_for_all_acked(rclpy.duration.Duration(seconds=5))

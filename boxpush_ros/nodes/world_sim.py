@@ -28,10 +28,10 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
 from ..core.params import ModelParams
-from ..core.state import N_SECTORS
-from ..team import cdr, frames
+from ..team import cdr
 from ..team import protocol as P
 from ..team.learner import snapshot_gap
+from ..team.tool_topics import ToolEncoders
 from ..team.world_sim import WorldSim
 from . import qos, scene
 from .recording import open_world_bag, write_record
@@ -389,16 +389,10 @@ class WorldSimNode(Node):
     def _make_encoders(self):
         """Encoders of the per-tick messages: building rclpy messages costs more than
         sending them, so the world publishes serialized bytes (boxpush_ros.team.cdr)."""
-        self.pose_encoder = cdr.PoseStampedEncoder(P.WORLD_FRAME)
-        increment = 2.0 * math.pi / N_SECTORS
-        self.scan_encoders = [
-            cdr.LaserScanEncoder(P.robot_frame(i), N_SECTORS, 0.0, (N_SECTORS - 1) * increment,
-                                 increment, 0.0, float(self.world.params.sensing_radius))
-            for i in range(self.n_robots)]
+        self.tools = ToolEncoders(self.n_robots, self.world.params.sensing_radius,
+                                  self.world.contacts)
         self.step_encoder = cdr.Float64ArrayEncoder(P.step_layout(self.n_robots),
                                                     P.step_length(self.n_robots))
-        self.tf_encoder = cdr.TFMessageEncoder(frames.frame_pairs(self.n_robots))
-        self.contacts = self.world.contacts.tolist()
 
     def _finish_recording(self):
         """Exit once the learners' last snapshots are in the bag (or after 5 s)."""
@@ -431,15 +425,14 @@ class WorldSimNode(Node):
         self._record(P.STEP_TOPIC, data)
         self.last_publish = time.monotonic()
         sec, nsec = P.split_stamp(o.stamp_ns)
-        self._send_to_tools(self.clock_pub, P.CLOCK_TOPIC, cdr.clock_bytes, sec, nsec)
-        self._send_to_tools(self.pose_pub, P.BOX_POSE_TOPIC, self.pose_encoder.encode,
-                            sec, nsec, *o.pose)
+        tools = self.tools
+        self._send_to_tools(self.clock_pub, P.CLOCK_TOPIC, tools.clock, sec, nsec)
+        self._send_to_tools(self.pose_pub, P.BOX_POSE_TOPIC, tools.box_pose, sec, nsec, o.pose)
         for i, pub in enumerate(self.scan_pubs):
-            self._send_to_tools(pub, P.robot_topic(i, "scan"), self.scan_encoders[i].encode,
-                                sec, nsec, o.ranges[i].tolist())
+            self._send_to_tools(pub, tools.scan_topics[i], tools.scan, i, sec, nsec,
+                                o.ranges[i].tolist())
         if self.bag is not None:   # /tf has no live publisher (no tf2_msgs): bags only
-            self._record(P.TF_TOPIC, self.tf_encoder.encode(
-                sec, nsec, frames.frame_transforms(o.pose, self.contacts)))
+            self._record(P.TF_TOPIC, tools.transforms(sec, nsec, o.pose))
 
     def publish_scene(self):
         self._send(self.scene_pub, P.SCENE_TOPIC,
