@@ -78,6 +78,7 @@ def test_the_view_of_trial_0_is_what_a_single_trial_world_records(batched, singl
         assert values(view[topic]) == values(ref[topic][-1:])
 
 
+@pytest.mark.slow
 def test_an_extracted_trial_reads_as_that_trial_of_the_batched_bag(batched, tmp_path):
     out = tmp_path / "trial1"
     r = subprocess.run([sys.executable, "-m", "boxpush_ros", "extract", batched, "--trial", "1",
@@ -99,6 +100,7 @@ def test_an_extracted_trial_reads_as_that_trial_of_the_batched_bag(batched, tmp_
     assert '"trial": 1' in reader.custom_data["view_of"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, needle", [
     (["--trial", "7"], "no trial 7 (it holds trials 0..2)"),
     (["--trial", "0", "--out", "EXISTING"], "already exists"),
@@ -119,6 +121,7 @@ def test_a_single_trial_bag_has_no_view(single):
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_replay_plays_a_trial_of_a_batched_bag(batched, ros_env):
     """``replay BAG --trial 2 --fast``: a subscriber to the box pose gets one per tick
     of trial 2, the poses of its step rows."""
