@@ -153,3 +153,11 @@ def run_cli(main_fn, argv, prog):
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def say_line(text: str, stream=None) -> None:
+    """``text`` and its newline in one write (threads of one run print side by side:
+    cli/experiment.py runs its teams in threads), flushed."""
+    stream = stream if stream is not None else sys.stderr
+    stream.write(text + "\n")
+    stream.flush()

@@ -18,7 +18,9 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 
 from ..analysis.summary import format_summary, summarize
@@ -26,7 +28,7 @@ from ..team.protocol import RECORD_TABLES
 from ..results import prefetch_versions, table_from_summaries, write_episodes_csv, \
     write_run_json
 from .common import CliError, Parser, add_model_arguments, params_from_args, parse_algorithms, \
-    run_cli
+    run_cli, say_line
 from .progress import Progress
 from .train import prepare_out_dir
 
@@ -67,6 +69,10 @@ def build_parser() -> Parser:
     p.add_argument("--domain", type=int, metavar="ID",
                    help="ROS domain of the teams (default: ROS_DOMAIN_ID when set, else a "
                         "free one leased per team); printed for each team")
+    p.add_argument("--parallel", action=argparse.BooleanOptionalAction, default=True,
+                   help="run the algorithms' teams side by side, each in its own ROS domain "
+                        "(default); --no-parallel: one after another (always so with "
+                        "--domain / ROS_DOMAIN_ID or --in-process)")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress, no summary")
     return p
@@ -104,9 +110,11 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
                    log=None, progress=None, domain: int | None = None,
                    batch: bool = False, respawn: int = DEFAULT_RESPAWN,
-                   record_tables: str = "last") -> ExperimentResult:
-    """Each algorithm through the ROS 2 graph, one team after another; episodes.csv and
-    run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``.
+                   record_tables: str = "last", parallel: bool = True) -> ExperimentResult:
+    """Each algorithm through the ROS 2 graph, its own team; the teams side by side
+    (``parallel``, see :func:`teams_at_once`) or one after another; episodes.csv and
+    run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``, the
+    algorithms in the order given whichever team finished first.
 
     ``log(line)`` receives status lines; ``progress(algorithm)`` makes the algorithm's
     :class:`.progress.Progress`, called with the episode summaries the team monitor has
@@ -137,8 +145,10 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     def finish(status: str, reason: str = "") -> ExperimentResult:
         """episodes.csv (every episode completed) and run.json (with the status)."""
         episodes = {a: r.episodes for a, r in runs.items()} | partial
+        episodes = {a: episodes[a] for a in algorithms if a in episodes}   # the given order
         table = table_from_summaries(episodes, params.episodes)
         dropped = {a: r.dropped for a, r in runs.items()} | partial_dropped
+        dropped = {a: dropped[a] for a in algorithms if a in dropped}
         # messages of participants that are not the team (msg_docs/recovery.md, identity)
         foreign = {a: n for a, d in dropped.items()
                    if (n := sum(c.get("foreign", 0) for c in d.values()))}
@@ -155,13 +165,16 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 status=status, reason=reason, episodes_completed=len(table["episode"]),
                 dropped=dropped, foreign_traffic=foreign,
                 wall_time_s=result.wall_time_s,
-                wall_time_per_algorithm_s={a: r.wall_time for a, r in runs.items()},
+                wall_time_per_algorithm_s={a: runs[a].wall_time for a in algorithms
+                                           if a in runs},
+                teams_at_once=teams_at_once(len(algorithms), parallel, domain, in_process),
                 # recovery (msg_docs/recovery.md): processes respawned, episodes replayed
                 restarts={a: r.restarts for a, r in runs.items() if r.restarts},
                 replayed_episodes={a: r.replayed for a, r in runs.items() if r.replayed})
         return result
 
-    for alg in algorithms:
+    def run_one(alg, cancel=None):
+        """One algorithm's team; its TeamRun (or the team's exception)."""
         say(f"{alg}: {trials} trial(s) through ROS 2 "
             f"({'one process' if in_process else 'separate processes'}, "
             f"{trials if batch else 1} world(s) per tick)")
@@ -169,8 +182,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         def announce(domain_id, exclusive, alg=alg):
             # always printed (--quiet too): a user can watch the live run in that domain
             shared = "" if exclusive else "; warning: another run on this machine holds it"
-            print(f"{PROG}: {alg}: ROS domain {domain_id} ({describe(os.environ)}{shared})",
-                  file=sys.stderr, flush=True)
+            say_line(f"{PROG}: {alg}: ROS domain {domain_id} ({describe(os.environ)}{shared})")
         # world_sim records the run itself: its own topics as it publishes them and the
         # learners' through its subscriptions (a fraction of a recorder process's cost).
         extra = {"record": os.path.join(out, "bags", alg),
@@ -178,37 +190,42 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         if extra and batch:
             extra["record_tables"] = record_tables
         bar = progress(alg) if progress else Progress(alg, mode="off")
-        try:
-            with bar:
-                if in_process:
-                    run = run_team_in_process(
-                        params, alg, trials, seed, timeout, executor=executor,
-                        step_timeout=step_timeout, world_extra=extra, progress=bar,
-                        domain_id=domain, on_domain=announce, batch=batch)
-                else:
-                    log_dir = os.path.join(out, "logs", alg) if out else None
-                    if log_dir:
-                        os.makedirs(log_dir, exist_ok=True)
-                    run = run_team_processes(
-                        params, alg, trials, seed, timeout, log_dir=log_dir,
-                        step_timeout=step_timeout, world_extra=extra, progress=bar,
-                        domain_id=domain, on_domain=announce, batch=batch,
-                        respawn=respawn)
-        except BaseException as e:
-            got = getattr(e, "team_run", None)
-            if got is not None and got.episodes:
-                partial[alg] = got.episodes
-            if got is not None:
-                partial_dropped[alg] = got.dropped
-            if isinstance(e, KeyboardInterrupt):
-                finish("interrupted", f"{alg}: stopped by {signal_name(e)}")
-                raise
-            if not isinstance(e, (RuntimeError, TimeoutError, ValueError)):
-                raise
-            done = finish("failed", f"{alg}: {e}")
-            kept = (f"; {len(done.table['episode'])} completed episode(s) kept in "
-                    f"{out}/episodes.csv") if out else ""
-            raise CliError(f"{alg}: {e}{kept}") from None
+        with bar:
+            if in_process:
+                return run_team_in_process(
+                    params, alg, trials, seed, timeout, executor=executor,
+                    step_timeout=step_timeout, world_extra=extra, progress=bar,
+                    domain_id=domain, on_domain=announce, batch=batch)
+            log_dir = os.path.join(out, "logs", alg) if out else None
+            if log_dir:
+                os.makedirs(log_dir, exist_ok=True)
+            return run_team_processes(
+                params, alg, trials, seed, timeout, log_dir=log_dir,
+                step_timeout=step_timeout, world_extra=extra, progress=bar,
+                domain_id=domain, on_domain=announce, batch=batch, respawn=respawn,
+                cancel=cancel)
+
+    def keep_partial(alg, e):
+        got = getattr(e, "team_run", None)
+        if got is not None and got.episodes:
+            partial[alg] = got.episodes
+        if got is not None:
+            partial_dropped[alg] = got.dropped
+
+    def fail(alg, e):
+        """KeyboardInterrupt: finish as interrupted and re-raise; a team's failure:
+        finish as failed, CliError; anything else: re-raised."""
+        if isinstance(e, KeyboardInterrupt):
+            finish("interrupted", f"{alg}: stopped by {signal_name(e)}")
+            raise e
+        if not isinstance(e, (RuntimeError, TimeoutError, ValueError)):
+            raise e
+        done = finish("failed", f"{alg}: {e}")
+        kept = (f"; {len(done.table['episode'])} completed episode(s) kept in "
+                f"{out}/episodes.csv") if out else ""
+        raise CliError(f"{alg}: {e}{kept}") from None
+
+    def report(alg, run):
         runs[alg] = run
         moves = sum(int(e["iterations"]) for e in run.episodes)
         say(f"{alg}: {len(run.episodes)} episodes, {moves} box moves in {run.wall_time:.1f} s "
@@ -216,7 +233,51 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
             f"{dropped_summary(run.dropped)}"
             + (f"; recovered from {sum(run.restarts.values())} restart(s) "
                f"({', '.join(run.restarts)})" if run.restarts else ""))
+
+    if teams_at_once(len(algorithms), parallel, domain, in_process) == 1:
+        for alg in algorithms:
+            try:
+                run = run_one(alg)
+            except BaseException as e:
+                keep_partial(alg, e)
+                fail(alg, e)
+            report(alg, run)
+        return finish("ok")
+    # Teams at once, each in its own domain and thread: a team's lockstep waits on round
+    # trips, and a batched team's last ticks carry its slowest trials nearly alone, so
+    # teams side by side fill each other's waits.  The first failure stops the others.
+    cancel = threading.Event()
+    first_error = None
+    with ThreadPoolExecutor(max_workers=len(algorithms), thread_name_prefix="team") as pool:
+        futures = {pool.submit(run_one, alg, cancel): alg for alg in algorithms}
+        try:
+            for future in as_completed(futures):
+                alg = futures[future]
+                try:
+                    report(alg, future.result())
+                except BaseException as e:      # noqa: B036 - re-raised by fail() below
+                    keep_partial(alg, e)
+                    if first_error is None:
+                        first_error = (alg, e)
+                    cancel.set()
+        except KeyboardInterrupt as e:
+            cancel.set()
+            for future, alg in futures.items():     # every team stopped, its part kept
+                try:
+                    future.result()
+                except BaseException as err:        # noqa: B036
+                    keep_partial(alg, err)
+            fail(", ".join(a for a in algorithms if a not in runs), e)
+    if first_error is not None:
+        fail(*first_error)
     return finish("ok")
+
+
+def teams_at_once(n_algorithms: int, parallel: bool, domain, in_process: bool) -> int:
+    """How many teams run side by side: all of them with ``parallel`` (the default),
+    unless they share one process (``in_process``) or one ROS domain (``domain``: teams
+    in one domain would hear each other's topics), then one after another."""
+    return n_algorithms if parallel and domain is None and not in_process else 1
 
 
 def dropped_summary(dropped: dict) -> str:
@@ -246,8 +307,7 @@ def experiment(argv=None) -> int:
         from ..nodes.zygote import start_early
         start_early()
     out = prepare_out_dir(args.out, args.force)
-    log = None if args.quiet else (lambda line: print(f"{PROG}: {line}", file=sys.stderr,
-                                                      flush=True))
+    log = None if args.quiet else (lambda line: say_line(f"{PROG}: {line}"))
     result = run_experiment(params, algorithms, args.trials, args.seed, out=out,
                             record=args.record, in_process=args.in_process,
                             executor=args.executor, timeout=args.timeout,
@@ -257,7 +317,7 @@ def experiment(argv=None) -> int:
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),
-                            domain=domain, batch=batch)
+                            domain=domain, batch=batch, parallel=args.parallel)
     if not args.quiet:
         print(format_summary(summarize(result.table, params.max_iterations)))
         if out:

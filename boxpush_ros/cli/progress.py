@@ -122,8 +122,10 @@ class Progress:
     def _print_line(self, now: float) -> None:
         self.last_line, self.printed = now, self.done
         self.lines += 1
-        print(progress_line(self.label, self.done, self.total, now - self.t0, self.unit,
-                            self.detail, self.rate(now)), file=self.stream, flush=True)
+        # one write per line: progress of teams side by side comes from their threads
+        self.stream.write(progress_line(self.label, self.done, self.total, now - self.t0,
+                                        self.unit, self.detail, self.rate(now)) + "\n")
+        self.stream.flush()
 
     def _update_bar(self) -> None:
         if self._bar is None:

@@ -42,7 +42,7 @@ from datetime import datetime, timezone
 
 from ..core.params import ALGORITHMS
 from .common import CliError, Parser, add_trials_argument, positive_argument, run_cli, \
-    seed_argument, writable_dir
+    say_line, seed_argument, writable_dir
 from .progress import Progress
 
 PROG = "report"
@@ -89,7 +89,7 @@ def build_parser() -> Parser:
 
 
 def log(msg: str) -> None:
-    print(f"[reproduce] {msg}", file=sys.stderr, flush=True)
+    say_line(f"[reproduce] {msg}")
 
 
 # -- 1. the ROS 2 run -------------------------------------------------------------------

@@ -227,7 +227,8 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     try:
         def overrides(d):
             return [Parameter(k, value=v) for k, v in d.items()]
-        monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
+        monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context,
+                                  algorithm=algorithm)
         nodes.append(monitor)
         learners = [LearnerNode(f"learner_{i}", context=context, parameter_overrides=overrides(
             {**learner_p, "robot_id": i, **({} if batch else _checkpoint(state.name, i))}))
@@ -379,6 +380,10 @@ def _checkpoint(folder: str | None, robot: int) -> dict:
     return {"checkpoint": os.path.join(folder, f"robot_{robot}.npz")} if folder else {}
 
 
+class TeamCancelled(RuntimeError):
+    """A team stopped from outside its run (``run_team_processes(cancel=...)``)."""
+
+
 def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                        timeout: float = 600.0, log_dir: str | None = None, extra_commands=(),
                        step_timeout: float = 5.0, observers: int = 0,
@@ -387,7 +392,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                        env=None, wrap=None, spawn: str | None = None,
                        batch: bool = False, learner_extra: dict | None = None,
                        respawn: int = 0, fault=None,
-                       checkpoint_dir: str | None = None) -> TeamRun:
+                       checkpoint_dir: str | None = None, cancel=None) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -411,6 +416,9 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     many times each; the team then recovers (msg_docs/recovery.md; ``batch``: the
     learners only).
     ``fault(team, monitor)`` is called while the run goes (tests inject faults with it).
+    ``cancel``: a ``threading.Event``; once it is set the team is stopped and
+    :class:`TeamCancelled` raised (another team of the same experiment failed, or the
+    user interrupted it: cli/experiment.py runs teams in threads).
     ``checkpoint_dir``: where the learners keep their state (a respawned learner finds
     it); None: a folder of this run's own, removed at the end, so that no other run
     finds it; '': the learners' default location (nodes/learner.py).
@@ -451,7 +459,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         t0 = time.monotonic()
         phases = {"start": time.time()}
         try:
-            monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context)
+            monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context,
+                                  algorithm=algorithm)
             ex = make_executor("events", context=context)
             ex.add_node(monitor)
             t0 = time.monotonic()
@@ -471,6 +480,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                 ex.spin_once(timeout_sec=0.02 if len(monitor.episodes) >= expected else 0.1)
                 if fault is not None:
                     fault(team, monitor)
+                if cancel is not None and cancel.is_set():
+                    raise TeamCancelled(f"{algorithm}: stopped (cancelled)")
                 if team.procs[last].poll() == 0:
                     break
                 for k, p in enumerate(team.procs):

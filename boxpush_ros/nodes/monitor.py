@@ -17,8 +17,12 @@ from .status import parse_status
 
 
 class TeamMonitor(Node):
-    def __init__(self, n_robots: int, expected_episodes: int, progress=None, **node_kwargs):
-        super().__init__("team_monitor", **node_kwargs)
+    def __init__(self, n_robots: int, expected_episodes: int, progress=None, algorithm="",
+                 **node_kwargs):
+        # one name per team: an experiment runs its teams side by side in one process,
+        # and rcl's rosout logging keys its publisher by node name
+        super().__init__(f"team_monitor_{algorithm}" if algorithm else "team_monitor",
+                         **node_kwargs)
         self.expected = expected_episodes
         self.progress = progress    # progress(episodes received, expected) or None
         self.episodes = []

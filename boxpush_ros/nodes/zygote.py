@@ -26,6 +26,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 
 # executables a team launch may fork -> their module in this package, whose main(argv)
 # the console script runs (boxpush_ros.executables; test_startup checks they agree)
@@ -33,6 +34,11 @@ FORKABLE = {"world_sim": "world_sim:main", "learner": "learner:main",
             "recorder": "recorder:main",
             # trial-batched teams (nodes/batch.py)
             "batch_world_sim": "batch:world_main", "batch_learner": "batch:learner_main"}
+
+
+# experiment may start several teams at once, one thread each (cli/experiment.py)
+_ONCE = threading.Lock()
+_warmed = set()
 
 
 def warm_kernels(batch: bool = False) -> None:
@@ -44,6 +50,13 @@ def warm_kernels(batch: bool = False) -> None:
     for its preload, and the batched kernels would add ~0.5 CPU-s to it.  A batched
     team's launcher warms those itself (``run_team_processes``) before its nodes start,
     so that a cold cache is compiled once, not by each node at the same time."""
+    with _ONCE:
+        if batch not in _warmed:
+            _warm(batch)
+            _warmed.add(batch)
+
+
+def _warm(batch: bool) -> None:
     from ..core.params import ALGORITHMS, ModelParams
     params = ModelParams(episodes=1, max_iterations=3)
     if batch:
@@ -170,7 +183,13 @@ def _stop_if_unused() -> None:
 
 def start_server() -> None:
     """Start the forkserver now (it preloads in the background), so that its start-up
-    overlaps the caller's; the first fork waits for it."""
+    overlaps the caller's; the first fork waits for it.  Thread-safe: the output
+    redirection below must not interleave with another thread's."""
+    with _ONCE:
+        _start_server()
+
+
+def _start_server() -> None:
     _forkserver()
     from multiprocessing import forkserver
     # The server (and multiprocessing's resource tracker) would inherit this process's
