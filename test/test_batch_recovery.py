@@ -107,6 +107,127 @@ def test_a_row_the_others_cannot_return_to_is_refused():
     np.testing.assert_array_equal(w.w.ints, before)
 
 
+class WorldCrashingBatchLoopback(BatchLoopback):
+    """A batched team in memory whose world dies at step record ``at`` (before
+    publishing it) and is started again with the same parameters: what was in flight
+    still reaches the learners (their commands to the dead world are lost); the new
+    world gets each learner's last published progress (its latched ``progress``),
+    resumes every row (BatchWorldSim.resume) and publishes its first record.  The run
+    then returns the episodes as the episode topic's readers keep them: the last
+    version of each (trial, episode)."""
+
+    at = 100
+
+    def __init__(self, params, algorithm, trials, **kw):
+        super().__init__(params, algorithm, trials, **kw)
+        self.args = (params, algorithm, trials, kw.get("base_seed", 0))
+        self.records, self.dead, self.plan = 0, False, None
+        self.published = {}          # robot -> its last progress (the latched topic)
+        self.stale = 0
+
+    def publish_record(self, data):
+        self.records += 1
+        if self.records == self.at and self.plan is None and not self.world.done:
+            self.dead = True
+        if not self.dead:
+            super().publish_record(data)
+
+    def on_command(self, robot, rows):
+        if self.dead:
+            return                      # to a dead world: lost
+        if self.plan is not None:       # answers to the previous world's records: stale
+            status = self.world.submit(robot, rows)
+            self.stale += status.count("stale")
+            bad = [s for s in status if s not in ("ok", "idle", "stale")]
+            if bad:
+                raise RuntimeError(f"world rejected robot {robot}'s command: {status}")
+            if self.world.ready() and not self.world.done:
+                self.world.step(self)
+            return
+        super().on_command(robot, rows)
+
+    def drain(self):
+        while True:
+            for learner in self.learners:           # what each would publish by now
+                progress = learner.take_progress()
+                if progress is not None:
+                    self.published[learner.robot_id] = progress
+            super().drain()
+            if not self.dead:
+                break
+            self.restart_world()
+        for row in self.world.worlds:
+            last = {}
+            for e in self.episodes:
+                if e["trial"] == row.trial - row.done:
+                    last[e["episode"]] = e
+            row.episodes_done[:] = [last[e] for e in sorted(last)]
+        return self.world, self.learners, self.finals
+
+    def restart_world(self):
+        from boxpush_ros.team.batch import BatchWorldSim
+        for learner in self.learners:
+            progress = learner.take_progress()
+            if progress is not None:
+                self.published[learner.robot_id] = progress
+        params, algorithm, trials, seed = self.args
+        self.world = BatchWorldSim(params, algorithm, trials, base_seed=seed)
+        self.plan = self.world.resume([self.published[i] for i in range(len(self.learners))])
+        assert self.plan is not None
+        self.dead = False
+        self.publish_record(self.world.record())
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+@pytest.mark.parametrize("at", [2, 40, 130])
+def test_batched_world_restarted_in_memory_equals_the_engine(algorithm, at):
+    """The world dies at step record ``at`` (right after the first, mid-episode, rows in
+    different episodes) and a new one resumes from the learners' progress:
+    every world rewinds to the start of its own episode, the learners' rows rewind with
+    it, and every trial's episodes and final tables equal train's."""
+    class Crash(WorldCrashingBatchLoopback):
+        pass
+    Crash.at = at
+    team = {}
+
+    def make(*a, **kw):
+        team["t"] = Crash(*a, interleave=random.Random(at), **kw)
+        return team["t"]
+    world, learners, _ref = assert_batched_equals_engine(SHORT, algorithm, 3, loopback=make)
+    t = team["t"]
+    assert t.plan, "the crash came after every trial had finished"
+    resumed = [k for k, e in t.plan.items() if e is not None]
+    # every learner's row of a resumed trial went back to that episode's start
+    assert resumed and all(l.rows.ints[k, K.REWINDS] >= 1 for l in learners
+                           for k in resumed)
+
+
+def test_batched_world_resume_refuses_rows_it_cannot_replay():
+    """A trial some learners finished and others did not, or one whose learners can
+    return to no common start: ValueError with the reason, nothing changed."""
+    from boxpush_ros.team.batch import BatchWorldSim
+    w = BatchWorldSim(SHORT, "cooperative", 2)
+    before = w.w.ints.copy()
+
+    def row(trial, episode, tick):
+        return {"identity": 1.0, "trial": trial, "episode": episode, "tick": tick}
+    fresh = [[row(-1, -1, -1)] * 2] * 3
+    assert w.resume(fresh) is None
+    n = w.wc.n_episodes   # one past the last episode: finished
+    split = [[row(0, n, -1), row(1, 1, 50)], [row(0, 2, 40), row(1, 1, 50)],
+             [row(0, n, -1), row(1, 1, 50)]]
+    with pytest.raises(ValueError, match=r"trial 0 is finished for robot\(s\) \[0, 2\]"):
+        w.resume(split)
+    apart = [[row(0, 2, 40), row(1, 2, 80)]] * 2 + [[row(0, 2, 40), row(1, 0, 0)]]
+    with pytest.raises(ValueError, match="trial 1: the learners can return to no common"):
+        w.resume(apart)
+    np.testing.assert_array_equal(w.w.ints, before)
+    plan = w.resume([[row(0, n, -1), row(1, 2, 80)]] * 2 + [[row(0, n, -1), row(1, 1, 30)]])
+    assert plan == {0: None, 1: 1}
+    assert w.worlds[0].done and not w.worlds[1].done and w.worlds[1].episode == 1
+    assert w.tick == w.worlds[1].tick > 80
+
+
 # --- over ROS: separate processes ---------------------------------------------------
 ROS_SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
 

@@ -41,7 +41,8 @@ from ..core.world import N_ACTIONS
 from ..team import batch_kernel as K
 from ..team import cdr
 from ..team import protocol as P
-from ..team.batch import BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim
+from ..team.batch import (BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim,
+                          pack_progress, progress_layout, unpack_progress)
 from ..team.learner import Snapshot
 from . import qos
 from . import world_sim as single_world
@@ -129,6 +130,7 @@ class BatchWorldSimNode(Node):
         # recovery (msg_docs/recovery.md, "A batched learner restarts"): each learner's
         # identity (its ready stamp) and its last snapshot of each trial (bytes)
         self.identity = {}
+        self.progress = {}          # robot -> its K progress rows (a restarted world resumes)
         self.snapshots = {}         # (robot, trial) -> (header, bytes)
         self.restarted = set()
         self.handed_back = {}       # robot -> snapshot bytes sent on its restore topic
@@ -149,6 +151,9 @@ class BatchWorldSimNode(Node):
                                      qos.LATCHED_READER_QOS)
             self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
                                      lambda data, i=i: self.on_table(i, data),
+                                     qos.LATCHED_READER_QOS, raw=True)
+            self.create_subscription(Float64MultiArray, P.robot_topic(i, "progress"),
+                                     lambda data, i=i: self.on_progress(i, data),
                                      qos.LATCHED_READER_QOS, raw=True)
         self.restore_pubs = [self.create_publisher(Float64MultiArray, P.robot_topic(i, "restore"),
                                                    restore_qos(cfg.trials))
@@ -175,6 +180,18 @@ class BatchWorldSimNode(Node):
                 and not self.world.done:
             self.restarted.add(robot)
             self.replay_for_restarted()
+        self.try_start()
+
+    def on_progress(self, robot, data: bytes):
+        """A learner's K progress rows (latched): where a restarted world resumes."""
+        values = cdr.float64_array_values(data)
+        try:
+            if values is None:
+                raise P.MessageError("not a Float64MultiArray")
+            self.progress[robot] = unpack_progress(values, self.world.k)
+        except P.MessageError:
+            self._count("malformed")
+            return
         self.try_start()
 
     def replay_for_restarted(self):
@@ -213,10 +230,32 @@ class BatchWorldSimNode(Node):
         self.finished.set_result(1)
 
     def try_start(self):
-        if self.started or not learners_matched(self, self.cfg.observers):
+        """Start once every learner is ready, its progress is in and every world
+        publisher sees its readers; a restarted world resumes where the learners are
+        (BatchWorldSim.resume, msg_docs/recovery.md)."""
+        if self.started or len(self.progress) < self.n_robots \
+                or not learners_matched(self, self.cfg.observers):
             return
         self.started = True
-        self.get_logger().info("all learners ready: starting")
+        try:
+            plan = self.world.resume([self.progress[i] for i in range(self.n_robots)])
+        except ValueError as e:
+            self.stop(f"cannot resume: {e}")
+            return
+        if plan is None:
+            self.get_logger().info("all learners ready: starting")
+        else:
+            finished = [k for k, e in plan.items() if e is None]
+            if self.bag is not None:     # their final snapshots are in the bag already
+                for trials in self.finals_recorded.values():
+                    trials.update(self.world.first_trial + k for k in finished)
+            at = ", ".join(f"{self.world.worlds[k].trial}:{e}" for k, e in plan.items()
+                           if e is not None)
+            self.get_logger().warn(
+                f"the learners are at (trial:episode) {at or 'none'}"
+                f"{f' ({len(finished)} trial(s) finished)' if finished else ''}: resuming "
+                f"there (tick {self.world.tick})")
+            self.rejoining = True
         self.publish_record(self.world.record())
 
     def _count(self, what):
@@ -317,7 +356,7 @@ class BatchWorldSimNode(Node):
         listen = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS for i in range(self.n_robots)}
         self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
                                   batch_topics(self.n_robots), listen, self._record)
-        self.finals_recorded = {i: 0 for i in range(self.n_robots)}
+        self.finals_recorded = {i: set() for i in range(self.n_robots)}   # their trials
 
     def on_table(self, robot, data: bytes):
         """A learner's per-trial snapshot: into the bag as ``record_tables`` says."""
@@ -338,11 +377,11 @@ class BatchWorldSimNode(Node):
         if self.cfg.record_tables == "all" or (final and self.cfg.record_tables == "last"):
             self._record(P.robot_topic(robot, "q_table"), data)
         if final:
-            self.finals_recorded[robot] = self.finals_recorded.get(robot, 0) + 1
+            self.finals_recorded[robot].add(int(header["trial"]))
 
     def _finish_recording(self):
         """Exit once every trial's final snapshot is in (or after 5 s)."""
-        if all(n >= self.world.k for n in self.finals_recorded.values()) \
+        if all(len(t) >= self.world.k for t in self.finals_recorded.values()) \
                 or time.monotonic() > self._finish_deadline:
             self._finish()
 
@@ -415,9 +454,10 @@ class BatchLearnerNode(Node):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
                                      lambda msg, j=j: self.on_progress(j, msg),
                                      qos.LATCHED_READER_QOS)
-        self.progress_pub.publish(labelled_array(",".join(P.PROGRESS_FIELDS), P.pack(
-            P.PROGRESS_FIELDS, {"identity": self.core.identity, "trial": -1, "episode": -1,
-                                "tick": -1})))
+        # the rows' progress (msg_docs/recovery.md): at start-up and whenever it changes
+        self.progress_encoder = cdr.Float64ArrayEncoder(progress_layout(cfg.trials),
+                                                        cfg.trials * len(P.PROGRESS_FIELDS))
+        self.publish_progress()
         self.known_peers = set()
         n_cmd, n_delta = len(P.BATCH_COMMAND_FIELDS), len(P.DELTA_FIELDS)
         self.cmd_encoder = cdr.Float64ArrayEncoder(
@@ -449,11 +489,17 @@ class BatchLearnerNode(Node):
 
     def on_progress(self, robot, msg):
         try:
-            identity = P.unpack(P.PROGRESS_FIELDS, msg.data, "progress")["identity"]
+            identity = unpack_progress(msg.data, self.cfg.trials)[0]["identity"]
         except P.MessageError:
+            self.core.dropped.add("malformed")
             return
         self.core.set_peer_identity(robot, identity)
         self.known_peers.add(robot)
+
+    def publish_progress(self):
+        progress = self.core.take_progress()
+        if progress is not None:
+            self.progress_pub.publish(self.progress_encoder.encode(pack_progress(progress)))
 
     def check_world(self):
         """Liveness: a learner whose world is gone gives up.  It keeps no file: a
@@ -507,6 +553,7 @@ class BatchLearnerNode(Node):
             elif isinstance(out, Snapshot):   # raw: rclpy's data setter checks each value
                 self.table_pub.publish(self.snapshot_encoder.encode(
                     P.pack_snapshot(out.tables, out.header)))
+        self.publish_progress()
         if self.core.done and not self.finished.done():
             self.table_pub.wait_for_all_acked(Duration(seconds=5))
             self.get_logger().info(f"robot {self.robot_id} done; "

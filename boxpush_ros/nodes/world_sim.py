@@ -32,7 +32,7 @@ from ..team import cdr
 from ..team import protocol as P
 from ..team.learner import snapshot_gap
 from ..team.tool_topics import ToolEncoders
-from ..team.world_sim import WorldSim
+from ..team.world_sim import WorldSim, resume_gap
 from . import qos, scene
 from .recording import open_world_bag, write_record
 from .handshake import learners_matched, ready_identity
@@ -280,14 +280,9 @@ class WorldSimNode(Node):
         self.publish_observation(self.world.observation())
 
     def resume_gap(self, target) -> str | None:
-        """Why a learner cannot take a restarted world's team to ``target`` exactly: it
-        was restored from a snapshot that does not hold all it carries (``snapshot_gap``)."""
-        for robot, p in sorted(self.progress.items()):
-            if p["trial"] >= 0 and p["tick"] < 0:   # restored from a snapshot
-                gap = snapshot_gap(self.world.params, self.world.algorithm, target[1])
-                if gap:
-                    return f"robot {robot} was restored from a snapshot, and {gap}"
-        return None
+        """Why a learner cannot take a restarted world's team to ``target`` exactly
+        (team/world_sim.py ``resume_gap``)."""
+        return resume_gap(self.world.params, self.world.algorithm, self.progress, target[1])
 
     def on_cmd(self, robot: int, data: bytes):
         self._record(P.robot_topic(robot, "cmd"), data)

@@ -38,7 +38,8 @@ from ..core.trials import trial_seeds
 from ..core.world import N_ACTIONS
 from . import batch_kernel as K
 from . import protocol as P
-from .learner import Snapshot, introduce, snapshot_gap
+from .learner import Snapshot, introduce, progress_of, snapshot_gap
+from .world_sim import episode_ticks, resume_gap, resume_point
 
 
 @dataclass
@@ -49,6 +50,34 @@ class BatchCommand:
 @dataclass
 class BatchDelta:
     rows: np.ndarray     # (K, DELTA_FIELDS) values; a row of NaN: no transition
+
+
+# A batched learner's progress (msg_docs/recovery.md): K rows of PROGRESS_FIELDS, one
+# per trial, every row with the learner's one identity; layout dim[0] ("trials", K, 4 K)
+PROGRESS_LAYOUT = [(",".join(P.PROGRESS_FIELDS), len(P.PROGRESS_FIELDS),
+                    len(P.PROGRESS_FIELDS))]
+
+
+def progress_layout(k: int) -> list:
+    """layout.dim of a batched learner's progress message (K rows)."""
+    return P.batched_layout(PROGRESS_LAYOUT, k)
+
+
+def pack_progress(rows) -> list:
+    """The data of a batched progress message: the K rows' fields, row-major."""
+    return [v for row in rows for v in P.pack(P.PROGRESS_FIELDS, row)]
+
+
+def unpack_progress(data, k: int) -> list:
+    """The K PROGRESS_FIELDS rows of a batched progress message; MessageError on a wrong
+    length, NaN, or rows that do not share one valid identity."""
+    n = len(P.PROGRESS_FIELDS)
+    rows = [P.unpack(P.PROGRESS_FIELDS, row, "progress")
+            for row in P.batch_rows(data, k, n, "progress")]
+    identity = rows[0]["identity"]
+    if not P.valid_identity(identity) or any(r["identity"] != identity for r in rows):
+        raise P.MessageError("progress: the rows do not share one valid identity")
+    return rows
 
 
 class _WorldRow:
@@ -86,6 +115,7 @@ class BatchWorldSim:
         n = spec.n_robots
         self.turn_taking = schedule.takes_turns(spec, params)
         self.k = trials
+        self.first_trial = first_trial
         self.tick = 0
         self.tick_ns = int(tick_ns)
         self.row_length = P.step_length(n)
@@ -209,6 +239,68 @@ class BatchWorldSim:
         self.tick = tick
         return targets, None
 
+    def resume(self, progress: list):
+        """A restarted batched world continues where its learners are (msg_docs/
+        recovery.md, "A batched world restarts"): ``progress`` holds each robot's K
+        PROGRESS_FIELDS rows (its latched ``progress``).  Each row by the rule of one
+        world (``world_sim.resume_point``, ``resume_gap``): world k goes back to the
+        start of the latest episode of its trial that every learner can return to; a
+        trial every learner reports finished stays finished; all at one fresh tick
+        (past anything the previous world can have published).  Returns None for a
+        fresh team (nobody reports an episode), else {row: its episode, None for a
+        finished one}.  ValueError (the reason) when a row cannot be resumed exactly;
+        nothing changes then."""
+        n_eps, ticks = self.wc.n_episodes, episode_ticks(self.params, self.spec.n_robots,
+                                                         self.turn_taking)
+        plan, tick, fresh = {}, self.tick, True
+        for k in range(self.k):
+            trial = self.first_trial + k
+            rows = [p[k] for p in progress]
+            if any(0 <= r["trial"] < trial for r in rows):
+                raise ValueError(f"a learner reports trial {min(r['trial'] for r in rows):.0f}"
+                                 f" in row {k}, which runs trial {trial}")
+            finished = [r["trial"] > trial or r["episode"] >= n_eps for r in rows]
+            if all(finished):
+                plan[k], fresh = None, False
+                continue
+            if any(finished):
+                raise ValueError(
+                    f"trial {trial} is finished for robot(s) "
+                    f"{[i for i, f in enumerate(finished) if f]} and not for robot(s) "
+                    f"{[i for i, f in enumerate(finished) if not f]}: they cannot replay it "
+                    "together")
+            try:
+                point = resume_point(rows, ticks)
+            except ValueError as e:
+                raise ValueError(f"trial {trial}: {e}") from None
+            if point is None:           # nobody started this trial: its first episode
+                plan[k] = 0
+                continue
+            fresh = False
+            gap = resume_gap(self.params, self.algorithm, dict(enumerate(rows)), point[1])
+            if gap:
+                raise ValueError(f"cannot resume trial {trial} at episode {point[1]} "
+                                 f"exactly: {gap}")
+            plan[k], tick = point[1], max(tick, point[2])
+        if fresh:
+            return None
+        for k, episode in plan.items():
+            if episode is None:
+                self.finish_row(k, tick)
+            else:
+                self.rewind_row(k, episode, tick)
+        self.tick = tick
+        return plan
+
+    def finish_row(self, k: int, tick: int) -> None:
+        """World k past its trial's last episode (done), its record stamped ``tick``."""
+        ints = self.w.ints[k]
+        if not ints[K.W_DONE]:
+            ints[K.W_TRIAL] += 1        # as the kernel's boundary after the last episode
+        ints[K.W_DONE], ints[K.W_OVER] = 1, 0
+        ints[K.W_TICK] = ints[K.W_START_TICK] = tick
+        self.w.submitted[k] = False
+
     def _summary(self, k) -> dict:
         """The episode row k just ended (WorldSim._move's summary)."""
         ints, n = self.w.ints[k], self.spec.n_robots
@@ -297,6 +389,12 @@ class BatchLearnerCore:
         self._current = None         # the record in progress
         self._done = None
         self.dropped = DropCounts(self.rows.dropped)
+        # progress (msg_docs/recovery.md): recomputed after a record in which it can have
+        # changed (the first, one after a row's episode end, a rewind, a restore)
+        self._progress_due = True
+        self._rewinds = 0
+        self._progress = self.progress()
+        self.progress_changed = True
         # the bundles as plain tuples, as the compiled entry points take them (the arrays
         # are updated in place, so these stay valid)
         self._cfg_t, self._c_t, self._rows_t = tuple(self.cfg), tuple(self.c), tuple(self.rows)
@@ -342,6 +440,8 @@ class BatchLearnerCore:
         self.rows.keys[k] = self.rows.next_keys[k] = rng.stream_key(np.uint64(seed),
                                                                     np.uint64(self.robot_id))
         self._key_trial[k] = trial
+        self._progress_due = True
+        self._update_progress()
         return True
 
     def on_step(self, data):
@@ -354,6 +454,9 @@ class BatchLearnerCore:
         rec = rec.reshape(self.k, self.row_length)
         present = np.zeros(self.k, dtype=np.bool_)
         K.accept_steps(self._cfg_t, self._rows_t, rec, present)
+        rewinds = int(self.rows.ints[:, K.REWINDS].sum())
+        if rewinds != self._rewinds:        # a row went back to an episode start
+            self._rewinds, self._progress_due = rewinds, True
         if present.any():
             self._records.append((rec, present))
 
@@ -399,11 +502,50 @@ class BatchLearnerCore:
                 return out      # a row waits for a peer's delta
             if acts:
                 out.append(BatchCommand(rows.cmd.copy()))
+            if self._progress_due:
+                self._update_progress()
             if rows.snapshot.any():
                 for k in np.flatnonzero(rows.snapshot):
                     out.append(Snapshot(self._snapshot_header(k), rows.q[k].copy()))
+                self._progress_due = True    # the next record starts an episode, or ends
             self._current = None
             self._done = None
+
+    def progress(self) -> list:
+        """Each row's PROGRESS_FIELDS, by the K = 1 rule (``progress_of``): the newest
+        episode start the row kept and its tick, or the episode after a restored
+        snapshot (tick -1), or -1s; a finished row reports its trial and episode
+        ``n_episodes`` (one past the last: the trial is over)."""
+        ints, n_eps = self.rows.ints, self.cfg.n_episodes
+        out = []
+        for k in range(self.k):
+            row = ints[k]
+            if row[K.STAGE] == K.DONE:
+                out.append({"identity": self.identity, "trial": k, "episode": n_eps,
+                            "tick": -1})
+                continue
+            starts = [tuple(int(v) for v in row[b + K.ST_TRIAL:b + K.ST_TICK + 1])
+                      for b in (K.START0, K.START0 + 5) if row[b + K.ST_VALID]]
+            start = max(starts) if starts else None
+            start = None if start is None else (start[0], start[1], start[3])
+            memory = None if K.NONE in (row[K.TRIAL], row[K.EPISODE]) \
+                else (int(row[K.TRIAL]), int(row[K.EPISODE]))
+            out.append(progress_of(self.identity, start, memory, n_eps))
+        return out
+
+    def _update_progress(self):
+        self._progress_due = False
+        progress = self.progress()
+        if progress != self._progress:
+            self._progress, self.progress_changed = progress, True
+
+    def take_progress(self):
+        """The rows' progress (a list of K PROGRESS_FIELDS dicts) when it changed since
+        last taken, else None: what a batched learner publishes on ``progress``."""
+        if not self.progress_changed:
+            return None
+        self.progress_changed = False
+        return self._progress
 
     def _snapshot_header(self, k) -> dict:
         ints = self.rows.ints[k]
@@ -452,6 +594,10 @@ class BatchLoopback:
 
     def run(self):
         self.publish_record(self.world.record())
+        return self.drain()
+
+    def drain(self):
+        """Deliver until nothing is in flight; returns what ``run`` returns."""
         while self.queue:
             item = self._take()
             deliveries = [item] + (list(self.tamper(*item) or []) if self.tamper else [])

@@ -127,6 +127,30 @@ def snapshot_gap(params: ModelParams, algorithm: str, episode: int) -> str | Non
     return None
 
 
+def progress_of(identity, start, memory, n_episodes: int) -> dict:
+    """PROGRESS_FIELDS of a learner, or of one row of a batched learner (one rule,
+    msg_docs/recovery.md): ``start`` = (trial, episode, tick) of the newest episode start
+    it kept, or None; ``memory`` = the (trial, episode) its memory is at when it kept no
+    start (restored from a snapshot: the episode that ended), or None.  It reports the
+    newest episode it can return to: a kept start with its tick; the episode after a
+    snapshot, tick -1; else -1, -1, -1."""
+    if start is not None:
+        trial, episode, tick = start
+    elif memory is not None:
+        trial, episode = episode_after(*memory, n_episodes)
+        tick = -1
+    else:
+        trial = episode = tick = -1
+    return {"identity": identity, "trial": trial, "episode": episode, "tick": tick}
+
+
+def episode_after(trial: int, episode: int, n_episodes: int):
+    """The (trial, episode) a learner plays after ``episode`` of ``trial``."""
+    if episode + 1 < n_episodes:
+        return trial, episode + 1
+    return trial + 1, 0
+
+
 class LearnerCore:
     def __init__(self, params: ModelParams, algorithm: str, robot_id: int, base_seed: int = 0,
                  identity: int | None = None):
@@ -291,19 +315,13 @@ class LearnerCore:
 
     def progress(self) -> dict:
         """PROGRESS_FIELDS: the newest episode whose start I can return to (-1: none)."""
-        if self._starts:
-            key = max(self._starts)
-            return {"identity": self.identity, "trial": key[0], "episode": key[1],
-                    "tick": self._starts[key][1]}
-        if self.trial is not None and self.episode is not None:   # restored from a snapshot
-            nxt = self._episode_after(self.trial, self.episode)
-            return {"identity": self.identity, "trial": nxt[0], "episode": nxt[1], "tick": -1}
-        return {"identity": self.identity, "trial": -1, "episode": -1, "tick": -1}
+        key = max(self._starts) if self._starts else None
+        return progress_of(self.identity, None if key is None else (*key, self._starts[key][1]),
+                           None if self.trial is None or self.episode is None
+                           else (self.trial, self.episode), schedule.n_episodes(self.params))
 
     def _episode_after(self, trial, episode):
-        if episode + 1 < schedule.n_episodes(self.params):
-            return trial, episode + 1
-        return trial + 1, 0
+        return episode_after(trial, episode, schedule.n_episodes(self.params))
 
     def _save_start(self, stamp, tick):
         key = (self.memory.trial, self.memory.episode)

@@ -26,6 +26,7 @@ from ..core.algorithms import get_spec
 from ..core.params import ModelParams, constants
 from ..core.trials import trial_seeds
 from . import protocol as P
+from .learner import snapshot_gap
 
 
 @dataclass
@@ -121,38 +122,10 @@ class WorldSim:
                                  if (e["trial"], e["episode"]) < (trial, episode)]
 
     def resume_point(self, progress: list):
-        """Where a (re)started world continues, from every learner's progress record:
-        None for a fresh team, else (trial, episode, tick); ValueError (the reason) when
-        no episode start is one every learner can return to.
-
-        A learner that reports an episode from its memory can return to that episode's
-        start and the previous one's (it keeps both); one restored from a snapshot
-        (tick -1) only to the reported one; a new learner (trial -1) only to a trial's
-        first episode.  The latest start they all can return to; a tick past anything
-        the previous world can have published to them, so no learner takes it as stale.
-        """
-        known = [p for p in progress if p["trial"] >= 0]
-        if not known:
-            return None
-        common = None
-        for p in known:
-            t, e = int(p["trial"]), int(p["episode"])
-            starts = {(t, e)} if p["tick"] < 0 or e == 0 else {(t, e), (t, e - 1)}
-            common = starts if common is None else common & starts
-        fresh = len(known) < len(progress)
-        if fresh:
-            common = {c for c in common if c[1] == 0}
-        if not common:
-            reached = ", ".join(f"trial {int(p['trial'])} episode {int(p['episode'])}"
-                                + (" (from a snapshot)" if p["tick"] < 0 else "")
-                                for p in known)
-            raise ValueError(f"the learners can return to no common episode start (they "
-                             f"report {reached}" + ("; a new learner, without a checkpoint "
-                                                    "of this run, can start a trial only"
-                                                    if fresh else "") + ")")
-        trial, episode = max(common)
-        last = max(int(p["tick"]) for p in known)
-        return trial, episode, max(last, 0) + 2 * (self.params.max_iterations + 1) + 1
+        """Where a (re)started world continues, from every learner's progress record
+        (:func:`resume_point`, the rule for one world)."""
+        return resume_point(progress, episode_ticks(self.params, self.spec.n_robots,
+                                                    self.turn_taking))
 
     @property
     def phase(self) -> int:
@@ -301,3 +274,60 @@ class WorldSim:
         else:
             self.done = True
             self.over = False
+
+
+# --- a restarted world resumes (msg_docs/recovery.md): one rule for a world, used by
+# WorldSim (K = 1) and by each row of BatchWorldSim (team/batch.py) ---------------------
+def episode_ticks(params: ModelParams, n_robots: int, turn_taking: bool) -> int:
+    """The most ticks an episode takes: its moves (``schedule.move_cap``) and the tick
+    that crosses its boundary."""
+    c = constants(params)
+    return schedule.move_cap(c.max_iterations, turn_taking, n_robots, c.round_unit) + 1
+
+
+def resume_point(progress: list, ticks_per_episode: int):
+    """Where a (re)started world continues, from every learner's progress record
+    (PROGRESS_FIELDS) for it: None for a fresh team, else (trial, episode, tick);
+    ValueError (the reason) when no episode start is one every learner can return to.
+
+    A learner that reports an episode from its memory can return to that episode's
+    start and the previous one's (it keeps both); one restored from a snapshot
+    (tick -1) only to the reported one; a new learner (trial -1) only to a trial's
+    first episode.  The latest start they all can return to; a tick past anything the
+    previous world can have published to them (two episodes past the newest reported
+    start), so no learner takes it as stale.
+    """
+    known = [p for p in progress if p["trial"] >= 0]
+    if not known:
+        return None
+    common = None
+    for p in known:
+        t, e = int(p["trial"]), int(p["episode"])
+        starts = {(t, e)} if p["tick"] < 0 or e == 0 else {(t, e), (t, e - 1)}
+        common = starts if common is None else common & starts
+    fresh = len(known) < len(progress)
+    if fresh:
+        common = {c for c in common if c[1] == 0}
+    if not common:
+        reached = ", ".join(f"trial {int(p['trial'])} episode {int(p['episode'])}"
+                            + (" (from a snapshot)" if p["tick"] < 0 else "")
+                            for p in known)
+        raise ValueError(f"the learners can return to no common episode start (they "
+                         f"report {reached}" + ("; a new learner, without a checkpoint "
+                                                "of this run, can start a trial only"
+                                                if fresh else "") + ")")
+    trial, episode = max(common)
+    last = max(int(p["tick"]) for p in known)
+    return trial, episode, max(last, 0) + 2 * ticks_per_episode + 1
+
+
+def resume_gap(params: ModelParams, algorithm: str, progress: dict, episode: int):
+    """Why the learners (robot -> progress record) cannot take a restarted world to
+    ``episode`` exactly: one was restored from a snapshot that does not hold all it
+    carries (``snapshot_gap``); None when they can."""
+    for robot, p in sorted(progress.items()):
+        if p["trial"] >= 0 and p["tick"] < 0:   # restored from a snapshot
+            gap = snapshot_gap(params, algorithm, episode)
+            if gap:
+                return f"robot {robot} was restored from a snapshot, and {gap}"
+    return None
