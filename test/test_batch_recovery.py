@@ -366,20 +366,58 @@ def test_batched_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_a_restarted_batched_world_stops_within_give_up_after(tmp_path, ros_env):
-    """Not built: a batched world's resume.  A batched world SIGKILLed and started again
-    with the same command starts at tick 0, whose records the learners drop as stale;
-    it does not hang: it gives up after give_up_after with the one line (exit 1), and
-    the learners, their world gone, after world_timeout."""
-    team, log = _team_past_its_first_episode(tmp_path, ros_env, {})
-    try:
-        team.procs[-1].kill()
-        team.procs[-1].wait(timeout=10)
-        team.restart(len(team.procs) - 1)
-        code = team.procs[-1].wait(timeout=90)
-        learners = [team.procs[k].wait(timeout=90) for k in range(3)]
-    finally:
-        team.close()
-    assert code == 1 and learners == [1, 1, 1]
-    lines = [ln for ln in log.read_text().splitlines() if "giving up" in ln]
-    assert len(lines) == 1 and "give_up_after" in lines[0], lines
+def test_batched_world_killed_and_restarted_resumes_exactly_into_one_bag(tmp_path):
+    """SIGKILL of a recording batched world (K = 2, cooperative, separate processes)
+    mid-run; the same command starts it again (by hand): it resumes every world at the
+    start of its own episode from the learners' progress, the learners rewind their
+    rows, every trial's episodes and final tables equal train's, and its bag stays one
+    bag (a second storage file) that rosbags and load_bag read whole, each replayed
+    episode superseded by its last version."""
+    import os
+
+    import yaml
+    from rosbags.rosbag2 import Reader
+
+    from boxpush_ros.analysis.bagdata import load_bag
+    from boxpush_ros.core.trials import run_comparison
+    from boxpush_ros.nodes.launch import run_team_processes
+    from test_recovery import KillOnce
+    from test_ros_team import assert_matches_engine
+    import time
+
+    class KillMidEpisode(KillOnce):
+        """Once the first episodes are in, a moment later: inside the next ones."""
+        def __call__(self, team, monitor):
+            if len(monitor.episodes) >= self.after and self.killed_at is None:
+                self.first = getattr(self, "first", time.monotonic())
+                if time.monotonic() - self.first >= 0.3:
+                    super().__call__(team, monitor)
+    bag = tmp_path / "bag"
+    fault = KillMidEpisode(-1, after=2, restart=True)
+    run = run_team_processes(ROS_SHORT, "cooperative", trials=2, timeout=240, batch=True,
+                             log_dir=str(tmp_path), fault=fault,
+                             world_extra={"record": str(bag), "record_metadata": "{}"})
+    assert fault.killed_at is not None, "the run ended before the fault"
+    assert_matches_engine(run, ROS_SHORT, "cooperative", 2)
+    log = (tmp_path / "batch_world_sim_3.log").read_text()
+    assert log.count("all learners ready: starting") == 1
+    assert "the learners are at (trial:episode)" in log and "resuming there" in log
+    assert sorted(os.listdir(bag)) == ["bag_0.mcap", "bag_1.mcap", "metadata.yaml"]
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["relative_file_paths"] == ["bag_0.mcap", "bag_1.mcap"]
+    with Reader(bag) as r:      # rosbags reads both files, every message
+        assert sum(1 for _ in r.messages()) == r.message_count == meta["message_count"] > 0
+    data = load_bag(str(bag))
+    ref = run_comparison(ROS_SHORT, ["cooperative"], 2, 0)
+    order = np.lexsort((data.table["episode"], data.table["trial"]))
+    for f in ("iterations", "return", "reached_goal", "collisions"):
+        assert np.array_equal(np.asarray(data.table[f])[order], ref.episodes[f].ravel()), f
+    for (robot, trial), table in data.trial_q_tables.items():
+        assert np.array_equal(table, ref.q_tables[trial, robot])
+    assert sorted(data.trial_q_tables) == [(i, t) for i in range(3) for t in range(2)]
+    # the abandoned attempt's step records are in the bag too; each path is the last
+    # attempt's alone (its first record to its episode_over)
+    n_eps = ref.episodes["iterations"].shape[1]
+    assert sorted(data.paths) == [(t, e) for t in range(2) for e in range(n_eps)]
+    for (t, e), path in data.paths.items():     # cooperative: one move per iteration
+        assert len(path) == ref.episodes["iterations"][t, e] + 1, (t, e)

@@ -52,8 +52,7 @@ def build_parser() -> Parser:
                    help="times each team process (world_sim, a learner) that dies is started "
                         "again, like launch's respawn; the team replays the episode it was in "
                         f"(default: {DEFAULT_RESPAWN}; 0 = a death ends the run). In a "
-                        "trial-batched team only the learners are respawned (each world "
-                        "replays its own episode); a batched world's death ends the run")
+                        "trial-batched team each world replays its own episode")
     p.add_argument("--record", action="store_true",
                    help="record each algorithm's run to its own bag, OUT/bags/<algorithm> "
                         "(a batched team: one bag with every trial)")
@@ -121,7 +120,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     received (progress from the episode topic, not from log lines).  ``domain``: the ROS
     domain of every team (default: a free one leased per team); each team's domain is
     printed on stderr in any case, so a user can watch the live run.  ``batch``: each
-    team runs its ``trials`` together (K = trials per tick; only learners respawned), its bag keeping
+    team runs its ``trials`` together (K = trials per tick), its bag keeping
     the snapshots ``record_tables`` says.
 
     When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the

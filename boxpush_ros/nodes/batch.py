@@ -159,6 +159,7 @@ class BatchWorldSimNode(Node):
                                                    restore_qos(cfg.trials))
                              for i in range(self.n_robots)]
         self.bag = None
+        self.unflushed = False      # episode summaries recorded since the last flush
         if cfg.record:
             self._open_bag()
         self.timer = self.create_timer(0.05, self.on_timer)
@@ -327,6 +328,12 @@ class BatchWorldSimNode(Node):
         self.last_publish = time.monotonic()
 
     def publish_record(self, data):
+        if self.unflushed:
+            # the ended episodes on disk before any learner can start the next one: a
+            # killed world loses no completed episode, and a restarted one resumes each
+            # world at an episode start its learners kept (recovery.md)
+            self.bag.flush()
+            self.unflushed = False
         data = self.step_encoder.encode(data)
         self.last_record = data
         self.step_pub.publish(data)
@@ -345,6 +352,7 @@ class BatchWorldSimNode(Node):
         data = serialize_message(msg)
         self.episode_pub.publish(data)
         self._record(P.EPISODE_TOPIC, data)
+        self.unflushed = True
 
     def publish_scene(self, k):
         pass
@@ -378,6 +386,8 @@ class BatchWorldSimNode(Node):
             self._record(P.robot_topic(robot, "q_table"), data)
         if final:
             self.finals_recorded[robot].add(int(header["trial"]))
+            if self.cfg.record_tables != "none":
+                self.bag.flush()        # a trial's result on disk (a killed world keeps it)
 
     def _finish_recording(self):
         """Exit once every trial's final snapshot is in (or after 5 s)."""

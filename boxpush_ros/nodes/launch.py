@@ -413,8 +413,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     run together, K = ``trials`` per tick (nodes/batch.py: batch_learner, batch_world_sim).
     ``respawn``: like launch's ``respawn``, a team process (world_sim, a learner) that
     dies (non-zero exit or signal) is started again with the same command, up to that
-    many times each; the team then recovers (msg_docs/recovery.md; ``batch``: the
-    learners only).
+    many times each; the team then recovers (msg_docs/recovery.md), batched or not.
     ``fault(team, monitor)`` is called while the run goes (tests inject faults with it).
     ``cancel``: a ``threading.Event``; once it is set the team is stopped and
     :class:`TeamCancelled` raised (another team of the same experiment failed, or the
@@ -471,10 +470,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             phases["spawned"] = time.time()
             startup_mark("launcher: team spawned")
             last = len(commands) - 1       # world_sim
+            # respawned when they die: a restarted world resumes, a learner rejoins
             team_members = set(range(spec.n_robots)) | {last}
-            # a batched world does not resume after a restart (msg_docs/recovery.md):
-            # only its learners are respawned
-            respawnable = set(range(spec.n_robots)) | (set() if batch else {last})
             while time.monotonic() - t0 < timeout:
                 # once every episode is in, the world's exit is near: look more often
                 ex.spin_once(timeout_sec=0.02 if len(monitor.episodes) >= expected else 0.1)
@@ -488,7 +485,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                     code = p.poll()
                     if code in (None, 0) or not (extras_required or k in team_members):
                         continue
-                    if k in respawnable and team.restarts[k] < respawn:
+                    if k in team_members and team.restarts[k] < respawn:
                         print(f"{team.names[k]} exited with code {code}: respawning "
                               f"({team.restarts[k] + 1} of {respawn})", file=sys.stderr,
                               flush=True)
