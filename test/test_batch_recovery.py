@@ -297,6 +297,40 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
         (tmp_path / "headless" / "episodes.csv").read_bytes()
 
 
+@pytest.mark.ros
+@pytest.mark.slow
+def test_experiment_respawns_a_killed_batched_world_and_equals_train(tmp_path, ros_env):
+    """``experiment --trials 2`` (batched by default, respawn by default): its world is
+    SIGKILLed from outside inside the second episodes; it is respawned with the same
+    command, resumes every world at its episode, and episodes.csv is byte-identical to
+    train's."""
+    import json
+    import subprocess
+    import sys
+
+    from test_recovery import kill_child_once_logged
+    base = ["--algorithm", "cooperative", "--trials", "2", "--episodes", "3",
+            "--max-iterations", "250", "--quiet"]
+    out = tmp_path / "ros"
+    p = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", *base,
+                          "--out", str(out)],
+                         env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "logs" / "cooperative" / "batch_world_sim_3.log"
+    err = kill_child_once_logged(p, log, "episode 0:", "batch_world_sim", settle=0.3)
+    assert p.returncode == 0, err[-2000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "ok" and run["trials_per_tick"] == 2
+    assert run["restarts"] == {"cooperative": {"batch_world_sim_3": 1}}, run["restarts"]
+    assert "resuming there" in log.read_text()
+    tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--out",
+                         str(tmp_path / "headless")], env=ros_env, capture_output=True,
+                        text=True, timeout=300)
+    assert tr.returncode == 0, tr.stderr[-2000:]
+    assert (out / "episodes.csv").read_bytes() == \
+        (tmp_path / "headless" / "episodes.csv").read_bytes()
+
+
 def _team_past_its_first_episode(tmp_path, ros_env, world_extra):
     """A batched cooperative team (K = 2) as separate processes, short timeouts
     (give_up_after 8 s, world_timeout 20 s), once the world logged its first episode end.
