@@ -16,15 +16,18 @@ Scope (msg_docs/step_protocol.md section 11): dropped-message counts on /boxpush
 and ``record:=`` (one bag: the batched records, the summaries, the per-trial snapshots,
 the batched deltas and commands) as the K = 1 nodes; a learner restarted with the same
 command gets its last snapshot of each trial back from the world and every world
-replays its own episode (msg_docs/recovery.md); liveness (``give_up_after``,
-``world_timeout``).  No tool topics (/clock, box pose, /tf, scans, scene), no
-checkpoint files, no resume of a restarted world.  The start handshake is the K = 1 nodes' (nodes/handshake.py).
+replays its own episode; a world restarted with the same command resumes each world at
+its own current episode from the learners' progress rows, its bag continued in a second
+storage file (msg_docs/recovery.md); liveness (``give_up_after``, ``world_timeout``).
+No tool topics (/clock, box pose, /tf, scans, scene), no checkpoint files.  The start
+handshake is the K = 1 nodes' (nodes/handshake.py).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from rclpy.duration import Duration
@@ -469,6 +472,8 @@ class BatchLearnerNode(Node):
                                                         cfg.trials * len(P.PROGRESS_FIELDS))
         self.publish_progress()
         self.known_peers = set()
+        self.last_step = None       # the last step record's bytes (a repeat: re-send)
+        self.recent = deque(maxlen=2 * spec.n_robots + 2)   # (publisher, bytes) sent last
         n_cmd, n_delta = len(P.BATCH_COMMAND_FIELDS), len(P.DELTA_FIELDS)
         self.cmd_encoder = cdr.Float64ArrayEncoder(
             P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * n_cmd)
@@ -506,6 +511,10 @@ class BatchLearnerNode(Node):
         self.core.set_peer_identity(robot, identity)
         self.known_peers.add(robot)
 
+    def _send(self, pub, data: bytes):
+        pub.publish(data)
+        self.recent.append((pub, data))
+
     def publish_progress(self):
         progress = self.core.take_progress()
         if progress is not None:
@@ -530,6 +539,13 @@ class BatchLearnerNode(Node):
         values = cdr.float64_array_view(data)
         if values is not None:
             self.core.on_step(values)
+        if data == self.last_step:
+            # the waiting world re-sent its last record: what it or a peer waits for may
+            # be lost (msg_docs/recovery.md, "Stalls"): my recent commands and deltas
+            # again (receivers drop what they have: stale, duplicate)
+            for pub, msg in self.recent:
+                pub.publish(msg)
+        self.last_step = data
         self.pump()
 
     def on_restore(self, data: bytes):
@@ -557,9 +573,9 @@ class BatchLearnerNode(Node):
     def pump(self):
         for out in self.core.poll():
             if isinstance(out, BatchCommand):
-                self.cmd_pub.publish(self.cmd_encoder.encode(out.rows))   # (K, 4) array
+                self._send(self.cmd_pub, self.cmd_encoder.encode(out.rows))   # (K, 4) array
             elif isinstance(out, BatchDelta):
-                self.delta_pub.publish(self.delta_encoder.encode(out.rows))
+                self._send(self.delta_pub, self.delta_encoder.encode(out.rows))
             elif isinstance(out, Snapshot):   # raw: rclpy's data setter checks each value
                 self.table_pub.publish(self.snapshot_encoder.encode(
                     P.pack_snapshot(out.tables, out.header)))

@@ -516,21 +516,19 @@ class BatchLearnerCore:
         episode start the row kept and its tick, or the episode after a restored
         snapshot (tick -1), or -1s; a finished row reports its trial and episode
         ``n_episodes`` (one past the last: the trial is over)."""
-        ints, n_eps = self.rows.ints, self.cfg.n_episodes
+        n_eps = self.cfg.n_episodes
         out = []
-        for k in range(self.k):
-            row = ints[k]
+        for k, row in enumerate(self.rows.ints.tolist()):     # plain ints: ~10x faster
             if row[K.STAGE] == K.DONE:
                 out.append({"identity": self.identity, "trial": k, "episode": n_eps,
                             "tick": -1})
                 continue
-            starts = [tuple(int(v) for v in row[b + K.ST_TRIAL:b + K.ST_TICK + 1])
+            starts = [(row[b + K.ST_TRIAL], row[b + K.ST_EPISODE], row[b + K.ST_TICK])
                       for b in (K.START0, K.START0 + 5) if row[b + K.ST_VALID]]
-            start = max(starts) if starts else None
-            start = None if start is None else (start[0], start[1], start[3])
             memory = None if K.NONE in (row[K.TRIAL], row[K.EPISODE]) \
-                else (int(row[K.TRIAL]), int(row[K.EPISODE]))
-            out.append(progress_of(self.identity, start, memory, n_eps))
+                else (row[K.TRIAL], row[K.EPISODE])
+            out.append(progress_of(self.identity, max(starts) if starts else None, memory,
+                                   n_eps))
         return out
 
     def _update_progress(self):
