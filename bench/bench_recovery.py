@@ -13,8 +13,9 @@
   workload: cooperative, 20 episodes of at most 500 moves) alternately from a checkout
   of COMMIT (``git archive`` into a temporary directory, first on PYTHONPATH) and from
   this tree; the median of the per-pair ratios (this / baseline).
-* ``--batch K``: the same on a trial-batched team (K trials per tick): the learner case
-  only (a batched world is not respawned), and the fault-free rate of a batched team.
+* ``--batch K``: the same on a trial-batched team (K trials per tick; the respawned world
+  resumes each of its K worlds at its own episode), and the fault-free rate of a batched
+  team.
 """
 
 from __future__ import annotations
@@ -92,7 +93,7 @@ def main():
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--max-iterations", type=int, default=500)
     ap.add_argument("--batch", type=int, default=0, metavar="K",
-                    help="a trial-batched team of K trials per tick (learner case only)")
+                    help="a trial-batched team of K trials per tick")
     ap.add_argument("--baseline", help="commit to compare the fault-free rate with")
     ap.add_argument("--rate-only", action="store_true",
                     help="only the fault-free rate against --baseline (no recovery runs)")
@@ -112,7 +113,7 @@ def recovery_costs(repeat, batch=0):
     team = f"K = {batch} trials per tick, " if batch else ""
     print(f"fault-free run (cooperative, {team}4 episodes of at most 250 moves): wall time "
           f"{clean:.1f} s (median of {repeat})")
-    cases = (("learner 1", 1, "restarted"),) + (() if batch else (("world_sim", -1, "resuming"),))
+    cases = (("learner 1", 1, "restarted"), ("world_sim", -1, "resuming"))
     for name, which, needle in cases:
         costs = [recovery_time(which, 3, 250, needle, batch) for _ in range(repeat)]
         secs = [c[0] for c in costs]

@@ -304,7 +304,7 @@ class BatchWorldSimNode(Node):
         stalled = time.monotonic() - self.last_progress
         if stalled >= self.cfg.give_up_after:
             missing = self.world.missing() if self.started else \
-                sorted(set(range(self.n_robots)) - self.ready_robots)
+                sorted(set(range(self.n_robots)) - (self.ready_robots & set(self.progress)))
             self.stop(f"no progress for {stalled:.0f} s (give_up_after), waiting for "
                       f"robot(s) {missing}")
         elif not self.started:
