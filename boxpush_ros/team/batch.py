@@ -256,9 +256,10 @@ class BatchWorldSim:
         for k in range(self.k):
             trial = self.first_trial + k
             rows = [p[k] for p in progress]
-            if any(0 <= r["trial"] < trial for r in rows):
-                raise ValueError(f"a learner reports trial {min(r['trial'] for r in rows):.0f}"
-                                 f" in row {k}, which runs trial {trial}")
+            wrong = [r["trial"] for r in rows if 0 <= r["trial"] < trial]
+            if wrong:
+                raise ValueError(f"a learner reports trial {wrong[0]:.0f} in row {k}, which "
+                                 f"runs trial {trial}")
             finished = [r["trial"] > trial or r["episode"] >= n_eps for r in rows]
             if all(finished):
                 plan[k], fresh = None, False
