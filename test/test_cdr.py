@@ -194,3 +194,30 @@ def test_snapshot_and_array_encoding_equal_rclpys():
     assert flat.encode(rows) == flat.encode(rows.ravel().tolist())
     with pytest.raises(ValueError):
         flat.encode(np.zeros(5))
+
+
+@pytest.mark.parametrize("dims,count", [
+    (P.batched_layout(P.step_layout(3), 4), 4 * P.step_length(3)),
+    (P.batched_layout(P.DELTA_LAYOUT, 5), 5 * len(P.DELTA_FIELDS)),
+    ([("a", 1, 1)], 1),
+])
+def test_encoder_view_reads_what_the_walk_reads(dims, count):
+    """Encoder.view (the batched nodes' reader) gives float64_array_view's values for
+    its own records, for rclpy's serialization of the same message (other padding
+    bytes), and for records of another layout or length, without their walk or with
+    it; what does not parse is None."""
+    import numpy as np
+
+    enc = cdr.Float64ArrayEncoder(dims, count)
+    values = [k * 0.25 - 1.0 for k in range(count)]
+    for buf in (enc.encode(values), serialize_message(_array(dims, values)),
+                bytearray(enc.encode(values))):
+        got = enc.view(bytes(buf) if isinstance(buf, bytearray) else buf)
+        assert got.dtype == np.float64 and not got.flags.writeable
+        assert got.tolist() == values
+    other = cdr.Float64ArrayEncoder([("other", count + 1, count + 1)], count + 1)
+    longer = other.encode(values + [7.0])
+    assert enc.view(longer).tolist() == values + [7.0]          # another layout: walked
+    assert enc.view(enc.encode(values)[:-1]) is None            # truncated
+    assert enc.view(enc.encode(values) + b"\0" * 8) is None     # trailing bytes
+    assert enc.view(b"") is None

@@ -30,10 +30,10 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rclpy.serialization import serialize_message
 from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray, Header
 
@@ -145,6 +145,15 @@ class BatchWorldSimNode(Node):
         self.step_encoder = cdr.Float64ArrayEncoder(self.world.layout,
                                                     cfg.trials * self.world.row_length)
         self.n_cmd = len(P.BATCH_COMMAND_FIELDS)
+        # the learners' command records, read without a layout walk (cdr view)
+        self.cmd_reader = cdr.Float64ArrayEncoder(
+            P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * self.n_cmd)
+        # episode summaries as raw bytes (an rclpy message and its data setter's checks
+        # cost ~1 ms a summary); their log line at most once a second
+        self.episode_encoder = cdr.Float64ArrayEncoder(
+            [(",".join(P.EPISODE_FIELDS), len(P.EPISODE_FIELDS), len(P.EPISODE_FIELDS))],
+            len(P.EPISODE_FIELDS))
+        self.next_episode_log = 0.0
         for i in range(self.n_robots):
             self.create_subscription(Float64MultiArray, P.robot_topic(i, CMD_LEAF),
                                      lambda data, i=i: self.on_cmd(i, data), qos.STEP_READER_QOS,
@@ -262,24 +271,27 @@ class BatchWorldSimNode(Node):
             self.rejoining = True
         self.publish_record(self.world.record())
 
-    def _count(self, what):
-        self.dropped[what] = self.dropped.get(what, 0) + 1
+    def _count(self, what, n=1):
+        self.dropped[what] = self.dropped.get(what, 0) + n
 
     def on_cmd(self, robot, data: bytes):
         self._record(P.robot_topic(robot, CMD_LEAF), data)
-        values = cdr.float64_array_view(data)
+        values = self.cmd_reader.view(data)
         if values is None or not self.started or self.world.done:
             self._count("malformed" if values is None else "stale")
             return
         if values.size != self.world.k * self.n_cmd:
             self._count("malformed")
             return
-        for status in self.world.submit(robot, values.reshape(self.world.k, self.n_cmd)):
-            if status == "ok":
-                self.rejoining = False
-                self.last_progress = time.monotonic()
-            elif status != "idle":
-                self._count(status)
+        counts = self.world.submit_counts(robot, values.reshape(self.world.k, self.n_cmd))
+        if counts is None:
+            self._count("malformed")
+            return
+        if counts[K.SUB_OK]:
+            self.rejoining = False
+            self.last_progress = time.monotonic()
+        for code in np.flatnonzero(counts[K.SUB_IDLE + 1:]) + K.SUB_IDLE + 1:
+            self._count(K.SUBMIT_STATUS[code], int(counts[code]))
         if self.world.ready():
             self.world.step(self)
             if self.world.done:
@@ -344,18 +356,18 @@ class BatchWorldSimNode(Node):
         self.last_publish = time.monotonic()
 
     def publish_episode(self, summary):
-        msg = labelled_array(",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary))
-        self.get_logger().info(
-            f"trial {summary['trial']} episode {summary['episode']}: {summary['iterations']} "
-            f"iterations, goal {'reached' if summary['reached_goal'] else 'not reached'}",
-            throttle_duration_sec=1.0)
-        if self.bag is None:
-            self.episode_pub.publish(msg)
-            return
-        data = serialize_message(msg)
+        now = time.monotonic()
+        if now >= self.next_episode_log:    # as rclpy's throttle_duration_sec=1.0
+            self.next_episode_log = now + 1.0
+            self.get_logger().info(
+                f"trial {summary['trial']} episode {summary['episode']}: "
+                f"{summary['iterations']} iterations, goal "
+                f"{'reached' if summary['reached_goal'] else 'not reached'}")
+        data = self.episode_encoder.encode(P.pack(P.EPISODE_FIELDS, summary))
         self.episode_pub.publish(data)
-        self._record(P.EPISODE_TOPIC, data)
-        self.unflushed = True
+        if self.bag is not None:
+            self._record(P.EPISODE_TOPIC, data)
+            self.unflushed = True
 
     def publish_scene(self, k):
         pass
@@ -482,6 +494,10 @@ class BatchLearnerNode(Node):
         self.snapshot_encoder = cdr.Float64ArrayEncoder(
             P.snapshot_layout(1), len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS,
             data_offset=len(P.SNAPSHOT_HEADER))
+        # the world's batched step records, read without a layout walk (cdr view)
+        self.step_reader = cdr.Float64ArrayEncoder(
+            P.batched_layout(P.step_layout(spec.n_robots), cfg.trials),
+            cfg.trials * P.step_length(spec.n_robots))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.last_step_time = time.monotonic()
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
@@ -536,7 +552,7 @@ class BatchLearnerNode(Node):
 
     def on_step(self, data: bytes):
         self.last_step_time = time.monotonic()
-        values = cdr.float64_array_view(data)
+        values = self.step_reader.view(data)
         if values is not None:
             self.core.on_step(values)
         if data == self.last_step:
@@ -565,7 +581,7 @@ class BatchLearnerNode(Node):
         self.pump()
 
     def on_delta(self, robot, data: bytes):
-        values = cdr.float64_array_view(data)
+        values = self.delta_encoder.view(data)    # a peer's: the same layout as mine
         if values is not None:
             self.core.on_delta(robot, values)
         self.pump()

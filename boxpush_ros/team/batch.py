@@ -158,11 +158,20 @@ class BatchWorldSim:
     def submit(self, robot: int, rows) -> list:
         """Robot's batched command (K rows of BATCH_COMMAND_FIELDS): per row 'ok', 'idle'
         (no action in that row) or why world k dropped it."""
+        counts = self.submit_counts(robot, rows)
+        if counts is None:
+            return ["malformed"] * self.k
+        return [K.SUBMIT_STATUS[s] for s in self._status]
+
+    def submit_counts(self, robot: int, rows):
+        """As :meth:`submit`, the outcomes counted: an array indexed like
+        ``K.SUBMIT_STATUS`` (rows ok, idle, dropped per reason), or None when ``rows``
+        is not K command rows (the node's hot path: no per-row Python)."""
         rows = np.array(rows, dtype=np.float64)     # writable (as on_step's)
         if rows.shape != (self.k, len(P.BATCH_COMMAND_FIELDS)):
-            return ["malformed"] * self.k
+            return None
         K.world_submit(self._wc_t, self._w_t, int(robot), rows, self._status)
-        return [K.SUBMIT_STATUS[s] for s in self._status]
+        return np.bincount(self._status, minlength=len(K.SUBMIT_STATUS))
 
     def ready(self) -> bool:
         """Every world whose robots act this tick has all their actions."""
