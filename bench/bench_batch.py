@@ -1,23 +1,32 @@
 """Benchmark (not a test): trial-batched lockstep, K trials per tick, against K = 1.
 
-    .venv/bin/python bench/bench_batch.py [--trials 30] [--episodes 2] [--max-iterations 200] [--repeat 2]
+    .venv/bin/python bench/bench_batch.py [--trials 30] [--episodes 2] [--max-iterations 200]
+        [--repeat 2] [--algorithm cooperative[,separate,shared,single]] [--no-k1] [--cpu]
 
-Each repetition runs a cooperative team across processes (world + 3 learners, forked
-nodes) once with one trial (today's protocol) and once with K trials per tick
-(``batch=True``), right after each other, and prints box moves per second between the
-first and the last episode end (start-up excluded) and the whole run's wall time; then
-the raw-bytes echo (bench/echo.py --raw: one publisher, three responders, serialized
-bytes both ways) carrying the K = 30 team's payload per tick (a batched step record out,
-a batched command back), whose steps/s x K is the most moves/s this lockstep layout
-gives in Python.
+Each repetition runs, for each algorithm (in an order rotated by one each repetition),
+a team across processes (world + one learner per robot, forked nodes) once with one
+trial (today's protocol; not with ``--no-k1``) and once with K trials per tick
+(``batch=True``), and prints box moves per second between the first and the last episode
+end (start-up excluded) and the whole run's wall time; then the raw-bytes echo
+(bench/echo.py --raw: one publisher, three responders, serialized bytes both ways)
+carrying the K-trial cooperative team's payload per tick (a batched step record out, a
+batched command back), whose steps/s x K is the most moves/s this lockstep layout gives
+in Python.  The figures at the end are medians over the repetitions.
+
+``--cpu``: the team's processes are started as programs through bench/cpu_wrap.py
+(not forked), which adds each one's CPU seconds from its executor's creation to its exit
+(every thread): the run's CPU microseconds per box move, the figure the machine's load
+moves least.
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
 import os
 import statistics
 import sys
+import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -31,42 +40,93 @@ from boxpush_ros.team import protocol as P  # noqa: E402
 from bench_ros import echo_rate  # noqa: E402
 
 
+def team_run(params, algorithm, trials, batch, cpu):
+    """(moves/s once running, moves, wall s, CPU us per move or nan)."""
+    kw = {}
+    folder = None
+    if cpu:
+        folder = tempfile.TemporaryDirectory(prefix="bench_cpu_")
+        wrapper = os.path.join(ROOT, "bench", "cpu_wrap.py")
+        kw = dict(wrap=lambda k, c: [sys.executable, wrapper, *c],
+                  env=dict(os.environ, CPU_WRAP_OUT=os.path.join(folder.name, "cpu")))
+    t0 = time.monotonic()
+    run = run_team_processes(params, algorithm, trials=trials, timeout=3600, batch=batch, **kw)
+    wall = time.monotonic() - t0
+    moves = sum(int(e["iterations"]) for e in run.episodes)
+    per_move = float("nan")
+    if folder is not None:
+        spent = 0.0
+        for path in glob.glob(os.path.join(folder.name, "cpu.*")):
+            total, at_spin = (float(v) for v in open(path).read().split())
+            spent += total - at_spin
+        per_move = 1e6 * spent / max(moves, 1)
+        folder.cleanup()
+    return run.steady_rate, moves, wall, per_move
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--max-iterations", type=int, default=200)
-    ap.add_argument("--algorithm", default="cooperative")
+    ap.add_argument("--algorithm", default="cooperative", help="comma-separated")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--no-k1", action="store_true", help="only the K-trial teams")
+    ap.add_argument("--cpu", action="store_true", help="CPU us per box move (processes "
+                    "started through bench/cpu_wrap.py)")
     a = ap.parse_args()
+    algorithms = a.algorithm.split(",")
     if a.repeat < 1 or a.trials < 2:
         ap.error("--repeat must be >= 1 and --trials >= 2")
+    for alg in algorithms:
+        get_spec(alg)
     params = ModelParams().with_overrides({"episodes": str(a.episodes),
                                            "max_iterations": str(a.max_iterations)})
-    print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; {a.algorithm}, "
-          f"{a.episodes} episodes (+ evaluation) x <= {a.max_iterations} iterations")
-    ratios = []
-    for k in range(a.repeat):
-        rates = {}
-        for trials, batch in ((1, False), (a.trials, True)):
-            t0 = time.monotonic()
-            run = run_team_processes(params, a.algorithm, trials=trials, timeout=3600,
-                                     batch=batch)
-            moves = sum(int(e["iterations"]) for e in run.episodes)
-            rates[trials] = run.steady_rate
-            print(f"[{k + 1}/{a.repeat}] K = {trials}: {run.steady_rate:,.0f} moves/s once "
-                  f"running ({moves} moves, {len(run.episodes)} episodes, "
-                  f"{time.monotonic() - t0:.1f} s with start-up; load {os.getloadavg()[0]:.1f})",
-                  flush=True)
-        ratios.append(rates[a.trials] / rates[1])
-        n = get_spec(a.algorithm).n_robots
-        sizes = (a.trials * P.step_length(n), a.trials * len(P.BATCH_COMMAND_FIELDS))
+    print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
+          f"{', '.join(algorithms)}, {a.episodes} episodes (+ evaluation) x <= "
+          f"{a.max_iterations} iterations")
+    rates = {(alg, k): [] for alg in algorithms for k in (1, a.trials)}
+    cpus = {alg: [] for alg in algorithms}
+    echo_ratios = []
+    sizes = (a.trials * P.step_length(get_spec("cooperative").n_robots),
+             a.trials * len(P.BATCH_COMMAND_FIELDS))
+    for rep in range(a.repeat):
+        order = algorithms[rep % len(algorithms):] + algorithms[:rep % len(algorithms)]
+        for alg in order:
+            for trials, batch in ((1, False), (a.trials, True)):
+                if trials == 1 and a.no_k1:
+                    continue
+                rate, moves, wall, per_move = team_run(params, alg, trials, batch, a.cpu)
+                rates[(alg, trials)].append(rate)
+                if batch:
+                    cpus[alg].append(per_move)
+                cpu_text = f", {per_move:.1f} CPU-us/move" if a.cpu and batch else ""
+                print(f"[{rep + 1}/{a.repeat}] {alg} K = {trials}: {rate:,.0f} moves/s once "
+                      f"running ({moves} moves, {wall:.1f} s with start-up{cpu_text}; load "
+                      f"{os.getloadavg()[0]:.1f})", flush=True)
         echo = echo_rate(2000, in_process=False, raw=True, sizes=sizes)
-        print(f"[{k + 1}/{a.repeat}] raw echo with the K = {a.trials} payload ({sizes[0]} / "
-              f"{sizes[1]} values): {echo:,.0f} steps/s = {echo * a.trials:,.0f} trial-steps/s; "
-              f"team / echo {rates[a.trials] / (echo * a.trials):.2f}", flush=True)
-    print(f"K = {a.trials} / K = 1 moves/s: median {statistics.median(ratios):.1f}x "
-          f"({', '.join(f'{r:.1f}' for r in ratios)})")
+        coop = rates.get(("cooperative", a.trials), [])
+        ratio = coop[-1] / (echo * a.trials) if coop else float("nan")
+        echo_ratios.append(ratio)
+        print(f"[{rep + 1}/{a.repeat}] raw echo with the K = {a.trials} cooperative payload "
+              f"({sizes[0]} / {sizes[1]} values): {echo:,.0f} steps/s = "
+              f"{echo * a.trials:,.0f} trial-steps/s; cooperative team / echo {ratio:.2f} "
+              f"(load {os.getloadavg()[0]:.1f})", flush=True)
+    print(f"medians over {a.repeat} repetitions (load {os.getloadavg()[0]:.1f} at the end):")
+    for alg in algorithms:
+        k30 = rates[(alg, a.trials)]
+        line = f"  {alg}: K = {a.trials} {statistics.median(k30):,.0f} moves/s " \
+               f"(min {min(k30):,.0f}, max {max(k30):,.0f})"
+        if not a.no_k1:
+            ratios = [x / y for x, y in zip(k30, rates[(alg, 1)])]
+            line += f"; K = 1 {statistics.median(rates[(alg, 1)]):,.0f} moves/s; " \
+                    f"K = {a.trials} / K = 1 {statistics.median(ratios):.1f}x"
+        if a.cpu:
+            line += f"; {statistics.median(cpus[alg]):.1f} CPU-us/move"
+        print(line)
+    if "cooperative" in algorithms:
+        print(f"  cooperative team / raw echo: median {statistics.median(echo_ratios):.2f} "
+              f"({', '.join(f'{r:.2f}' for r in echo_ratios)})")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import time
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
+from ..team import cdr
 from ..team import protocol as P
 from . import qos
 from .status import parse_status
@@ -37,9 +38,12 @@ class TeamMonitor(Node):
         self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
                                  qos.EPISODE_READER_QOS)
         for i in range(n_robots):
-            # a deep history (the writers keep 1): every episode's snapshot is counted
+            # a deep history (the writers keep 1): every episode's snapshot is counted.
+            # Raw: rclpy's conversion of a snapshot's 49,158 values costs ~1.3 ms, a
+            # view of the bytes ~0.07 ms (a batched team sends K per episode and robot)
             self.create_subscription(Float64MultiArray, P.robot_topic(i, "q_table"),
-                                     lambda msg, i=i: self.on_table(i, msg), qos.LATCHED_READER_QOS)
+                                     lambda data, i=i: self.on_table(i, data),
+                                     qos.LATCHED_READER_QOS, raw=True)
 
     def on_episode(self, msg):
         try:
@@ -58,9 +62,12 @@ class TeamMonitor(Node):
         if self.progress is not None:
             self.progress(len(self.episodes), self.expected)
 
-    def on_table(self, robot, msg):
+    def on_table(self, robot, data: bytes):
+        values = cdr.float64_array_view(data)     # read-only, a view of the bytes
         try:
-            header, tables = P.unpack_snapshot(msg.data)
+            if values is None:
+                raise P.MessageError("not a Float64MultiArray")
+            header, tables = P.unpack_snapshot(values)
         except P.MessageError:
             self.dropped += 1
             return
