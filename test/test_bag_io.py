@@ -583,3 +583,41 @@ def test_appended_file_numbers_its_channels_afresh(tmp_path):
         got = [(m.topic, deserialize(m.type_name, m.data).data) for m in r.messages()]
         assert got == [("/a", "a0"), ("/b", "b0"), ("/b", "b1"), ("/a", "a1")]
         assert [m.topic for m in r.messages(topics="/a")] == ["/a", "/a"]
+
+
+def test_background_chunks_write_the_same_file(tmp_path):
+    """ChunkedMcapWriter(background=True) (the batched world's recording: chunks
+    compressed and written by a worker thread) writes the same bytes as the synchronous
+    writer, with chunk groups, an explicit flush and metadata; the bag reads back."""
+    import io
+
+    from boxpush_ros.bag.mcap_writer import ChunkedMcapWriter
+
+    def feed(w):
+        w.start(profile="ros2", library="test")
+        schema = w.register_schema("a/msg/B", "ros2msg", b"int32 x")
+        one = w.register_channel("/one", "cdr", schema, {"k": "v"})
+        two = w.register_channel("/two", "cdr", schema, {}, group=1)
+        for i in range(20000):
+            w.add_message(two if i % 3 == 0 else one, 1000 + i, bytes([i % 256]) * (i % 90),
+                          2000 + i)
+            if i == 7000:
+                w.flush(wait=True)
+        assert w.time_range() == (1000, 1000 + 19999)
+        w.add_metadata("rosbag2", {"serialized_metadata": "abc"})
+        w.finish()
+
+    sync, background = io.BytesIO(), io.BytesIO()
+    feed(ChunkedMcapWriter(sync, 4096, "zstd"))
+    writer = ChunkedMcapWriter(background, 4096, "zstd", background=True)
+    feed(writer)
+    assert writer._pool is None                 # finish() stopped its worker
+    assert len(sync.getvalue()) > 100_000
+    assert background.getvalue() == sync.getvalue()
+    path = tmp_path / "bg"
+    with BagWriter(str(path), background_chunks=True) as bag:
+        bag.add_topic("/one", "std_msgs/msg/String")
+        for i in range(3000):
+            bag.write("/one", b"\x00\x01\x00\x00" + bytes(8 * (i % 40)), 10 + i)
+    with BagReader(str(path)) as reader:
+        assert sum(1 for _ in reader.messages()) == 3000

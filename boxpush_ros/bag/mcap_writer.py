@@ -66,11 +66,25 @@ class _OpenChunk:
         self.times: Tuple[int, int] | None = None
 
 
+_BACKLOG = 4       # background chunk writes queued at most before flush() waits
+
+
 class ChunkedMcapWriter:
     """Write an MCAP file to ``sink`` (an object with ``write(bytes)``)."""
 
-    def __init__(self, sink, chunk_size: int, compression: str = "zstd"):
+    def __init__(self, sink, chunk_size: int, compression: str = "zstd",
+                 background: bool = False):
+        """``background``: full chunks are compressed, checksummed and written by one
+        worker thread, in order (zstd and crc32 release the GIL), so that the caller's
+        thread -- a recording world's lockstep -- only appends; the file's bytes are the
+        same.  A process killed meanwhile loses the chunks still queued (at most
+        ``_BACKLOG``) beside the one in progress."""
         self._sink = sink
+        self._pool = None
+        self._pending = []              # the worker's queued chunk writes (futures)
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap_chunks")
         self._pos = 0
         self._chunk_size = chunk_size
         self._compression = chunk_compression(compression)
@@ -149,20 +163,43 @@ class ChunkedMcapWriter:
 
     def time_range(self) -> Tuple[int, int] | None:
         """(first, last) log time of every message added so far, or None."""
+        self._drain()
         ranges = [r for r in (self._times, *(oc.times for oc in self._open)) if r is not None]
         if not ranges:
             return None
         return min(r[0] for r in ranges), max(r[1] for r in ranges)
 
-    def flush(self) -> None:
+    def flush(self, wait: bool = False) -> None:
         """Write the chunks in progress (those holding a message) and their indexes, in
-        one write."""
-        out = bytearray()
-        for oc in self._open:
+        one write (by the worker thread with ``background``; ``wait``: until written)."""
+        full = []
+        for g, oc in enumerate(self._open):
             if oc.times is not None:
-                out += self._finish_chunk(oc, self._pos + len(out))
-        if out:
-            self._emit(bytes(out))            # one write: a kill leaves whole chunks
+                full.append(oc)
+                self._open[g] = _OpenChunk()
+        if not full:
+            if wait:
+                self._drain()
+            return
+        if self._pool is None:
+            self._write_chunks(full)
+            return
+        self._pending.append(self._pool.submit(self._write_chunks, full))
+        while self._pending and (wait or self._pending[0].done()
+                                 or len(self._pending) > _BACKLOG):
+            self._pending.pop(0).result()     # in order; a failed write raises here
+
+    def _write_chunks(self, chunks) -> None:
+        out = bytearray()
+        for oc in chunks:
+            out += self._finish_chunk(oc, self._pos + len(out))
+        self._emit(bytes(out))                # one write: a kill leaves whole chunks
+
+    def _drain(self) -> None:
+        """Wait for the worker's queued chunk writes (before anything reads the file's
+        position or the chunks' totals)."""
+        while self._pending:
+            self._pending.pop(0).result()
 
     def _finish_chunk(self, oc: "_OpenChunk", pos: int) -> bytes:
         """The chunk record of ``oc`` at file offset ``pos`` and its message indexes."""
@@ -193,6 +230,7 @@ class ChunkedMcapWriter:
 
     def add_metadata(self, name: str, data: Dict[str, str]) -> None:
         """A Metadata record, written now (before the chunk in progress, as mcap's)."""
+        self._drain()
         record = _record_bytes(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(record),
                                                     name=name))
@@ -201,6 +239,10 @@ class ChunkedMcapWriter:
     def finish(self) -> None:
         """Last chunk, data end, summary (with offsets and CRC), footer, magic."""
         self.flush()
+        self._drain()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
         self._emit(_record_bytes(DataEnd(data_section_crc=0)))
         summary_start = self._pos
         summary = bytearray()

@@ -140,6 +140,7 @@ class BagWriter:
         custom_data: Optional[Dict[str, str]] = None,
         fsync: bool = False,
         append: bool = False,
+        background_chunks: bool = False,
     ):
         from .mcap_writer import ChunkedMcapWriter, chunk_compression  # lazy: keep import light
 
@@ -169,7 +170,10 @@ class BagWriter:
         self.file_name = f"{name}_{len(self._previous)}.mcap"
         self.mcap_path = os.path.join(self.path, self.file_name)
         self._sink = _DirectSink(self.mcap_path, fsync=fsync)
-        self._writer = ChunkedMcapWriter(self._sink, int(chunk_size), comp)
+        # background_chunks: full chunks compressed and written by a worker thread
+        # (ChunkedMcapWriter's ``background``), off the writing thread
+        self._writer = ChunkedMcapWriter(self._sink, int(chunk_size), comp,
+                                         background=background_chunks)
         self._writer.start(profile="ros2", library=_library_string())
         self._custom_data = dict(custom_data or {})
         self._schemas: Dict[str, int] = {}
@@ -255,7 +259,7 @@ class BagWriter:
     def flush(self) -> None:
         """Close the current chunk and push it to the file (also a crash checkpoint)."""
         self._check_open()
-        self._writer.flush()
+        self._writer.flush(wait=True)
 
     # -- closing -------------------------------------------------------------
     def _metadata(self) -> Dict[str, Any]:

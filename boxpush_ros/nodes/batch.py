@@ -377,8 +377,10 @@ class BatchWorldSimNode(Node):
         cfg = self.cfg
         self.last_episode = n_episodes(cfg.params) - 1
         listen = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS for i in range(self.n_robots)}
+        # chunks compressed off the lockstep's thread: ~0.1 ms a tick at K = 30
         self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
-                                  batch_topics(self.n_robots), listen, self._record)
+                                  batch_topics(self.n_robots), listen, self._record,
+                                  background_chunks=True)
         self.finals_recorded = {i: set() for i in range(self.n_robots)}   # their trials
 
     def on_table(self, robot, data: bytes):

@@ -29,12 +29,14 @@ def chunk_group(topic: str) -> int:
 
 
 def open_world_bag(node, path: str, metadata: str, topics: dict, listen: dict,
-                   record) -> BagWriter:
+                   record, background_chunks: bool = False) -> BagWriter:
     """The bag at ``path`` (appended to if it exists: a restarted world continues it),
     with ``metadata`` (a JSON object) as its custom_data and ``topics`` (name -> (type,
     QoS name in nodes/qos.py)) registered; for each topic of ``listen`` (name -> QoS
     profile) ``node`` subscribes (raw) and hands what arrives to ``record(topic, data)``.
-    ValueError naming the parameter on a bad ``metadata`` or ``path``."""
+    ``background_chunks``: the bag's chunks are compressed and written off the caller's
+    thread (BagWriter). ValueError naming the parameter on a bad ``metadata`` or
+    ``path``."""
     try:
         custom = json.loads(metadata)
         if not isinstance(custom, dict):
@@ -42,7 +44,7 @@ def open_world_bag(node, path: str, metadata: str, topics: dict, listen: dict,
     except ValueError:
         raise ValueError("parameter 'record_metadata' must be a JSON object") from None
     try:
-        bag = BagWriter(path, append=True, custom_data={
+        bag = BagWriter(path, append=True, background_chunks=background_chunks, custom_data={
             k: v if isinstance(v, str) else json.dumps(v) for k, v in custom.items()})
     except (BagError, OSError) as e:
         raise ValueError(f"parameter 'record': {e}") from None
