@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_batch.py [--trials 30] [--episodes 2] [--max-iterations 200]
         [--repeat 2] [--algorithm cooperative[,separate,shared,single]] [--no-k1] [--cpu]
+        [--record last|all|none]
 
 Each repetition runs, for each algorithm (in an order rotated by one each repetition),
 a team across processes (world + one learner per robot, forked nodes) once with one
@@ -17,6 +18,10 @@ in Python.  The figures at the end are medians over the repetitions.
 (not forked), which adds each one's CPU seconds from its executor's creation to its exit
 (every thread): the run's CPU microseconds per box move, the figure the machine's load
 moves least.
+
+``--record TABLES``: each K-trial run is followed by the same team recording into a bag
+(``record_tables=TABLES``, as ``experiment --record``), alternating which goes first;
+the cost is 1 - recorded / unrecorded moves/s per pair (and the CPU's ratio with --cpu).
 """
 
 from __future__ import annotations
@@ -40,9 +45,15 @@ from boxpush_ros.team import protocol as P  # noqa: E402
 from bench_ros import echo_rate  # noqa: E402
 
 
-def team_run(params, algorithm, trials, batch, cpu):
-    """(moves/s once running, moves, wall s, CPU us per move or nan)."""
+def team_run(params, algorithm, trials, batch, cpu, record=None):
+    """(moves/s once running, moves, wall s, CPU us per move or nan); ``record``: the
+    world records a bag with that record_tables."""
     kw = {}
+    bag_dir = None
+    if record:
+        bag_dir = tempfile.TemporaryDirectory(prefix="bench_bag_")
+        kw["world_extra"] = {"record": os.path.join(bag_dir.name, "bag"),
+                             "record_tables": record}
     folder = None
     if cpu:
         folder = tempfile.TemporaryDirectory(prefix="bench_cpu_")
@@ -52,6 +63,8 @@ def team_run(params, algorithm, trials, batch, cpu):
     t0 = time.monotonic()
     run = run_team_processes(params, algorithm, trials=trials, timeout=3600, batch=batch, **kw)
     wall = time.monotonic() - t0
+    if bag_dir is not None:
+        bag_dir.cleanup()
     moves = sum(int(e["iterations"]) for e in run.episodes)
     per_move = float("nan")
     if folder is not None:
@@ -74,6 +87,8 @@ def main():
     ap.add_argument("--no-k1", action="store_true", help="only the K-trial teams")
     ap.add_argument("--cpu", action="store_true", help="CPU us per box move (processes "
                     "started through bench/cpu_wrap.py)")
+    ap.add_argument("--record", choices=("last", "all", "none"),
+                    help="also run each K-trial team recording (record_tables)")
     a = ap.parse_args()
     algorithms = a.algorithm.split(",")
     if a.repeat < 1 or a.trials < 2:
@@ -88,6 +103,7 @@ def main():
     rates = {(alg, k): [] for alg in algorithms for k in (1, a.trials)}
     cpus = {alg: [] for alg in algorithms}
     echo_ratios = []
+    record_costs = []       # (rate cost, CPU cost) per recorded/unrecorded pair
     sizes = (a.trials * P.step_length(get_spec("cooperative").n_robots),
              a.trials * len(P.BATCH_COMMAND_FIELDS))
     for rep in range(a.repeat):
@@ -95,6 +111,23 @@ def main():
         for alg in order:
             for trials, batch in ((1, False), (a.trials, True)):
                 if trials == 1 and a.no_k1:
+                    continue
+                if batch and a.record:
+                    first = rep % 2 == 0
+                    pair = {}
+                    for recorded in ((False, True) if first else (True, False)):
+                        pair[recorded] = team_run(params, alg, trials, batch, a.cpu,
+                                                  a.record if recorded else None)
+                        r = pair[recorded]
+                        print(f"[{rep + 1}/{a.repeat}] {alg} K = {trials}"
+                              f"{' recording ' + a.record if recorded else ''}: {r[0]:,.0f} "
+                              f"moves/s once running ({r[1]} moves"
+                              + (f", {r[3]:.1f} CPU-us/move" if a.cpu else "")
+                              + f"; load {os.getloadavg()[0]:.1f})", flush=True)
+                    record_costs.append((1 - pair[True][0] / pair[False][0],
+                                         pair[True][3] / pair[False][3] - 1))
+                    rates[(alg, trials)].append(pair[False][0])
+                    cpus[alg].append(pair[False][3])
                     continue
                 rate, moves, wall, per_move = team_run(params, alg, trials, batch, a.cpu)
                 rates[(alg, trials)].append(rate)
@@ -124,6 +157,12 @@ def main():
         if a.cpu:
             line += f"; {statistics.median(cpus[alg]):.1f} CPU-us/move"
         print(line)
+    if record_costs:
+        print(f"  recording ({a.record}): rate cost median "
+              f"{statistics.median(c[0] for c in record_costs):.0%} "
+              f"({', '.join(f'{c[0]:.0%}' for c in record_costs)})"
+              + (f"; CPU per move +{statistics.median(c[1] for c in record_costs):.0%} "
+                 f"({', '.join(f'{c[1]:+.0%}' for c in record_costs)})" if a.cpu else ""))
     if "cooperative" in algorithms:
         print(f"  cooperative team / raw echo: median {statistics.median(echo_ratios):.2f} "
               f"({', '.join(f'{r:.2f}' for r in echo_ratios)})")
