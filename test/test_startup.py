@@ -192,3 +192,19 @@ def _alive(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_signalling_a_forked_node_that_has_just_exited_is_no_error():
+    """The forkserver reaps a child before its exit status reaches the launcher: for a
+    moment the pid is gone (ESRCH) while ``exitcode`` is still None.  Team.close sent
+    SIGINT into that gap once (a stall test failed after its run had completed)."""
+    import types
+
+    from boxpush_ros.nodes.zygote import ForkedProcess
+    gone = subprocess.Popen(["true"])
+    gone.wait()                     # reaped: its pid no longer exists
+    p = ForkedProcess.__new__(ForkedProcess)
+    p._proc, p.pid = types.SimpleNamespace(exitcode=None), gone.pid
+    with pytest.raises(ProcessLookupError):
+        os.kill(gone.pid, signal.SIGINT)
+    p.send_signal(signal.SIGINT)    # no error

@@ -261,7 +261,10 @@ class ForkedProcess:
 
     def send_signal(self, sig):
         if self._proc.exitcode is None:
-            os.kill(self.pid, sig)
+            # the forkserver reaps a child before its status reaches us: a child that
+            # has just exited is gone (ESRCH) while exitcode is still None
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, sig)
 
     def kill(self):
         self.send_signal(signal.SIGKILL)
