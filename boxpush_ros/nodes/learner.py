@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -40,6 +39,7 @@ from .runner import spin_node
 from .status import DropReport, dropped_text
 
 DESCRIPTION = "One robot's Q-learning node (single, separate, shared or cooperative)."
+WAITING_LOG_S = 10.0    # without a step record this long, it logs what it waits for
 
 
 def snapshot_message(header: dict, tables: np.ndarray) -> Float64MultiArray:
@@ -147,7 +147,6 @@ class LearnerNode(Node):
         self.finished = Future()
         self.ready_sent = False
         self.last_snapshot = None
-        self.recent = deque(maxlen=2 * self.core.spec.n_robots + 2)  # re-sent when asked
         self.published_progress = None
         n = self.core.spec.n_robots
         self.peers = [j for j in range(n) if j != self.robot_id] \
@@ -164,6 +163,7 @@ class LearnerNode(Node):
             len(P.PROGRESS_FIELDS))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
+        self.last_waiting_log = time.monotonic()
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
         self.publish_progress()
         self.get_logger().info(f"robot {self.robot_id} ({cfg.algorithm}) waiting for the world "
@@ -235,11 +235,7 @@ class LearnerNode(Node):
         self.last_step_time = time.monotonic()
         values = self._values(data)
         if values is not None:
-            self.core.on_step(values)
-            if self.core.resend:        # the world asks again: my answers may be lost
-                self.core.resend = False
-                for out in self.recent:
-                    self.send(out)
+            self.core.on_step(values)   # a record again: poll sends my answers again
         self.pump()
 
     def on_progress(self, robot, msg):
@@ -261,7 +257,17 @@ class LearnerNode(Node):
     def check_world(self):
         """Liveness: a learner whose world is gone gives up (its state is saved)."""
         waited = time.monotonic() - self.last_step_time
-        if waited < self.config.world_timeout or self.finished.done():
+        if self.finished.done():
+            return
+        if waited < self.config.world_timeout:
+            now = time.monotonic()
+            if waited >= WAITING_LOG_S and self.ready_sent \
+                    and now - self.last_waiting_log >= WAITING_LOG_S:
+                # what it waits for, and what its DDS sees, while it waits
+                self.get_logger().warn(
+                    f"robot {self.robot_id}: no step record for {waited:.0f} s; waiting for "
+                    f"{self.core.waiting_for()}; {self.graph_text()}")
+                self.last_waiting_log = now
             return
         self.saved()
         if self.last_snapshot is not None:
@@ -273,8 +279,15 @@ class LearnerNode(Node):
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from world_sim for {waited:.0f} s "
             f"(world_timeout), giving up at trial {self.core.trial} episode {self.core.episode}"
-            f"{where}; dropped: {self.drop_report.close()}")
+            f"{where}; it waited for {self.core.waiting_for()}; {self.graph_text()}; dropped: "
+            f"{self.drop_report.close()}")
         self.finished.set_result(1)
+
+    def graph_text(self) -> str:
+        """Which of its lockstep peers' endpoints this learner's DDS sees now."""
+        return (f"sees {self.world_subs[0].get_publisher_count()} step writer(s), "
+                f"{self.cmd_pub.get_subscription_count()} cmd reader(s), "
+                f"{self.delta_pub.get_subscription_count()} q_delta reader(s)")
 
     def on_delta(self, robot, data: bytes):
         values = self._values(data)
@@ -321,7 +334,6 @@ class LearnerNode(Node):
         for out in sorted(self.core.poll(), key=lambda m: not isinstance(m, Command)):
             if isinstance(out, (Command, Delta)):
                 self.send(out)
-                self.recent.append(out)
             elif isinstance(out, Snapshot):
                 self.table_pub.publish(snapshot_message(out.header, out.tables))
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),

@@ -135,7 +135,7 @@ class WorldSimNode(Node):
         # the last step records, re-sent in order when the world waits: a learner that
         # lost the record of a tick in which it did not act waits for it, and only an
         # acting robot's answer would tell the world (msg_docs/recovery.md)
-        self.recent_steps = deque(maxlen=2 * self.n_robots + 2)
+        self.recent_steps = deque(maxlen=P.resend_window(self.n_robots))
         self._create_publishers()
         self._create_subscriptions()
         self.bag = None
@@ -348,10 +348,17 @@ class WorldSimNode(Node):
         missing = self.world.missing()
         self.dropped["timeouts"] += 1
         self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) {missing} "
-                               f"({stalled:.1f} s; re-sending the step record); dropped so "
-                               f"far: {dropped_text(self.dropped)}",
+                               f"({stalled:.1f} s; re-sending the step records; "
+                               f"{self.graph_text()}); dropped so far: "
+                               f"{dropped_text(self.dropped)}",
                                throttle_duration_sec=self.config.step_timeout)
         self.resend(missing)
+
+    def graph_text(self) -> str:
+        """Which learners' lockstep endpoints this world's DDS sees now."""
+        cmd = [self.count_publishers(P.robot_topic(r, "cmd")) for r in range(self.n_robots)]
+        return (f"{self.step_pub.get_subscription_count()} step reader(s), cmd writers "
+                f"per robot {cmd}")
 
     def resend(self, missing):
         """Lost messages never deadlock: the last step records again, in order (a learner

@@ -203,7 +203,10 @@ class LearnerCore:
         # or a later one with an older stamp is the abandoned attempt's
         self._floor = ((-1, -1), -1)
         self.newest_stamp = -1      # newest step stamp received
-        self.resend = False         # the world re-sent a step I had: send my answers again
+        # Stalls (msg_docs/recovery.md): my last commands and deltas, sent again by the
+        # next poll when the world re-sends a step record I already had
+        self._recent = deque(maxlen=P.resend_window(self.spec.n_robots))
+        self._resend = False
         self.rewinds = 0
 
     # --- the carried state, by name ---------------------------------------------------
@@ -227,7 +230,7 @@ class LearnerCore:
             return
         if stamp <= self.last_stamp or stamp in self._obs:
             # The world re-sends the step it waits on: my answers may have been lost.
-            self.resend = self.resend or stamp == self.newest_stamp
+            self._resend = self._resend or stamp == self.newest_stamp
             self.dropped["stale" if stamp <= self.last_stamp else "duplicate"] += 1
         else:
             self._obs[stamp] = (f, ranges)
@@ -320,6 +323,36 @@ class LearnerCore:
                            None if self.trial is None or self.episode is None
                            else (self.trial, self.episode), schedule.n_episodes(self.params))
 
+    def waiting_for(self) -> str:
+        """What this learner waits for, in words (its waiting and give-up log lines)."""
+        if self.done:
+            return "nothing (done)"
+        buffered = sorted(int(f["tick"]) for f, _ in self._obs.values())
+        have = f" (buffered ticks: {', '.join(map(str, buffered))})" if buffered else ""
+        if not self._obs:
+            return ("the first step record" if self.last_tick is None
+                    else f"the step record of tick {int(self.last_tick) + 1}")
+        f = self._obs[min(self._obs)][0]
+        if self.stage is Stage.IDLE:
+            if self._restart_point(f) == "wait":
+                return f"its episode-start snapshot (restore){have}"
+            if self.last_tick is not None and f["tick"] != self.last_tick + 1:
+                return f"the step record of tick {int(self.last_tick) + 1}{have}"
+            return f"nothing: tick {int(f['tick'])} can be processed{have}"
+        if self.stage is Stage.POOL and self._pending is not None:
+            missing = self._missing_neighbor(self._pending[1])
+            if missing is not None:
+                j, key = missing
+                return (f"robot {j}'s delta of trial {key[0]} episode {key[1]} step {key[2]} "
+                        f"(tick {int(f['tick'])}){have}")
+        if self.stage is Stage.SYNC:
+            step = int(f["step"]) - 1
+            slot = self._deltas.get((self.memory.trial, self.memory.episode, step), {})
+            robots = [r for r in range(self.spec.n_robots) if r not in slot]
+            return (f"robot(s) {robots}' deltas of trial {self.memory.trial} episode "
+                    f"{self.memory.episode} step {step} (tick {int(f['tick'])}){have}")
+        return f"tick {int(f['tick'])} at stage {self.stage.value}{have}"
+
     def _episode_after(self, trial, episode):
         return episode_after(trial, episode, schedule.n_episodes(self.params))
 
@@ -387,6 +420,15 @@ class LearnerCore:
     def poll(self) -> list:
         """Process every observation that can be processed now; return outgoing messages."""
         out = []
+        if self._resend:    # the world asks again: my answers may have been lost
+            self._resend = False
+            out.extend(self._recent)
+        first = len(out)
+        self._process(out)
+        self._recent.extend(m for m in out[first:] if isinstance(m, (Command, Delta)))
+        return out
+
+    def _process(self, out):
         # The world replays an episode from its start (a member restarted): whatever
         # this learner is doing, it goes back to that start.
         rewind = [st for st, (f, _) in self._obs.items() if self._restart_point(f) == "rewind"]
@@ -409,12 +451,11 @@ class LearnerCore:
             while self.stage not in (Stage.IDLE, Stage.DONE):
                 nxt = self._handlers[self.stage](stamp, f, ranges, out)
                 if nxt is None:
-                    return out  # waiting for peers' deltas: resume here next poll
+                    return  # waiting for peers' deltas: resume here next poll
                 self.stage = nxt
             del self._obs[stamp]
             self.last_stamp = stamp
             self.last_tick = f["tick"]
-        return out
 
     def _learning(self) -> bool:
         return schedule.learns_in_episode(self.params, self.memory.episode)
@@ -561,6 +602,11 @@ class LearnerCore:
         Without the per-episode reset that turn may be the previous episode's last.
         Returns False while one is still missing.
         """
+        return self._missing_neighbor(my_step) is None
+
+    def _missing_neighbor(self, my_step):
+        """(robot, (trial, episode, step)) of the first neighbour delta Eq. 4 still needs
+        for ``my_step``, or None once every one is in (and taken into ``latest``)."""
         m, n = self.memory, self.spec.n_robots
         for j in self.neighbors:
             last_turn = schedule.last_turn_before(j, my_step, n, self.turn_taking)
@@ -578,9 +624,9 @@ class LearnerCore:
                 key = (m.trial, m.episode - 1, last_turn)
             fields = self._deltas.get(key, {}).get(j)
             if fields is None:
-                return False
+                return j, key
             m.latest[j] = (int(fields["state"]), int(fields["action"]), fields["value"])
-        return True
+        return None
 
     def _apply_shared(self, trial, episode, step) -> bool:
         """Apply every robot's transition of ``step`` to the replica, in robot order."""

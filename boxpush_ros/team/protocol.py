@@ -30,6 +30,15 @@ BOX_FRAME = "box"                               # the box, at its pose in world
 TF_TOPIC = "/tf"    # tf2_msgs/msg/TFMessage in bags, foxglove.FrameTransforms live (team/frames.py)
 
 
+def resend_window(n_robots: int) -> int:
+    """How many of its last messages a waiting participant sends again (msg_docs/
+    recovery.md, "Stalls"): the world its last step records, a learner its last
+    commands and deltas.  2N + 2 covers the ticks a learner can be behind the world
+    (the world waits at the next turn of a learner that lost a record, at most N ticks
+    and an episode boundary's two on)."""
+    return 2 * n_robots + 2
+
+
 def robot_topic(robot_id: int, leaf: str) -> str:
     """Per-robot topics: scan (LaserScan), cmd (TwistStamped), q_delta, q_table, ready,
     progress (the learner's identity and position), restore (the world hands a restarted
