@@ -487,7 +487,7 @@ class BatchLearnerNode(Node):
         self.publish_progress()
         self.known_peers = set()
         self.last_step = None       # the last step record's bytes (a repeat: re-send)
-        self.recent = deque(maxlen=2 * spec.n_robots + 2)   # (publisher, bytes) sent last
+        self.recent = deque(maxlen=P.resend_window(spec.n_robots))   # (publisher, bytes) sent last
         n_cmd, n_delta = len(P.BATCH_COMMAND_FIELDS), len(P.DELTA_FIELDS)
         self.cmd_encoder = cdr.Float64ArrayEncoder(
             P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * n_cmd)
