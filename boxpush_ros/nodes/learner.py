@@ -39,7 +39,7 @@ from .runner import spin_node
 from .status import DropReport, dropped_text
 
 DESCRIPTION = "One robot's Q-learning node (single, separate, shared or cooperative)."
-WAITING_LOG_S = 10.0    # without a step record this long, it logs what it waits for
+WAITING_LOG_S = 10.0    # without an observation processed this long: what it waits for
 
 
 def snapshot_message(header: dict, tables: np.ndarray) -> Float64MultiArray:
@@ -163,7 +163,8 @@ class LearnerNode(Node):
             len(P.PROGRESS_FIELDS))
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
-        self.last_waiting_log = time.monotonic()
+        self.last_waiting_log = self.last_advance = time.monotonic()
+        self.advanced_to = None     # the last tick processed, as last seen
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
         self.publish_progress()
         self.get_logger().info(f"robot {self.robot_id} ({cfg.algorithm}) waiting for the world "
@@ -261,11 +262,14 @@ class LearnerNode(Node):
             return
         if waited < self.config.world_timeout:
             now = time.monotonic()
-            if waited >= WAITING_LOG_S and self.ready_sent \
+            stuck = now - self.last_advance
+            if stuck >= WAITING_LOG_S and self.ready_sent \
                     and now - self.last_waiting_log >= WAITING_LOG_S:
-                # what it waits for, and what its DDS sees, while it waits
+                # what it waits for, and what its DDS sees, while it waits (step records
+                # may keep coming: the world re-sends them while it waits too)
                 self.get_logger().warn(
-                    f"robot {self.robot_id}: no step record for {waited:.0f} s; waiting for "
+                    f"robot {self.robot_id}: no observation processed for {stuck:.0f} s "
+                    f"(last step record {waited:.0f} s ago); waiting for "
                     f"{self.core.waiting_for()}; {self.graph_text()}")
                 self.last_waiting_log = now
             return
@@ -285,9 +289,12 @@ class LearnerNode(Node):
 
     def graph_text(self) -> str:
         """Which of its lockstep peers' endpoints this learner's DDS sees now."""
+        peers = ", ".join(f"{j}: {sub.get_publisher_count()}"
+                          for j, sub in zip(self.peers, self.peer_subs))
         return (f"sees {self.world_subs[0].get_publisher_count()} step writer(s), "
                 f"{self.cmd_pub.get_subscription_count()} cmd reader(s), "
-                f"{self.delta_pub.get_subscription_count()} q_delta reader(s)")
+                f"{self.delta_pub.get_subscription_count()} q_delta reader(s)"
+                + (f", q_delta writers of robots {{{peers}}}" if peers else ""))
 
     def on_delta(self, robot, data: bytes):
         values = self._values(data)
@@ -343,6 +350,8 @@ class LearnerNode(Node):
                 self.last_save = self.saver.submit(save_checkpoint, self.checkpoint,
                                                    out.header, out.tables[0])
         self.publish_progress()
+        if self.core.last_tick != self.advanced_to:     # (the waiting log's clock)
+            self.advanced_to, self.last_advance = self.core.last_tick, time.monotonic()
         if self.core.done and not self.config.checkpoint and os.path.exists(self.checkpoint):
             self.saved()
             os.unlink(self.checkpoint)      # the run is done: the same command starts afresh
