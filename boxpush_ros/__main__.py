@@ -61,8 +61,8 @@ def main(argv=None):
     if name in FORKING and not {"-h", "--help", "--in-process"} & set(rest):
         # the team's nodes fork from the forkserver: its preload (~1 CPU-s) overlaps the
         # import of the command (the command starts it too, for its console script)
-        from boxpush_ros.nodes.zygote import start_early
-        start_early()
+        from boxpush_ros.nodes.zygote import batched_command, start_early
+        start_early(batch=batched_command(rest))
     func = resolve(name)
     startup_mark(f"{name}: imported")
     # argparse derives its prog from argv[0]: make usage name the executable,

@@ -208,3 +208,45 @@ def test_signalling_a_forked_node_that_has_just_exited_is_no_error():
     with pytest.raises(ProcessLookupError):
         os.kill(gone.pid, signal.SIGINT)
     p.send_signal(signal.SIGINT)    # no error
+
+
+@pytest.mark.parametrize("argv,batched", [
+    (["--algorithm", "all", "--trials", "30"], True),
+    (["--trials=2", "--episodes", "3"], True),
+    (["--trials", "30", "--no-batch"], False),
+    (["--trials", "1"], False),
+    ([], False),
+    (["--trials", "many"], False),          # the command reports it; no guess
+])
+def test_the_early_forkserver_knows_a_batched_command(argv, batched):
+    from boxpush_ros.nodes.zygote import batched_command
+    assert batched_command(argv) is batched
+
+
+@pytest.mark.ros
+def test_a_batch_preloading_forkserver_spares_the_launcher_its_kernels(ros_env):
+    """A forkserver started for batched teams preloads their kernels (whoever starts it
+    next is told so), and a batched team forked from it equals the engine while the
+    launcher never imports numba (it warms nothing itself)."""
+    r = _fresh("import sys\n"
+               "from boxpush_ros.core.params import ModelParams\n"
+               "from boxpush_ros.nodes import zygote\n"
+               "from boxpush_ros.nodes.launch import run_team_processes\n"
+               "assert zygote.start_server(batch=True) is True\n"
+               "assert zygote.start_server() is True      # the running server's kind\n"
+               "p = ModelParams(episodes=2, max_iterations=40)\n"
+               "run = run_team_processes(p, 'cooperative', trials=2, batch=True, timeout=300)\n"
+               "assert 'numba' not in sys.modules, 'the launcher loaded numba'\n"
+               "got = sorted((int(e['trial']), int(e['episode']), int(e['iterations']))\n"
+               "             for e in run.episodes)\n"
+               "print(got)\n",
+               **{k: v for k, v in ros_env.items() if k.startswith(("ROS_", "BOXPUSH"))},
+               BOXPUSH_SPAWN="fork")
+    assert r.returncode == 0, r.stderr[-3000:]
+    from boxpush_ros.core.params import ModelParams
+    from boxpush_ros.team.batch import BatchLoopback
+    world, _, _ = BatchLoopback(ModelParams(episodes=2, max_iterations=40), "cooperative",
+                                2).run()
+    expected = sorted((int(e["trial"]), int(e["episode"]), int(e["iterations"]))
+                      for row in world.worlds for e in row.episodes_done)
+    assert r.stdout.strip() == str(expected)

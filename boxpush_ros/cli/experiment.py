@@ -304,7 +304,7 @@ def experiment(argv=None) -> int:
     domain = chosen_domain(args)
     if not args.in_process:     # the nodes fork from it: its preload overlaps what follows
         from ..nodes.zygote import start_early
-        start_early()
+        start_early(batch=batch)
     out = prepare_out_dir(args.out, args.force)
     log = None if args.quiet else (lambda line: say_line(f"{PROG}: {line}"))
     result = run_experiment(params, algorithms, args.trials, args.seed, out=out,

@@ -437,8 +437,9 @@ class BatchLearnerConfig:
 _LEARNER = {p.name: p for p in single_learner.PARAMETERS}
 LEARNER_PARAMETERS = (
     _TRIALS, _LEARNER["robot_id"],
-    NodeParam("observers", 0, "subscribers of this robot's q_table (monitors; the world when "
-              "it records) to wait for before ready", 0, 1000),
+    NodeParam("observers", 0, "subscribers of this robot's q_table to wait for before ready "
+              "(monitors, and the world, which keeps the snapshots for a restarted learner)",
+              0, 1000),
     _LEARNER["delta_observers"], _LEARNER["world_timeout"],
 ) + team_parameters("base seed, as given to batch_world_sim")
 

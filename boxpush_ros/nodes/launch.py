@@ -180,10 +180,15 @@ def batch_node_parameters(params: ModelParams, algorithm: str, trials: int, seed
     model = ros_parameter_values(params)
     common = {**model, "algorithm": algorithm, "seed": seed, "trials": trials}
     world = {**common, "step_timeout": step_timeout, **(world_extra or {})}
-    # the learners' readers besides their peers: the monitor (q_table) and, when it
-    # records, the world (q_table and q_delta)
+    # the learners' readers besides their peers: the monitor and the world on q_table
+    # (the world keeps each trial's last snapshot for a restarted learner, recording or
+    # not), and the world on q_delta when it records. Counting the world's q_table
+    # reader as the monitor let a learner that finished within moments of its start
+    # exit before the monitor had matched: its final snapshots were lost and the
+    # launcher waited 15 s for them (seen once a batch-preloading forkserver made a
+    # tiny team's run take 0.2 s)
     records = 1 if world.get("record") else 0
-    return world, {**common, "observers": 1 + records, "delta_observers": records}
+    return world, {**common, "observers": 2, "delta_observers": records}
 
 
 def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
@@ -440,13 +445,17 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                    ROS_DOMAIN_ID=str(lease.domain_id), PYTHONUNBUFFERED="1")
         names = [os.path.basename(c[0]) for c in commands]
         forkable = _forkable(commands, names, spawn, wrap)
+        server_batch = False
         if any(forkable):
             from .zygote import start_server
-            start_server()     # preloads while this process starts its monitor
+            # preloads while this process starts its monitor; True: the batched kernels
+            server_batch = start_server(batch)
             startup_mark("launcher: forkserver requested")
-        if batch:
+        if batch and not (any(forkable) and server_batch):
+            # compiled once here if the cache is cold (not by each node at once); a
+            # forkserver that preloads them has them for every node it forks
             from .zygote import warm_kernels
-            warm_kernels(batch=True)    # compiled once here if the cache is cold
+            warm_kernels(batch=True)
             startup_mark("launcher: batched kernels warm")
         if wrap is not None:
             commands = [list(wrap(k, c)) for k, c in enumerate(commands)]

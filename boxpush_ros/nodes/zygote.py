@@ -91,8 +91,10 @@ def warm_node_creation() -> None:
     inspect.getframeinfo(sys._getframe())
 
 
-def preload() -> None:
-    """What the forkserver does once (boxpush_ros.nodes.zygote_preload imports it)."""
+def preload(batch: bool = False) -> None:
+    """What the forkserver does once (boxpush_ros.nodes.zygote_preload imports it;
+    zygote_preload_batch with ``batch``: the trial-batched kernels instead of the
+    single-trial ones, for a command that starts batched teams)."""
     from ..util import startup_mark
     startup_mark("forkserver: preload")
     import rclpy  # noqa: F401
@@ -101,7 +103,7 @@ def preload() -> None:
     for name in FORKABLE:
         _main(name)
     startup_mark("forkserver: node modules imported")
-    warm_kernels()
+    warm_kernels(batch)
     startup_mark("forkserver: kernels loaded")
     warm_node_creation()
     startup_mark("forkserver: node creation warm")
@@ -148,18 +150,41 @@ def run_node(name: str, argv: list, env: dict, log_path: str | None) -> None:
 _context = None
 
 
-def _forkserver():
-    global _context
+_server_batch = None      # the kind of kernels this process's forkserver preloads
+
+
+def _forkserver(batch: bool = False):
+    """The forkserver context; its preload is fixed by the first call (``batch``: the
+    trial-batched kernels, else the single-trial ones)."""
+    global _context, _server_batch
     if _context is None:
         _context = multiprocessing.get_context("forkserver")
-        _context.set_forkserver_preload([f"{__package__}.zygote_preload"])
+        _server_batch = bool(batch)
+        module = "zygote_preload_batch" if batch else "zygote_preload"
+        _context.set_forkserver_preload([f"{__package__}.{module}"])
     return _context
+
+
+def batched_command(argv) -> bool:
+    """Whether an ``experiment`` command line will start trial-batched teams (``--trials``
+    above 1, no ``--no-batch``: cli/experiment.py ``choose_batch``), read before the
+    command is imported so that the forkserver started early preloads their kernels.  A
+    wrong guess only costs time (the launcher then warms what the server did not)."""
+    import argparse
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("--trials", type=int, default=1)
+    parser.add_argument("--no-batch", action="store_true")
+    try:
+        args, _ = parser.parse_known_args(list(argv))
+    except SystemExit:          # a bad --trials: the command reports it
+        return False
+    return args.trials > 1 and not args.no_batch
 
 
 _forked = False            # a node was forked from this process's server
 
 
-def start_early(environ=os.environ) -> bool:
+def start_early(environ=os.environ, batch: bool = False) -> bool:
     """Start the forkserver now if the team's nodes will be forked from it
     (``BOXPUSH_SPAWN`` unset or ``fork``), so that its preload (~1 CPU-s) runs while the
     caller is still importing and setting up; True when started.  A server that has
@@ -167,7 +192,7 @@ def start_early(environ=os.environ) -> bool:
     team) is stopped then, rather than left to finish its preload."""
     if (environ.get("BOXPUSH_SPAWN") or "fork") != "fork":
         return False
-    start_server()
+    start_server(batch)
     import atexit
     atexit.register(_stop_if_unused)
     return True
@@ -181,16 +206,19 @@ def _stop_if_unused() -> None:
             os.kill(pid, signal.SIGKILL)
 
 
-def start_server() -> None:
+def start_server(batch: bool = False) -> bool:
     """Start the forkserver now (it preloads in the background), so that its start-up
-    overlaps the caller's; the first fork waits for it.  Thread-safe: the output
+    overlaps the caller's; the first fork waits for it.  ``batch``: a new server preloads
+    the trial-batched kernels instead of the single-trial ones.  True when the running
+    server preloads the batched kernels (whoever started it).  Thread-safe: the output
     redirection below must not interleave with another thread's."""
     with _ONCE:
-        _start_server()
+        _start_server(batch)
+        return bool(_server_batch)
 
 
-def _start_server() -> None:
-    _forkserver()
+def _start_server(batch: bool) -> None:
+    _forkserver(batch)
     from multiprocessing import forkserver
     # The server (and multiprocessing's resource tracker) would inherit this process's
     # stdout/stderr and hold a caller's pipe open until they exit, seconds after this
