@@ -4,6 +4,7 @@ world, every active world replays its own current episode, and every trial equal
 headless engine's.  In memory here; over ROS in test_recovery_batch_ros (same file)."""
 
 import random
+import re
 
 import numpy as np
 import pytest
@@ -280,9 +281,11 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
                           "--out", str(out)],
                          env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # the kill comes once learner 1 has finished a few ticks of the first episodes
-    err = kill_child_once_logged(p, out / "logs" / "cooperative" / "batch_learner_1.log",
-                                 "waiting for the world", "__node:=learner_1", settle=2.0)
+    # the kill comes once the world has ended a first episode: the team is running (a
+    # learner killed before the start would only join late; seen under load with the
+    # learner's own "waiting for the world" line as the marker)
+    err = kill_child_once_logged(p, out / "logs" / "cooperative" / "batch_world_sim_3.log",
+                                 "episode 0:", "__node:=learner_1")
     assert p.returncode == 0, err[-2000:]
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "ok" and run["trials_per_tick"] == 2
@@ -383,7 +386,10 @@ def test_batched_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp
         team.close()
     assert code == 1 and waited >= 8.0
     lines = [ln for ln in log.read_text().splitlines() if "giving up" in ln]
-    assert len(lines) == 1 and "robot(s) [0]" in lines[0] and "at tick" in lines[0], lines
+    # the robots whose commands the world waits for: robot 0 itself, or (its command for
+    # the tick already in) a peer that waits for robot 0's delta to answer
+    assert len(lines) == 1 and re.search(r"waiting for robot\(s\) \[\d", lines[0]) \
+        and "at tick" in lines[0], lines
     assert others == [1, 1]
     for k in (1, 2):
         gave_up = [ln for ln in (tmp_path / f"batch_learner_{k}.log").read_text().splitlines()

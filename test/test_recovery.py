@@ -272,9 +272,10 @@ class StopFor:
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("which", [1, -1], ids=["learner", "world"])
 def test_participant_stopped_for_60_s_recovers_exactly(which, tmp_path):
-    """SIGSTOP for 60 s (longer than Fast DDS's 20 s participant lease: the peers drop it
-    from discovery and messages are lost), then SIGCONT: the re-sent step record and the
-    learners' re-sent answers restart the lockstep; the run equals the engine's."""
+    """SIGSTOP for 60 s (it neither sends nor takes a message in that time; the team's
+    participant lease, 120 s, keeps it in discovery: msg_docs/recovery.md, "Stalls"), then
+    SIGCONT: the re-sent step records and the learners' re-sent answers restart the
+    lockstep; the run equals the engine's."""
     stall = StopFor(which, 60.0)
     run = run_team_processes(SHORT, "cooperative", trials=1, timeout=400,
                              log_dir=str(tmp_path), fault=stall)

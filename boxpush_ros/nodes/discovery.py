@@ -35,6 +35,14 @@ HEARTBEAT_PERIOD_NS = 50_000_000
 INITIAL_ANNOUNCEMENTS = 20
 INITIAL_ANNOUNCEMENT_PERIOD_NS = 50_000_000
 ANNOUNCEMENT_PERIOD_NS = 500_000_000
+# How long peers keep a silent participant (Fast DDS default: 20 s).  A node stopped for
+# longer (SIGSTOP, a network outage) is dropped by its peers, and Fast DDS then sometimes
+# never rediscovers some of its links after it resumes (msg_docs/recovery.md, "Stalls":
+# 9 of 68 60-s stall runs with the default lease).  The team's own liveness does not
+# need DDS to notice a dead member (give_up_after, world_timeout, and a restarted
+# member's new identity), so the lease is as long as the longest give-up: a stall the
+# team waits out is one DDS waits out too, and the reliable writers repair what was lost.
+LEASE_DURATION_S = 120
 FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8"?>
 <!-- boxpush_ros: default participant and DataWriter profiles (nodes/discovery.py) -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -46,6 +54,7 @@ FASTDDS_PROFILE = f"""<?xml version="1.0" encoding="UTF-8"?>
             <count>{INITIAL_ANNOUNCEMENTS}</count>
             <period><sec>0</sec><nanosec>{INITIAL_ANNOUNCEMENT_PERIOD_NS}</nanosec></period>
           </initialAnnouncements>
+          <leaseDuration><sec>{LEASE_DURATION_S}</sec><nanosec>0</nanosec></leaseDuration>
           <leaseAnnouncement><sec>0</sec><nanosec>{ANNOUNCEMENT_PERIOD_NS}</nanosec></leaseAnnouncement>
         </discovery_config>
       </builtin>

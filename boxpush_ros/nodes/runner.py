@@ -196,10 +196,14 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
             # the events executor aborts the process (SIGABRT, "Destroying callback manager
             # with callbacks remaining") if it is freed while a node's callbacks are still
             # registered with it: take the node off and stop it before anything is freed
-            with contextlib.suppress(Exception):
-                spinner.remove_node(node)
-            with contextlib.suppress(Exception):
-                spinner.shutdown(timeout_sec=1.0)
+            for step in (lambda: spinner.remove_node(node),
+                         lambda: spinner.shutdown(timeout_sec=1.0)):
+                try:
+                    step()
+                except Exception as e:  # noqa: BLE001 - said, then the clean-up goes on
+                    # (an abort still seen rarely on SIGINT under load: this names why)
+                    print(f"{prog}: executor clean-up: {one_line(e)}", file=sys.stderr,
+                          flush=True)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
