@@ -14,6 +14,7 @@ import pytest
 from boxpush_ros.cli.experiment import teams_at_once
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
+EPISODES = "2000"     # far more than the single team runs before the other team fails
 
 
 def test_teams_side_by_side_only_in_domains_of_their_own():
@@ -59,29 +60,35 @@ def test_a_failed_team_stops_the_others_and_keeps_what_completed(tmp_path, ros_e
     from boxpush_ros.core.params import ModelParams
     from boxpush_ros.core.trials import run_comparison
     from boxpush_ros.results import read_episodes_csv
+    from boxpush_ros.nodes.zygote import warm_kernels
     from test_recovery import kill_child_once_logged
+    # numba's cache on disk warm first: on a cold cache (a fresh clone) each exec-started
+    # cooperative node compiles its kernels itself, and the single team finished all its
+    # episodes before the cooperative one ended its first (seen in CI)
+    warm_kernels()
     out = tmp_path / "ros"
     p = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", "--algorithm",
-                          "single,cooperative", "--episodes", "300", "--max-iterations", "400",
+                          "single,cooperative", "--episodes", EPISODES, "--max-iterations", "400",
                           "--respawn", "0", "--quiet", "--out", str(out)],
                          env=dict(_leasing_env(ros_env), BOXPUSH_SPAWN="exec"),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     err = kill_child_once_logged(p, out / "logs" / "cooperative" / "world_sim_3.log",
-                                 "episode 1:", "__node:=learner_1")
+                                 "episode 0:", "__node:=learner_1")
     assert p.returncode == 2, err[-2000:]
     errors = [line for line in err.splitlines() if "error" in line]
     assert len(errors) == 1 and "cooperative" in errors[0] and "kept in" in errors[0], err
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "failed" and run["reason"].startswith("cooperative:"), run["reason"]
     table = read_episodes_csv(out / "episodes.csv")
-    ref = run_comparison(ModelParams().with_overrides(dict(episodes=300, max_iterations=400)),
+    ref = run_comparison(ModelParams().with_overrides(dict(episodes=int(EPISODES),
+                                                           max_iterations=400)),
                          ["single", "cooperative"], 1, 0)
     algorithms = list(table["algorithm"])
     assert algorithms == sorted(algorithms, key=["single", "cooperative"].index)
     for k, alg in enumerate(["single", "cooperative"]):
         rows = [i for i, a in enumerate(algorithms) if a == alg]
         episodes = sorted(int(table["episode"][i]) for i in rows)
-        assert episodes == list(range(len(episodes))) and len(episodes) < 301, alg
+        assert episodes == list(range(len(episodes))) and len(episodes) <= int(EPISODES), alg
         got = {int(table["episode"][i]): int(table["iterations"][i]) for i in rows}
         assert all(got[e] == ref.episodes["iterations"][k, e] for e in got), alg
     assert "single" in algorithms, "the single team completed no episode before the stop"

@@ -267,7 +267,6 @@ class StopFor:
 
 
 @pytest.mark.ros
-@pytest.mark.alone
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("which", [1, -1], ids=["learner", "world"])

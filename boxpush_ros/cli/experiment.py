@@ -245,6 +245,10 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     # Teams at once, each in its own domain and thread: a team's lockstep waits on round
     # trips, and a batched team's last ticks carry its slowest trials nearly alone, so
     # teams side by side fill each other's waits.  The first failure stops the others.
+    if (os.environ.get("BOXPUSH_SPAWN") or "fork") == "fork":
+        # before the threads: starting it redirects this process's output for a moment
+        from ..nodes.zygote import start_server
+        start_server(batch)
     cancel = threading.Event()
     first_error = None
     with ThreadPoolExecutor(max_workers=len(algorithms), thread_name_prefix="team") as pool:

@@ -217,8 +217,17 @@ def start_server(batch: bool = False) -> bool:
         return bool(_server_batch)
 
 
+_started = False           # this process started its forkserver (start_server)
+
+
 def _start_server(batch: bool) -> None:
+    global _started
     _forkserver(batch)
+    if _started:
+        # Running (a fork ensures it again): no second redirection of this process's
+        # output, which would swallow what other threads print meanwhile (experiment's
+        # teams side by side announce their domains from their threads).
+        return
     from multiprocessing import forkserver
     # The server (and multiprocessing's resource tracker) would inherit this process's
     # stdout/stderr and hold a caller's pipe open until they exit, seconds after this
@@ -231,6 +240,7 @@ def _start_server(batch: bool) -> None:
         os.dup2(devnull, 1)
         os.dup2(devnull, 2)
         forkserver.ensure_running()
+        _started = True
     finally:
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
