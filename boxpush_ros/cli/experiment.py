@@ -267,9 +267,12 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
             cancel.set()
             for future, alg in futures.items():     # every team stopped, its part kept
                 try:
-                    future.result()
+                    run = future.result()
                 except BaseException as err:        # noqa: B036
                     keep_partial(alg, err)
+                else:
+                    if alg not in runs:             # it ended during the interrupt
+                        report(alg, run)
             fail(", ".join(a for a in algorithms if a not in runs), e)
     if first_error is not None:
         fail(*first_error)
