@@ -95,3 +95,39 @@ def test_a_failed_team_stops_the_others_and_keeps_what_completed(tmp_path, ros_e
     # the single team's processes were stopped with it
     assert not os.path.exists(out / "logs" / "single" / "world_sim_1.log") or \
         "Traceback" not in (out / "logs" / "single" / "world_sim_1.log").read_text()
+
+
+def test_sigterm_stops_every_team_and_keeps_their_episodes(tmp_path, ros_env):
+    """SIGTERM of an experiment whose two teams run side by side: exit 143 after the
+    clean-up, run.json 'interrupted', and both teams' completed episodes in episodes.csv."""
+    import signal
+    import time
+
+    from boxpush_ros.nodes.zygote import warm_kernels
+    from boxpush_ros.results import read_episodes_csv
+    warm_kernels()
+    out = tmp_path / "ros"
+    p = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", "--algorithm",
+                          "single,cooperative", "--episodes", EPISODES, "--max-iterations", "400",
+                          "--quiet", "--out", str(out)], env=_leasing_env(ros_env),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    logs = [out / "logs" / "single" / "world_sim_1.log",
+            out / "logs" / "cooperative" / "world_sim_3.log"]
+    end = time.monotonic() + 180
+    # both worlds have logged an episode end (their episode lines are throttled to one
+    # a second); then a moment for the summaries to reach the launcher's monitors
+    while p.poll() is None and time.monotonic() < end and not all(
+            log.exists() and re.search(r"episode \d+:", log.read_text(errors="replace"))
+            for log in logs):
+        time.sleep(0.2)
+    time.sleep(1.0)
+    assert p.poll() is None, p.communicate()[1][-2000:]
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143 and "Traceback" not in err, err[-2000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "interrupted" and "SIGTERM" in run["reason"], run["reason"]
+    table = read_episodes_csv(out / "episodes.csv")
+    kept = list(table["algorithm"])
+    assert kept.count("single") >= 1 and kept.count("cooperative") >= 1, kept
+    assert kept == sorted(kept, key=["single", "cooperative"].index)
