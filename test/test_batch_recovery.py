@@ -69,6 +69,18 @@ class CrashingBatchLoopback(BatchLoopback):
                 fresh.restore(s.header, s.tables[0])
 
 
+def _run_crashing(team_class, algorithm, at):
+    """A 3-trial batched team of ``team_class`` (a crashing loopback), messages
+    interleaved by a seed of ``at``, checked equal to the engine: (world, learners, team)."""
+    team = {}
+
+    def make(*a, **kw):
+        team["t"] = team_class(*a, interleave=random.Random(at), **kw)
+        return team["t"]
+    world, learners, _ref = assert_batched_equals_engine(SHORT, algorithm, 3, loopback=make)
+    return world, learners, team["t"]
+
+
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 @pytest.mark.parametrize("at", [40, 130])
 def test_batched_learner_restarted_in_memory_equals_the_engine(algorithm, at):
@@ -81,13 +93,7 @@ def test_batched_learner_restarted_in_memory_equals_the_engine(algorithm, at):
     class Crash(CrashingBatchLoopback):
         pass
     Crash.victim, Crash.at = victim, at
-    team = {}
-
-    def make(*a, **kw):
-        team["t"] = Crash(*a, interleave=random.Random(at), **kw)
-        return team["t"]
-    world, learners, _ref = assert_batched_equals_engine(SHORT, algorithm, 3, loopback=make)
-    t = team["t"]
+    world, learners, t = _run_crashing(Crash, algorithm, at)
     assert t.targets, "the crash came after every trial had finished"
     # rows replayed from a later episode than the first had their snapshot handed back
     assert any(e > 0 for e in t.targets.values()) or at < 60
@@ -189,13 +195,7 @@ def test_batched_world_restarted_in_memory_equals_the_engine(algorithm, at):
     class Crash(WorldCrashingBatchLoopback):
         pass
     Crash.at = at
-    team = {}
-
-    def make(*a, **kw):
-        team["t"] = Crash(*a, interleave=random.Random(at), **kw)
-        return team["t"]
-    world, learners, _ref = assert_batched_equals_engine(SHORT, algorithm, 3, loopback=make)
-    t = team["t"]
+    world, learners, t = _run_crashing(Crash, algorithm, at)
     assert t.plan, "the crash came after every trial had finished"
     resumed = [k for k, e in t.plan.items() if e is not None]
     # every learner's row of a resumed trial went back to that episode's start
@@ -413,15 +413,10 @@ def test_batched_world_killed_and_restarted_resumes_exactly_into_one_bag(tmp_pat
     rows, every trial's episodes and final tables equal train's, and its bag stays one
     bag (a second storage file) that rosbags and load_bag read whole, each replayed
     episode superseded by its last version."""
-    import os
-
-    import yaml
-    from rosbags.rosbag2 import Reader
-
     from boxpush_ros.analysis.bagdata import load_bag
     from boxpush_ros.core.trials import run_comparison
     from boxpush_ros.nodes.launch import run_team_processes
-    from test_recovery import KillOnce
+    from test_recovery import KillOnce, assert_one_bag_of_two_files
     from test_ros_team import assert_matches_engine
     import time
 
@@ -442,11 +437,7 @@ def test_batched_world_killed_and_restarted_resumes_exactly_into_one_bag(tmp_pat
     log = (tmp_path / "batch_world_sim_3.log").read_text()
     assert log.count("all learners ready: starting") == 1
     assert "the learners are at (trial:episode)" in log and "resuming there" in log
-    assert sorted(os.listdir(bag)) == ["bag_0.mcap", "bag_1.mcap", "metadata.yaml"]
-    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert meta["relative_file_paths"] == ["bag_0.mcap", "bag_1.mcap"]
-    with Reader(bag) as r:      # rosbags reads both files, every message
-        assert sum(1 for _ in r.messages()) == r.message_count == meta["message_count"] > 0
+    assert_one_bag_of_two_files(bag)
     data = load_bag(str(bag))
     ref = run_comparison(ROS_SHORT, ["cooperative"], 2, 0)
     order = np.lexsort((data.table["episode"], data.table["trial"]))

@@ -169,8 +169,6 @@ def test_world_killed_and_respawned_resumes_into_one_bag(tmp_path):
     """SIGKILL of the recording world_sim; respawned with the same command it resumes at
     the learners' episode, and its bag stays one bag (two storage files) that rosbags
     and analyze read whole."""
-    from rosbags.rosbag2 import Reader
-
     from boxpush_ros.analysis.bagdata import load_bag
     from boxpush_ros.core.trials import run_comparison
 
@@ -183,11 +181,7 @@ def test_world_killed_and_respawned_resumes_into_one_bag(tmp_path):
     assert run.restarts == {"world_sim_3": 1}
     assert_matches_engine(run, SHORT, "cooperative", 1)
     assert "resuming there" in (tmp_path / "world_sim_3.log").read_text()
-    assert sorted(os.listdir(bag)) == ["bag_0.mcap", "bag_1.mcap", "metadata.yaml"]
-    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert meta["relative_file_paths"] == ["bag_0.mcap", "bag_1.mcap"]
-    with Reader(bag) as r:      # rosbags reads both files, every message
-        assert sum(1 for _ in r.messages()) == r.message_count == meta["message_count"] > 0
+    assert_one_bag_of_two_files(bag)
     data = load_bag(str(bag))
     ref = run_comparison(SHORT, ["cooperative"], 1, 0)
     order = np.lexsort((data.table["episode"], data.table["trial"]))
@@ -246,6 +240,17 @@ def test_learner_without_world_gives_up(ros_env, tmp_path):
     assert r.returncode == 1 and time.monotonic() - t0 < 30
     lines = [ln for ln in r.stderr.splitlines() if "giving up" in ln]
     assert len(lines) == 1 and "world_timeout" in lines[0]
+
+
+def assert_one_bag_of_two_files(bag):
+    """A restarted world's bag: one rosbag2 bag of two storage files, both listed in
+    metadata.yaml, which rosbags reads whole (every message)."""
+    from rosbags.rosbag2 import Reader
+    assert sorted(os.listdir(bag)) == ["bag_0.mcap", "bag_1.mcap", "metadata.yaml"]
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["relative_file_paths"] == ["bag_0.mcap", "bag_1.mcap"]
+    with Reader(bag) as r:      # rosbags reads both files, every message
+        assert sum(1 for _ in r.messages()) == r.message_count == meta["message_count"] > 0
 
 
 class StopFor:

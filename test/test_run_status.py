@@ -20,11 +20,16 @@ from boxpush_ros.core.trials import run_comparison
 from boxpush_ros.results import read_episodes_csv
 
 pytestmark = [pytest.mark.slow]
-LONG = ["--algorithm", "single", "--episodes", "400", "--max-iterations", "400", "--quiet"]
+# long enough not to finish within the failure test's 40 s --timeout on a quiet machine
+# (400 episodes did, once the batched/K = 1 speed-ups landed)
+N_EPISODES = 3000
+LONG = ["--algorithm", "single", "--episodes", str(N_EPISODES), "--max-iterations", "400",
+        "--quiet"]
 
 
 def assert_prefix_of_train(table, n):
-    ref = run_comparison(ModelParams().with_overrides(dict(episodes=400, max_iterations=400)),
+    ref = run_comparison(ModelParams().with_overrides(dict(episodes=N_EPISODES,
+                                                           max_iterations=400)),
                          ["single"], 1, 0)
     got = table["iterations"][np.argsort(table["episode"], kind="stable")]
     assert np.array_equal(table["episode"][np.argsort(table["episode"])], np.arange(n))
@@ -45,7 +50,7 @@ def test_failed_experiment_keeps_completed_episodes(tmp_path, ros_env):
     assert run["dropped"]["single"] == {"world_sim": {}, "learner_0": {}}
     table = read_episodes_csv(out / "episodes.csv")
     n = run["episodes_completed"]
-    assert 0 < n < 401 and len(table["episode"]) == n
+    assert 0 < n < N_EPISODES + 1 and len(table["episode"]) == n
     assert_prefix_of_train(table, n)
 
 
