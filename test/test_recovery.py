@@ -30,26 +30,38 @@ SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
 
 
 class CrashingLoopback(Loopback):
-    """The team in memory (no DDS), with one crash at tick ``at``: learner ``victim``
-    (a new LearnerCore, a new identity; the world hands it its last snapshot and replays)
-    or, with victim None, the world (a new WorldSim resumes from the learners' progress).
-    Messages in flight to the crashed member are lost; those from a dead world still
-    arrive."""
+    """The team in memory (no DDS), with one crash at tick ``at`` (or once ``at(world)``
+    is true): learner ``victim`` (a new LearnerCore, a new identity; the world hands it
+    its last snapshot on ``restore`` and replays) or, with victim None, the world (a new
+    WorldSim resumes from the learners' progress).  Messages in flight to the crashed
+    member are lost; those from a dead world still arrive.
 
-    def __init__(self, params, algorithm, victim, at, **kw):
+    ``resent_first``: the new learner first gets the world's last 2N + 2 step records (a
+    waiting world re-sent them after the new learner's reader matched, before it saw its
+    ``ready``).  ``lost_snapshot``: the world never got the victim's last snapshot (it
+    was killed before the snapshot reached the world), so it hands back an older one, or
+    none and replays the trial's first episode."""
+
+    def __init__(self, params, algorithm, victim, at, resent_first=False, lost_snapshot=False,
+                 **kw):
         super().__init__(params, algorithm, **kw)
         self.victim, self.at, self.crashed = victim, at, False
+        self.resent_first, self.lost_snapshot = resent_first, lost_snapshot
         self.kept = {}      # the world's copy of each robot's last snapshot
+        self.older = {}     # and the one before it (what it holds when the last is lost)
 
     def on_snapshot(self, robot, snapshot):
         super().on_snapshot(robot, snapshot)
+        if robot in self.kept:
+            self.older[robot] = self.kept[robot]
         self.kept[robot] = snapshot
 
     def on_command(self, robot, cmd):
         if cmd.stamp_ns != self.world.tick * self.world.tick_ns:
             return      # an answer to an abandoned attempt: the world drops it as stale
         super().on_command(robot, cmd)
-        if not self.crashed and self.world.tick >= self.at:
+        due = self.at(self.world) if callable(self.at) else self.world.tick >= self.at
+        if not self.crashed and due:
             self.crashed = True
             self.crash()
 
@@ -68,15 +80,19 @@ class CrashingLoopback(Loopback):
             fresh = LearnerCore(old.params, old.algorithm, k, old.base_seed)
             self.learners[k] = fresh
             introduce(self.learners)
-            kept = self.kept.get(k)
+            if self.resent_first:
+                for stamp, record in self.recent:
+                    self.send(k, "step", (stamp, record))
+            kept = self.older.get(k) if self.lost_snapshot else self.kept.get(k)
             target = (w.first_trial, 0) if kept is None else \
                 w.episode_after(int(kept.header["trial"]), int(kept.header["episode"]))
             gap = snapshot_gap(w.params, w.algorithm, target[1])
             if gap:     # the world stops with this reason (nodes/world_sim.py)
                 raise Refused(gap)
-            if kept is not None:
-                fresh.restore(kept.header, kept.tables[0])
+            if kept is not None:    # on restore: it may arrive after the step records
+                self.send(k, "restore", (None, kept))
             w.rewind_to(*target, w.tick + 1)
+            self.recent.clear()     # the abandoned attempt's records (as the node does)
         self.publish_observation(self.world.observation())
 
 
@@ -96,7 +112,6 @@ def test_in_memory_crash_and_replay_equal_the_engine(reading, victim, at):
     learners carry more than a snapshot from episode to episode (own_pair, no per-episode
     reset), a learner restarted in a trial's later episode is refused with the reason;
     everything else recovers exactly."""
-    from boxpush_ros.core.trials import run_comparison
     algorithm = "shared" if reading == "shared" else "cooperative"
     params = SHORT.with_overrides(READINGS[reading])
     team = CrashingLoopback(params, algorithm, victim, at, interleave=random.Random(at))
@@ -107,6 +122,12 @@ def test_in_memory_crash_and_replay_equal_the_engine(reading, victim, at):
         assert "which a snapshot does not hold" in str(e)
         return
     assert team.crashed
+    _assert_equals_engine(params, algorithm, world, finals)
+
+
+def _assert_equals_engine(params, algorithm, world, finals):
+    """The last version of each episode and the final tables are the engine's."""
+    from boxpush_ros.core.trials import run_comparison
     ref = run_comparison(params, [algorithm], 1, 0)
     done = {(e["trial"], e["episode"]): e for e in world.episodes_done}   # last version
     got = [done[k] for k in sorted(done)]
@@ -114,6 +135,40 @@ def test_in_memory_crash_and_replay_equal_the_engine(reading, victim, at):
     assert np.array_equal([e["return"] for e in got], ref.episodes["return"].ravel())
     for i in range(world.spec.n_robots):
         assert np.array_equal(finals[i], ref.q_tables[0, world.spec.table_of_robot[i]])
+
+
+def _after_first_episode(world):
+    """Crash point: the world is at step 1 of episode 1, so its last 2N + 2 step records
+    hold the end of episode 0 and the start of episode 1 (as in the CI failure: ticks 251
+    and 252 buffered by the respawned learner)."""
+    return len(world.episodes_done) >= 1 and world.step_index >= 1
+
+
+@pytest.mark.parametrize("algorithm", ["shared", "cooperative", "separate"])
+@pytest.mark.parametrize("at, lost", [(_after_first_episode, True), (_after_first_episode, False),
+                                      (100, True), (2, True)],
+                         ids=["ep1-no-snapshot", "ep1-snapshot", "mid-ep0", "ep0-start"])
+def test_restarted_learner_that_first_gets_resent_records_rejoins(algorithm, at, lost):
+    """The learner-restart race of CI (msg_docs/recovery.md): a respawned learner first
+    receives records the waiting world re-sent before it saw the new learner's ready
+    (old stamps: the end of episode 0, the start of episode 1), then the replay.  With no
+    snapshot of the victim the world replays episode 0 and hands nothing back; the old
+    start of episode 1 must not make the new learner wait, in front of the replay, for a
+    restore that never comes.  With a snapshot (handed back on restore, possibly after
+    the records) it rejoins at episode 1.  Each run (two interleaved delivery orders)
+    equals the engine; without the rule (``LearnerCore._drop_superseded``) the first
+    case stalls in every algorithm."""
+    params = SHORT
+    for seed in range(2):
+        team = CrashingLoopback(params, algorithm, 2 if algorithm != "separate" else 1, at,
+                                resent_first=True, lost_snapshot=lost,
+                                interleave=random.Random(seed))
+        world, learners, finals = team.run()
+        assert team.crashed
+        _assert_equals_engine(params, algorithm, world, finals)
+        victim = learners[team.victim]
+        # the re-sent records were there: dropped, or taken and then rewound
+        assert victim.dropped["before_start"] + victim.rewinds > 0
 
 
 class KillOnce:

@@ -136,7 +136,10 @@ class LearnerNode(Node):
                                  f"folder {os.path.dirname(self.checkpoint)} ({e.strerror}); "
                                  f"set ROS_HOME or checkpoint") from None
         if os.path.exists(self.checkpoint):
-            self.core.restore(*load_checkpoint(self.checkpoint))
+            header, table = load_checkpoint(self.checkpoint)
+            if not self.core.restore(header, table):
+                raise ValueError(f"parameter 'checkpoint': '{self.checkpoint}' holds robot "
+                                 f"{int(header['robot'])}'s table, not robot {self.robot_id}'s")
             self.get_logger().warn(f"restored Q-table from {self.checkpoint} (trial "
                                    f"{self.core.trial}, episode {self.core.episode}"
                                    + ("" if cfg.checkpoint else "; left by an unfinished run "
@@ -313,9 +316,8 @@ class LearnerNode(Node):
         # A restarted learner continues from its own snapshot (the world's hand-back on
         # restore, or its own q_table while another publisher of it lives), never from a
         # peer's: the team replays the episode after this robot's own last snapshot.
-        if self.core.last_tick is None and not self.core.rewinds \
-                and header["robot"] == self.robot_id:
-            self.core.restore(header, tables[0])
+        # (LearnerCore.restore: only before it has processed an observation)
+        if header["robot"] == self.robot_id and self.core.restore(header, tables[0]):
             self.get_logger().info(f"caught up from robot {int(header['robot'])}'s snapshot "
                                    f"(trial {self.core.trial}, episode {self.core.episode})")
             self.pump()

@@ -289,14 +289,21 @@ class LearnerCore:
             return None
         return header, tables
 
-    def restore(self, header: dict, table: np.ndarray):
-        """Continue from a snapshot (a restarted or late-joining learner)."""
+    def restore(self, header: dict, table: np.ndarray) -> bool:
+        """Continue from a snapshot of this robot (a restarted or late-joining learner:
+        its checkpoint, or the world's hand-back on ``restore``).  Only a learner that has
+        processed no observation takes it (a snapshot sent again, or its own ``q_table``
+        coming back, changes nothing); False when ignored."""
+        if int(header["robot"]) != self.robot_id or self.last_tick is not None \
+                or self.rewinds:
+            return False
         m = self.memory
         m.tables[0] = table
         m.trial, m.episode = int(header["trial"]), int(header["episode"])
         m.decisions = int(header["decisions"])
         self.key = self._stream_key(m.trial)
         self._starts.clear()
+        return True
 
     def restore_memory(self, memory: Memory):
         """Return to a copy of :attr:`memory` taken at an episode's start.  Observations
@@ -395,11 +402,27 @@ class LearnerCore:
         self.last_tick = int(f["tick"]) - 1   # the replay need not follow the last tick
         self.rewinds += 1
 
+    def _drop_superseded(self):
+        """A learner that has processed nothing starts at the newest episode start it
+        holds: the world publishes in stamp order and replays from a fresh stamp, so an
+        older record (one the waiting world re-sent before it saw this learner's
+        ``ready``) belongs to an attempt the world abandoned.  Without this, a restarted
+        learner that first got such a record of a later episode's start waited for a
+        restore that a world holding no snapshot of it never sends, in front of the
+        replay's records (msg_docs/recovery.md)."""
+        starts = [st for st, (f, _) in self._obs.items() if P.episode_start(f)]
+        if not starts:
+            return
+        newest = max(starts)
+        for stamp in [st for st in self._obs if st < newest]:
+            del self._obs[stamp]
+            self.dropped["before_start"] += 1
+
     def _restart_point(self, f) -> str:
         """How an observation stands to recovery: 'rewind' (a new attempt of an episode
         whose start I kept), 'wait' (an episode start I cannot take before a restore),
         'skip' (a restarted learner ignores everything before an episode start), or ''."""
-        if f["done"] or f["episode_over"] or f["step"] != 0:
+        if not P.episode_start(f):
             return "skip" if self.last_tick is None and not f["done"] else ""
         key = (int(f["trial"]), int(f["episode"]))
         if key in self._starts and self._epoch.get(key, -1) < P.stamp_ns(
@@ -434,6 +457,8 @@ class LearnerCore:
         rewind = [st for st, (f, _) in self._obs.items() if self._restart_point(f) == "rewind"]
         if rewind:
             self._rewind(max(rewind), self._obs[max(rewind)][0])
+        if self.last_tick is None and self.stage is Stage.IDLE:
+            self._drop_superseded()
         while self.stage is not Stage.DONE and self._obs:
             stamp = min(self._obs)
             f, ranges = self._obs[stamp]

@@ -49,7 +49,8 @@ class Loopback:
         self.interleave = interleave
         self.tamper = tamper
         self.finals = {}
-        self.queue = []     # (receiver, kind, (key, payload)); kind 'step' or 'delta'
+        self.queue = []     # (receiver, kind, (key, payload)); kind 'step', 'delta' or
+        #                     'restore' (a Snapshot)
         n = self.world.spec.n_robots
         self.recent = deque(maxlen=P.resend_window(n))  # (stamp, record): re-sent on timeout
         self.dropped = Counter()    # what the world dropped (re-sent commands)
@@ -136,6 +137,8 @@ class Loopback:
                     self.learners[dest].on_step(value)
                 elif kind == "delta":
                     self.learners[dest].on_delta(key, value)
+                elif kind == "restore":     # the world hands a restarted learner its snapshot
+                    self.learners[dest].restore(value.header, value.tables[0])
             learner = self.learners[item[0]]
             for msg in learner.poll():
                 routes[type(msg)](learner.robot_id, msg)

@@ -197,6 +197,12 @@ def unpack_step(data, n_robots: int, robot: int):
     return fields, validate_scan(data[first:first + N_SECTORS])
 
 
+def episode_start(step: dict) -> bool:
+    """Whether a step record (STEP_FIELDS values) is an episode's first observation:
+    where a (re)started learner can begin, and where a replay begins (recovery.md)."""
+    return not step["done"] and not step["episode_over"] and step["step"] == 0
+
+
 def as_int(values: dict, name: str) -> int:
     v = values[name]
     if not math.isfinite(v) or v != int(v):
