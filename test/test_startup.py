@@ -2,6 +2,7 @@
 nodes forked from the warm forkserver (nodes/zygote.py)."""
 
 import os
+import random
 import shutil
 import signal
 import subprocess
@@ -126,12 +127,12 @@ def test_forkable_nodes_run_the_console_scripts_main():
         assert EXECUTABLES[name] == f"boxpush_ros.nodes.{target}"
 
 
-def _wait_for(path, text, proc, seconds=60):
+def _wait_for(path, text, proc, seconds=60, poll=0.05):
     end = time.monotonic() + seconds
     while time.monotonic() < end and proc.poll() is None:
         if os.path.exists(path) and text in open(path, errors="replace").read():
             return True
-        time.sleep(0.05)
+        time.sleep(poll)
     return False
 
 
@@ -155,6 +156,101 @@ def test_forked_nodes_stop_on_signals_as_executables_do(sig, ros_env, tmp_path):
             if p.poll() is None:
                 p.kill()
                 p.wait(timeout=10)
+
+
+@pytest.mark.ros
+def test_sigint_at_random_moments_always_exits_130(ros_env, tmp_path):
+    """Issue 9: a node stopped by SIGINT sometimes aborted (exit -6, rclpy's events
+    executor: "Destroying callback manager with callbacks remaining"): rclpy's own
+    handler shut the context down from its signal thread while the executor was still
+    registering the node's entities in its first spin.  spin_node now handles the
+    signals itself and takes the node down in order (nodes/runner.py).  A team of one
+    (world_sim and its learner, algorithm single) is started again and again, and each
+    process gets SIGINT at its own random moment: right after its start-up line (its
+    first spin), during the handshake, or while the team runs.  Every one exits 130,
+    without an abort or a traceback.  (The abort itself is too rare to show here: none
+    in 200 such SIGINTs before the fix; the test below makes its moment deterministic.)"""
+    from boxpush_ros.nodes.zygote import ForkedProcess
+    rounds, rng = 8, random.Random(9)
+    args = ["--ros-args", "-p", "algorithm:=single", "-p", "episodes:=100000"]
+    for r in range(rounds):
+        logs = [str(tmp_path / f"{exe}_{r}.log") for exe in ("world_sim", "learner")]
+        procs = [ForkedProcess(exe, args, ros_env, log)
+                 for exe, log in zip(("world_sim", "learner"), logs)]
+        try:
+            for p, log in zip(procs, logs):
+                assert _wait_for(log, "waiting for", p, poll=0.005), _log(log, p)
+            start = time.monotonic()
+            delays = [rng.uniform(0.0, 1.5) for _ in procs]
+            for delay, k in sorted(zip(delays, range(len(procs)))):
+                time.sleep(max(0.0, start + delay - time.monotonic()))
+                procs[k].send_signal(signal.SIGINT)
+            for p, log in zip(procs, logs):
+                assert p.wait(timeout=30) == 130, (r, delays, _log(log, p))
+                text = open(log).read()
+                assert "Traceback" not in text and "Aborted" not in text, (r, delays, text)
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(timeout=10)
+
+
+# A node whose first spin gets the signal exactly while the events executor registers
+# its entities: a waitable of the node sends it when the executor asks for its entities,
+# then sleeps, so that a signal handler that shuts the context down from a thread of its
+# own (rclpy's) does so in the middle of the registration.
+_SIGNAL_IN_FIRST_SPIN = """
+import os, signal, sys, time
+from rclpy.waitable import NumberOfEntities, Waitable
+from boxpush_ros.nodes import runner
+from boxpush_ros.nodes.{module} import {cls} as Node_, PARAMETERS
+
+class Trap(Waitable):
+    fired = False
+    def is_ready(self, wait_set): return False
+    def take_data(self): return None
+    async def execute(self, data): return None
+    def add_to_wait_set(self, wait_set): pass
+    def get_num_entities(self):
+        if not Trap.fired:
+            Trap.fired = True
+            os.kill(os.getpid(), {sig})
+            time.sleep(0.3)
+        return NumberOfEntities()
+
+def factory():
+    node = Node_()
+    node.add_waitable(Trap(node.default_callback_group))
+    return node
+
+code = runner.spin_node(factory, ["--ros-args", "-p", "algorithm:=single"], "{module}", "",
+                        params=PARAMETERS)
+assert Trap.fired
+sys.exit(code)
+"""
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("module, cls, sig", [("world_sim", "WorldSimNode", signal.SIGINT),
+                                              ("learner", "LearnerNode", signal.SIGTERM)])
+def test_a_signal_while_the_executor_registers_the_node_exits_cleanly(module, cls, sig,
+                                                                      ros_env):
+    """The abort's mechanism, made deterministic: with rclpy's own signal handlers, the
+    context was shut down half-way through the first spin's registration of the node's
+    entities, the rest failed, the callbacks registered so far were never removed, and
+    the executor aborted when it was freed (exit -6 / 134).  With spin_node's handlers
+    the node exits 128 + the signal after its clean close."""
+    script = _SIGNAL_IN_FIRST_SPIN.format(module=module, cls=cls, sig=int(sig))
+    r = subprocess.run([sys.executable, "-c", script], env=ros_env, capture_output=True,
+                       text=True, timeout=60)
+    out = r.stdout + r.stderr
+    assert r.returncode == 128 + sig, out
+    assert "Destroying callback manager" not in out and "Traceback" not in out, out
+
+
+def _log(path, proc):
+    return open(path).read() if os.path.exists(path) else f"no log; exit {proc.poll()}"
 
 
 @pytest.mark.ros

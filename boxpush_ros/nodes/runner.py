@@ -17,8 +17,12 @@ import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, \
     ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from ..util import one_line, startup_mark
+
+SPIN_SLICE_S = 0.5      # the longest a node spins before its loop looks at its state again
 
 # Raised while a node reads its parameters: a bad value stops it with one line.
 PARAMETER_ERRORS = (ValueError, ParameterException, InvalidParameterTypeException,
@@ -106,12 +110,17 @@ def rcl_error_line(error: Exception) -> str:
 
 
 class _Signals:
-    """Which of SIGINT/SIGTERM stopped the process (rclpy's handlers shut the context
-    down and then call these; before rclpy is up, they raise KeyboardInterrupt)."""
+    """SIGINT/SIGTERM for a node's process: which one stopped it.  rclpy installs no
+    handler of its own (``spin_node`` initialises it with ``SignalHandlerOptions.NO``),
+    so a signal never shuts the context down behind the executor's back: before the
+    node spins it raises KeyboardInterrupt; while it spins, the handler (run by Python
+    in the main thread, between two callbacks' bytecodes) calls ``stop``, which ends the
+    spin, and the node is then taken down in order with its context still valid."""
 
     def __init__(self):
         self.received = None
         self.spinning = False
+        self.stop = None
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
@@ -119,6 +128,8 @@ class _Signals:
         self.received = self.received or signum
         if not self.spinning:
             raise KeyboardInterrupt
+        if self.stop is not None:
+            self.stop()
 
     def exit_code(self, finite: bool) -> int:
         """128 + the signal for a finite run stopped early; 0 for a node whose normal stop
@@ -147,7 +158,16 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
     apply_discovery_defaults(os.environ)
     signals = _Signals() if _in_main_thread() else None
     try:
-        rclpy.init(args=[prog, *argv])
+        # Our handlers, not rclpy's: on a signal, rclpy's shut the context down from a
+        # thread of their own (rcl_shutdown) at any moment, also while the events
+        # executor was registering the node's entities (its first spin), which then
+        # failed half-way and left callbacks registered that no clean-up removes: the
+        # executor aborts the process when it is freed ("Destroying callback manager
+        # with callbacks remaining", exit -6; issue 9).  Here the order is fixed: stop
+        # spinning, take the node off the executor and shut the executor down, destroy
+        # the node, then shut rclpy down.
+        rclpy.init(args=[prog, *argv], signal_handler_options=(
+            SignalHandlerOptions.NO if signals else None))
     except KeyboardInterrupt:
         return signals.exit_code(finite) if signals else 130
     except Exception as e:  # noqa: BLE001 - rcl rejects the arguments: one line, exit 2
@@ -171,27 +191,28 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         startup_mark(f"{prog}: node created")
         spinner = make_executor(executor_kind)
         spinner.add_node(node)
+        # until the node finishes or a signal comes (signals.stop)
+        stop = Future()
+        node.finished.add_done_callback(lambda _: _complete(stop))
+        if signals:
+            signals.stop = lambda: _complete(stop)
         # EventsExecutor busy-waits without ever running callbacks when
-        # spin_until_future_complete has no timeout: spin in bounded slices instead.
-        while rclpy.ok() and not node.finished.done():
-            spinner.spin_until_future_complete(node.finished, timeout_sec=1.0)
+        # spin_until_future_complete has no timeout: spin in bounded slices instead
+        # (which also bound how long a signal waits for Python to run its handler).
+        while rclpy.ok() and not stop.done():
+            spinner.spin_until_future_complete(stop, timeout_sec=SPIN_SLICE_S)
         if node.finished.done():
             startup_mark(f"{prog}: finished")
             return int(node.finished.result() or 0)
         return signals.exit_code(finite) if signals else 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return signals.exit_code(finite) if signals else 0
-    except Exception:  # noqa: BLE001
-        # a callback that was publishing when Ctrl-C / SIGTERM shut the context down
-        # ("publisher's context is invalid"): that is the signal's stop, not a crash
-        # (rclpy's handler shuts the context down before ours runs: ask rclpy.ok() first)
-        if signals and not rclpy.ok() and signals.received:
-            return signals.exit_code(finite)
-        raise
     finally:
         report = getattr(node, "drop_report", None)
         if report is not None and not report.closed:   # stopped before its end
             print(f"{prog}: stopped; dropped: {report.close()}", file=sys.stderr, flush=True)
+        if signals:
+            signals.stop = None
         if spinner is not None:
             # the events executor aborts the process (SIGABRT, "Destroying callback manager
             # with callbacks remaining") if it is freed while a node's callbacks are still
@@ -201,10 +222,15 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
                 try:
                     step()
                 except Exception as e:  # noqa: BLE001 - said, then the clean-up goes on
-                    # (an abort still seen rarely on SIGINT under load: this names why)
                     print(f"{prog}: executor clean-up: {one_line(e)}", file=sys.stderr,
                           flush=True)
+            spinner = None      # freed here, while the node and the context still exist
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
         startup_mark(f"{prog}: rclpy shut down")
+
+
+def _complete(future) -> None:
+    if not future.done():
+        future.set_result(None)
