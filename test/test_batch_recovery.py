@@ -102,6 +102,49 @@ def test_batched_learner_restarted_in_memory_equals_the_engine(algorithm, at):
         assert all(l.rows.ints[k, K.REWINDS] == 1 for l in others)
 
 
+class ResentFirstBatchLoopback(CrashingBatchLoopback):
+    """The learner-restart race (msg_docs/recovery.md, "A learner restarts"), batched:
+    the victim dies at the first record in which a row starts a later episode than its
+    trial's first, before its snapshot of that trial's last episode reached the world
+    (so the world replays that trial from its first episode and hands nothing back for
+    it), and the new learner first gets that record, as the waiting world re-sent it
+    before it saw the new ready, then the replay's."""
+
+    lost = None
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.victim = len(self.learners) - 1       # the last robot
+
+    def publish_record(self, data):
+        rec = np.asarray(data, dtype=np.float64).reshape(self.world.k, -1)
+        later = [k for k in range(rec.shape[0]) if rec[k, K.S_STEP] == 0
+                 and rec[k, K.S_EPISODE] >= 1 and not rec[k, K.S_OVER]
+                 and not rec[k, K.S_DONE]]
+        if not later or self.targets is not None or self.world.done:
+            BatchLoopback.publish_record(self, data)
+            return
+        old = np.array(data, dtype=np.float64)
+        BatchLoopback.publish_record(self, old)     # the victim's copy is lost below
+        self.lost = later
+        for k in later:
+            self.kept.pop(k, None)
+        self.crash()
+        self.queue.append((self.victim, "step", None, old))    # re-sent, first
+        BatchLoopback.publish_record(self, self.world.record())
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_restarted_batched_learner_that_first_gets_a_resent_record_rejoins(algorithm):
+    """A row of the new learner whose first record is a later episode's start waits for
+    a snapshot; one the world does not hold must not keep it waiting in front of the
+    replay's record (team/batch_kernel.py _accept_steps: a row that has processed
+    nothing begins at the newest episode start it got).  Every trial equals the
+    engine's (before that rule the team stalled in every algorithm)."""
+    world, learners, t = _run_crashing(ResentFirstBatchLoopback, algorithm, 7)
+    assert t.lost and all(t.targets[k] == 0 for k in t.lost), (t.lost, t.targets)
+
+
 def test_a_row_the_others_cannot_return_to_is_refused():
     """A snapshot older than the previous episode (the other learners keep only two
     starts): the world refuses with the reason and changes nothing."""

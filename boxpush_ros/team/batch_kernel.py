@@ -266,6 +266,12 @@ def _accept_steps(cfg, rows, rec, present):
             continue
         ints[k, NEWEST] = stamp
         present[k] = True
+        if ints[k, LAST_TICK] == NONE and rec[k, S_DONE] == 0 and rec[k, S_OVER] == 0 \
+                and rec[k, S_STEP] == 0:
+            # a row that has processed nothing begins at the newest episode start it
+            # got: older records are an attempt the world abandoned (it re-sent them
+            # before it saw this learner's ready), LearnerCore._drop_superseded
+            ints[k, MIN_STAMP] = stamp
         if _restart_point(cfg, ints, k, rec, stamp) == POINT_REWIND:
             _rewind(cfg, rows, k, rec, stamp)
 
