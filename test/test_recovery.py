@@ -220,6 +220,103 @@ def test_respawned_learner_equals_train(tmp_path):
 
 @pytest.mark.ros
 @pytest.mark.slow
+def test_respawned_learner_given_resent_records_first_rejoins_over_ros(ros_env, tmp_path):
+    """The CI race over DDS, made deterministic (nodes in this process, one executor):
+    shared learner 2 dies as it ends episode 0, before its snapshot and last delta go
+    out, so the world holds no snapshot of it; the world, waiting at the start of
+    episode 1, re-sends its last step records (every 0.2 s); the new learner 2 says
+    ``ready`` only once it has received them.  The world replays episode 0 and hands
+    nothing back; the new learner begins at the replay's start, and the run equals
+    train's.  (Before the fix it waited for a restore in front of the replay, and the
+    world gave up.)"""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from boxpush_ros.nodes.launch import _checkpoint, node_parameters
+    from boxpush_ros.nodes.learner import LearnerNode
+    from boxpush_ros.nodes.runner import make_executor
+    from boxpush_ros.nodes.world_sim import WorldSimNode
+    from boxpush_ros.team.learner import Snapshot
+
+    class DiesAtItsFirstSnapshot(LearnerNode):
+        """Gone as it would publish its first snapshot: nothing of that poll goes out."""
+        dead = False
+
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            poll = self.core.poll
+
+            def guarded():
+                out = poll()
+                if any(isinstance(m, Snapshot) for m in out):
+                    self.dead = True
+                    return []
+                return out
+            self.core.poll = guarded
+
+        def pump(self):
+            if not self.dead:
+                super().pump()
+
+    class ReadyAfterResentRecords(LearnerNode):
+        """Says ready only once the waiting world's re-sent step records reached it."""
+        def check_ready(self):
+            if self.core.newest_stamp >= 0:
+                super().check_ready()
+
+    params, algorithm = SHORT, "shared"
+    world_p, learner_p = node_parameters(params, algorithm, 1, 0, 0.2,
+                                         {"give_up_after": 30.0})
+    learner_p["observers"] = 0      # no monitor here
+
+    def overrides(d):
+        return [Parameter(k, value=v) for k, v in d.items()]
+
+    def learner(cls, i):
+        return cls(f"learner_{i}", context=context, parameter_overrides=overrides(
+            {**learner_p, "robot_id": i, **_checkpoint(str(tmp_path), i)}))
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
+    nodes = []
+    try:
+        learners = [learner(LearnerNode, 0), learner(LearnerNode, 1),
+                    learner(DiesAtItsFirstSnapshot, 2)]
+        world = WorldSimNode(context=context, parameter_overrides=overrides(world_p))
+        nodes = [*learners, world]
+        ex = make_executor("events", context=context)
+        for n in nodes:
+            ex.add_node(n)
+        deadline, replaced = time.monotonic() + 150, None
+        while time.monotonic() < deadline and not world.finished.done():
+            ex.spin_once(timeout_sec=0.05)
+            if replaced is None and learners[2].dead:
+                replaced = time.monotonic()
+                ex.remove_node(learners[2])
+                learners[2].destroy_node()
+                nodes.remove(learners[2])
+                learners[2] = learner(ReadyAfterResentRecords, 2)
+                nodes.append(learners[2])
+                ex.add_node(learners[2])
+        assert replaced is not None, "learner 2 never ended an episode"
+        assert world.finished.done() and world.finished.result() == 0, \
+            f"the world did not finish: robot 2 waits for {learners[2].core.waiting_for()}"
+        end = time.monotonic() + 10     # the learners take the 'done' record
+        while time.monotonic() < end and not all(l.core.done for l in learners):
+            ex.spin_once(timeout_sec=0.05)
+        new = learners[2].core
+        assert new.dropped["before_start"] > 0    # it had the re-sent records
+        assert new.rewinds == 0 and new.done
+        finals = {i: l.core.q.copy() for i, l in enumerate(learners)}
+        _assert_equals_engine(params, algorithm, world.world, finals)
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
 def test_world_killed_and_respawned_resumes_into_one_bag(tmp_path):
     """SIGKILL of the recording world_sim; respawned with the same command it resumes at
     the learners' episode, and its bag stays one bag (two storage files) that rosbags
