@@ -69,7 +69,7 @@ class CrashingBatchLoopback(BatchLoopback):
                 fresh.restore(s.header, s.tables[0])
 
 
-def _run_crashing(team_class, algorithm, at):
+def _run_crashing(team_class, algorithm, at, params=SHORT):
     """A 3-trial batched team of ``team_class`` (a crashing loopback), messages
     interleaved by a seed of ``at``, checked equal to the engine: (world, learners, team)."""
     team = {}
@@ -77,7 +77,7 @@ def _run_crashing(team_class, algorithm, at):
     def make(*a, **kw):
         team["t"] = team_class(*a, interleave=random.Random(at), **kw)
         return team["t"]
-    world, learners, _ref = assert_batched_equals_engine(SHORT, algorithm, 3, loopback=make)
+    world, learners, _ref = assert_batched_equals_engine(params, algorithm, 3, loopback=make)
     return world, learners, team["t"]
 
 
@@ -246,6 +246,46 @@ def test_batched_world_restarted_in_memory_equals_the_engine(algorithm, at):
                            for k in resumed)
 
 
+class TrialEndCrashingBatchLoopback(WorldCrashingBatchLoopback):
+    """The world dies right after it published the record in which a trial ended (its
+    row done), which only robot 0 received: robot 0 has finished that trial, the others
+    are still in its last episode.  (Before, the new world refused: "trial t is finished
+    for robot(s) [0] and not for robot(s) [1, 2]".)"""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.seen, self.ended = set(), None
+
+    def publish_record(self, data):
+        rec = np.asarray(data, dtype=np.float64).reshape(self.world.k, -1)
+        done = {k for k in range(rec.shape[0]) if rec[k, K.S_DONE]}
+        if self.plan is None and not self.dead and done - self.seen \
+                and len(done) < rec.shape[0]:
+            self.ended = sorted(done - self.seen)
+            self.queue.append((0, "step", None, rec.ravel().copy()))    # robot 0's copy
+            self.dead = True
+            return
+        self.seen |= done
+        if not self.dead:
+            BatchLoopback.publish_record(self, data)
+
+
+@pytest.mark.parametrize("algorithm", ["separate", "shared", "cooperative"])
+def test_batched_world_dead_between_a_trials_end_and_every_learner_resumes(algorithm):
+    """The trial that robot 0 finished and the others did not is replayed from its last
+    episode's start (robot 0's finished row goes back there too), the other trials
+    resume as usual, and every trial equals the engine's.  (Teams of several learners:
+    with one, a trial is finished for all or none.)"""
+    # a goal near the start: the trials end at different ticks
+    near = SHORT.with_overrides(dict(goal_x=60.0, goal_y=30.0))
+    world, learners, t = _run_crashing(TrialEndCrashingBatchLoopback, algorithm, 11, near)
+    n_eps = learners[0].cfg.n_episodes
+    assert t.ended and t.plan, "no trial ended before the others"
+    for k in t.ended:
+        assert t.plan[k] == n_eps - 1
+        assert learners[0].rows.ints[k, K.REWINDS] >= 1     # the finished row went back
+
+
 def test_batched_world_resume_refuses_rows_it_cannot_replay():
     """A trial some learners finished and others did not, or one whose learners can
     return to no common start: ValueError with the reason, nothing changed."""
@@ -266,6 +306,11 @@ def test_batched_world_resume_refuses_rows_it_cannot_replay():
     with pytest.raises(ValueError, match="trial 1: the learners can return to no common"):
         w.resume(apart)
     np.testing.assert_array_equal(w.w.ints, before)
+    # finished for some, the others in its last episode, the finished ones kept its start:
+    # the last episode again for all (the world died between the trial's end and them)
+    end = [[row(0, n, 40), row(1, 1, 50)], [row(0, n - 1, 40), row(1, 1, 50)],
+           [row(0, n - 1, 40), row(1, 1, 50)]]
+    assert BatchWorldSim(SHORT, "cooperative", 2).resume(end) == {0: n - 1, 1: 1}
     plan = w.resume([[row(0, n, -1), row(1, 2, 80)]] * 2 + [[row(0, n, -1), row(1, 1, 30)]])
     assert plan == {0: None, 1: 1}
     assert w.worlds[0].done and not w.worlds[1].done and w.worlds[1].episode == 1

@@ -274,11 +274,19 @@ class BatchWorldSim:
                 plan[k], fresh = None, False
                 continue
             if any(finished):
-                raise ValueError(
-                    f"trial {trial} is finished for robot(s) "
-                    f"{[i for i, f in enumerate(finished) if f]} and not for robot(s) "
-                    f"{[i for i, f in enumerate(finished) if not f]}: they cannot replay it "
-                    "together")
+                # the world died in the ticks between the trial's end and every learner
+                # taking it: a finished row that kept its last episode's start replays
+                # that episode with the others (its start's tick is in its report)
+                if any(f and (r["trial"] != trial or r["tick"] < 0)
+                       for r, f in zip(rows, finished)):
+                    raise ValueError(
+                        f"trial {trial} is finished for robot(s) "
+                        f"{[i for i, f in enumerate(finished) if f]} and not for robot(s) "
+                        f"{[i for i, f in enumerate(finished) if not f]}, and a finished "
+                        "one kept no start of its last episode: they cannot replay it "
+                        "together")
+                rows = [dict(r, episode=n_eps - 1) if f else r
+                        for r, f in zip(rows, finished)]
             try:
                 point = resume_point(rows, ticks)
             except ValueError as e:
@@ -525,16 +533,19 @@ class BatchLearnerCore:
         """Each row's PROGRESS_FIELDS, by the K = 1 rule (``progress_of``): the newest
         episode start the row kept and its tick, or the episode after a restored
         snapshot (tick -1), or -1s; a finished row reports its trial and episode
-        ``n_episodes`` (one past the last: the trial is over)."""
+        ``n_episodes`` (one past the last: the trial is over), with the tick of the
+        last episode start it kept (-1 if none: a restarted world can replay that
+        episode for it, BatchWorldSim.resume)."""
         n_eps = self.cfg.n_episodes
         out = []
         for k, row in enumerate(self.rows.ints.tolist()):     # plain ints: ~10x faster
-            if row[K.STAGE] == K.DONE:
-                out.append({"identity": self.identity, "trial": k, "episode": n_eps,
-                            "tick": -1})
-                continue
             starts = [(row[b + K.ST_TRIAL], row[b + K.ST_EPISODE], row[b + K.ST_TICK])
                       for b in (K.START0, K.START0 + 5) if row[b + K.ST_VALID]]
+            if row[K.STAGE] == K.DONE:
+                last = [s for s in starts if s[:2] == (k, n_eps - 1)]
+                out.append({"identity": self.identity, "trial": k, "episode": n_eps,
+                            "tick": last[0][2] if last else -1})
+                continue
             memory = None if K.NONE in (row[K.TRIAL], row[K.EPISODE]) \
                 else (row[K.TRIAL], row[K.EPISODE])
             out.append(progress_of(self.identity, max(starts) if starts else None, memory,

@@ -245,7 +245,7 @@ def _accept_steps(cfg, rows, rec, present):
     first = N_STEP + cfg.robot * N_RANGES
     for k in range(rec.shape[0]):
         present[k] = False
-        if ints[k, STAGE] == DONE:
+        if ints[k, STAGE] == DONE and not _replays_kept_start(ints, k, rec):
             continue
         ok = True
         for f in range(N_STEP):
@@ -274,6 +274,22 @@ def _accept_steps(cfg, rows, rec, present):
             ints[k, MIN_STAMP] = stamp
         if _restart_point(cfg, ints, k, rec, stamp) == POINT_REWIND:
             _rewind(cfg, rows, k, rec, stamp)
+
+
+@njit(inline="always")
+def _replays_kept_start(ints, k, rec):
+    """Whether row k's record starts an episode whose start the row kept, at a later
+    stamp than that start's: a replay.  A finished row takes one (a batched world that
+    died in the ticks between a trial's end and every learner taking it replays the
+    trial's last episode, BatchWorldSim.resume); anything else is nothing to it."""
+    for f in (S_TRIAL, S_EPISODE, S_STEP, S_SEC, S_NSEC):
+        if not _is_int(rec[k, f]):
+            return False
+    if rec[k, S_DONE] != 0 or rec[k, S_OVER] != 0 or rec[k, S_STEP] != 0:
+        return False
+    slot = _start_slot(ints, k, np.int64(rec[k, S_TRIAL]), np.int64(rec[k, S_EPISODE]))
+    return slot >= 0 and ints[k, START0 + 5 * slot + ST_EPOCH] < _stamp(rec[k, S_SEC],
+                                                                        rec[k, S_NSEC])
 
 
 @njit
