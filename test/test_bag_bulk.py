@@ -111,7 +111,8 @@ def _assert_same(a, b):
 
 @pytest.fixture(scope="module")
 def batch_bags(tmp_path_factory):
-    """K = 3 batched bags of two algorithms (testing.batch_bag) and the engine's runs."""
+    """K = 3 batched bags of two algorithms (testing.batch_bag) and the engine's runs:
+    cooperative's with the Q-deltas (record_deltas), single's as by default, without."""
     from boxpush_ros.cli.experiment import bag_metadata
     from boxpush_ros.core.trials import run_comparison
     from boxpush_ros.testing.batch_bag import record_batch_bag
@@ -119,7 +120,7 @@ def batch_bags(tmp_path_factory):
     out = {}
     for alg in ("single", "cooperative"):
         record_batch_bag(root / alg, SHORT, alg, 3, 0, metadata=bag_metadata(SHORT, alg, 3, 0),
-                         record_tables="last")
+                         record_tables="last", record_deltas=alg == "cooperative")
         out[alg] = (root / alg, run_comparison(SHORT, [alg], 3, 0, record_paths=True))
     return out
 
@@ -185,7 +186,7 @@ def test_batch_bag_is_the_engines_run(batch_bags, alg, tmp_path):
             assert np.array_equal(data.trial_q_tables[(i, t)],
                                   ref.q_tables[t, spec.table_of_robot[i]])
     with BagReader(path) as r:
-        assert set(r.topic_types) == set(batch_topics(spec.n_robots))
+        assert set(r.topic_types) == set(batch_topics(spec.n_robots, alg == "cooperative"))
         counts = {t.name: t.count for t in r.topics}
     assert counts[P.EPISODE_TOPIC] == 3 * (SHORT.episodes + 1)
     assert all(counts[P.robot_topic(i, "q_table")] == 3 for i in range(spec.n_robots))
@@ -205,7 +206,7 @@ def test_batch_bag_holds_the_bytes_the_batched_world_records(tmp_path, batch_bag
     bag = tmp_path / "node"
     run_team_in_process(SHORT, alg, trials=3, timeout=180, batch=True, world_extra={
         "record": str(bag), "record_metadata": bag_metadata(SHORT, alg, 3, 0),
-        "record_tables": "last"})
+        "record_tables": "last", "record_deltas": True})
 
     def per_topic(path):
         out = {}

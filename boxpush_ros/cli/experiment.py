@@ -61,6 +61,11 @@ def build_parser() -> Parser:
                         "trial's final one, what analyze reads), all (every trial's at each "
                         "episode end: a bag ~1.6x as large, recording costs ~15%% of the step "
                         "rate), none (default: last; a single-trial team's bag keeps all)")
+    p.add_argument("--record-deltas", action="store_true",
+                   help="a batched team's bag also keeps the learners' Q-deltas "
+                        "(robot_<i>/q_delta; the world then receives every delta: ~15%% more "
+                        "CPU a tick; the analysis does not read them; a single-trial team's "
+                        "bag always keeps them)")
     p.add_argument("--batch", action=argparse.BooleanOptionalAction, default=None,
                    help="trial-batched lockstep (the default with --trials > 1): each "
                         "algorithm's trials run together in one team, K = --trials worlds "
@@ -109,7 +114,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    timeout: float = 3600.0, step_timeout: float = 5.0, command=None,
                    log=None, progress=None, domain: int | None = None,
                    batch: bool = False, respawn: int = DEFAULT_RESPAWN,
-                   record_tables: str = "last", parallel: bool = True) -> ExperimentResult:
+                   record_tables: str = "last", record_deltas: bool = False,
+                   parallel: bool = True) -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, its own team; the teams side by side
     (``parallel``, see :func:`teams_at_once`) or one after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``, the
@@ -121,7 +127,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     domain of every team (default: a free one leased per team); each team's domain is
     printed on stderr in any case, so a user can watch the live run.  ``batch``: each
     team runs its ``trials`` together (K = trials per tick), its bag keeping
-    the snapshots ``record_tables`` says.
+    the snapshots ``record_tables`` says (and the Q-deltas with ``record_deltas``).
 
     When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the
     episodes completed so far still go to episodes.csv, and run.json says ``status``
@@ -188,6 +194,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                  "record_metadata": bag_metadata(params, alg, trials, seed)} if record else None
         if extra and batch:
             extra["record_tables"] = record_tables
+            extra["record_deltas"] = record_deltas
         bar = progress(alg) if progress else Progress(alg, mode="off")
         with bar:
             if in_process:
@@ -320,6 +327,7 @@ def experiment(argv=None) -> int:
                             step_timeout=args.step_timeout,
                             respawn=DEFAULT_RESPAWN if args.respawn is None else args.respawn,
                             record_tables=args.record_tables,
+                            record_deltas=args.record_deltas,
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),

@@ -80,13 +80,14 @@ def restore_qos(k: int) -> QoSProfile:
                       durability=qos.RESTORE_QOS.durability)
 
 
-def batch_topics(n_robots: int) -> dict:
-    """name -> (type, QoS name) of what a recording batched world writes."""
+def batch_topics(n_robots: int, deltas: bool = False) -> dict:
+    """name -> (type, QoS name) of what a recording batched world writes (``deltas``:
+    with the learners' batched Q-deltas, its ``record_deltas``)."""
     team = P.team_topics(n_robots)
     topics = {t: team[t] for t in (P.STEP_TOPIC, P.EPISODE_TOPIC)}
     for i in range(n_robots):
         topics[P.robot_topic(i, CMD_LEAF)] = ("std_msgs/msg/Float64MultiArray", "STEP_QOS")
-        for leaf in ("q_delta", "q_table", "ready"):
+        for leaf in ("q_delta", "q_table", "ready") if deltas else ("q_table", "ready"):
             topics[P.robot_topic(i, leaf)] = team[P.robot_topic(i, leaf)]
     return topics
 
@@ -101,6 +102,7 @@ class BatchWorldConfig:
     record: str
     record_metadata: str
     record_tables: str
+    record_deltas: bool
     algorithm: str
     seed: int
     params: ModelParams
@@ -115,6 +117,10 @@ WORLD_PARAMETERS = (
               "trial's at each of its episode ends; costs more than 10% of the step rate, "
               "BENCHMARKS.md), last (each trial's final one, what the analysis reads), none",
               choices=P.RECORD_TABLES),
+    NodeParam("record_deltas", False, "a recording world also subscribes to the learners' "
+              "batched Q-deltas and writes them (robot_<i>/q_delta): one more delivery per "
+              "delta and tick, ~15% of a K = 30 separate team's CPU (BENCHMARKS.md); the "
+              "analysis does not read them"),
 ) + team_parameters("base seed: trial k's layout and learning seeds derive from it")
 
 
@@ -283,16 +289,18 @@ class BatchWorldSimNode(Node):
         if values.size != self.world.k * self.n_cmd:
             self._count("malformed")
             return
-        counts = self.world.submit_counts(robot, values.reshape(self.world.k, self.n_cmd))
-        if counts is None:
+        got = self.world.submit_ready(robot, values.reshape(self.world.k, self.n_cmd))
+        if got is None:
             self._count("malformed")
             return
+        counts, ready = got
         if counts[K.SUB_OK]:
             self.rejoining = False
             self.last_progress = time.monotonic()
-        for code in np.flatnonzero(counts[K.SUB_IDLE + 1:]) + K.SUB_IDLE + 1:
-            self._count(K.SUBMIT_STATUS[code], int(counts[code]))
-        if self.world.ready():
+        if counts[K.SUB_OK] + counts[K.SUB_IDLE] < self.world.k:     # rows dropped
+            for code in np.flatnonzero(counts[K.SUB_IDLE + 1:]) + K.SUB_IDLE + 1:
+                self._count(K.SUBMIT_STATUS[code], int(counts[code]))
+        if ready:
             self.world.step(self)
             if self.world.done:
                 self.get_logger().info(f"done: {self.world.k} trials"
@@ -376,11 +384,12 @@ class BatchWorldSimNode(Node):
     def _open_bag(self):
         cfg = self.cfg
         self.last_episode = n_episodes(cfg.params) - 1
-        listen = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS for i in range(self.n_robots)}
+        listen = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS
+                  for i in range(self.n_robots)} if cfg.record_deltas else {}
         # chunks compressed off the lockstep's thread: ~0.1 ms a tick at K = 30
         self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
-                                  batch_topics(self.n_robots), listen, self._record,
-                                  background_chunks=True)
+                                  batch_topics(self.n_robots, cfg.record_deltas), listen,
+                                  self._record, background_chunks=True)
         self.finals_recorded = {i: set() for i in range(self.n_robots)}   # their trials
 
     def on_table(self, robot, data: bytes):
@@ -594,7 +603,10 @@ class BatchLearnerNode(Node):
             if isinstance(out, BatchCommand):
                 self._send(self.cmd_pub, self.cmd_encoder.encode(out.rows))   # (K, 4) array
             elif isinstance(out, BatchDelta):
-                self._send(self.delta_pub, self.delta_encoder.encode(out.rows))
+                # only to readers: a robot without peers (single, separate) has none
+                # unless a world records them (record_deltas) or a tool listens
+                if self.peers or self.delta_pub.get_subscription_count():
+                    self._send(self.delta_pub, self.delta_encoder.encode(out.rows))
             elif isinstance(out, Snapshot):   # raw: rclpy's data setter checks each value
                 self.table_pub.publish(self.snapshot_encoder.encode(
                     P.pack_snapshot(out.tables, out.header)))

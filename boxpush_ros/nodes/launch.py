@@ -175,19 +175,19 @@ def node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
 def batch_node_parameters(params: ModelParams, algorithm: str, trials: int, seed: int,
                           step_timeout: float, world_extra: dict | None) -> tuple[dict, dict]:
     """(world, learner) parameters of a trial-batched team (nodes/batch.py: K = trials
-    per tick); ``world_extra`` (record, record_metadata, record_tables, tick_period) is
-    merged into the world's."""
+    per tick); ``world_extra`` (record, record_metadata, record_tables, record_deltas,
+    tick_period) is merged into the world's."""
     model = ros_parameter_values(params)
     common = {**model, "algorithm": algorithm, "seed": seed, "trials": trials}
     world = {**common, "step_timeout": step_timeout, **(world_extra or {})}
     # the learners' readers besides their peers: the monitor and the world on q_table
     # (the world keeps each trial's last snapshot for a restarted learner, recording or
-    # not), and the world on q_delta when it records. Counting the world's q_table
+    # not), and the world on q_delta when it records them (record_deltas). Counting the world's q_table
     # reader as the monitor let a learner that finished within moments of its start
     # exit before the monitor had matched: its final snapshots were lost and the
     # launcher waited 15 s for them (seen once a batch-preloading forkserver made a
     # tiny team's run take 0.2 s)
-    records = 1 if world.get("record") else 0
+    records = 1 if world.get("record") and world.get("record_deltas") else 0
     return world, {**common, "observers": 2, "delta_observers": records}
 
 

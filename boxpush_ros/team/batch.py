@@ -145,6 +145,7 @@ class BatchWorldSim:
         self.worlds = [_WorldRow(self, k) for k in range(trials)]
         self._record = np.empty((trials, self.row_length))
         self._status = np.zeros(trials, dtype=np.int64)
+        self._counts = np.zeros(len(K.SUBMIT_STATUS), dtype=np.int64)
 
     @property
     def done(self) -> bool:
@@ -166,12 +167,20 @@ class BatchWorldSim:
     def submit_counts(self, robot: int, rows):
         """As :meth:`submit`, the outcomes counted: an array indexed like
         ``K.SUBMIT_STATUS`` (rows ok, idle, dropped per reason), or None when ``rows``
-        is not K command rows (the node's hot path: no per-row Python)."""
+        is not K command rows."""
+        got = self.submit_ready(robot, rows)
+        return None if got is None else got[0].copy()
+
+    def submit_ready(self, robot: int, rows):
+        """(:meth:`submit_counts`'s counts, :meth:`ready` after the submit) in one
+        compiled call, or None when ``rows`` is not K command rows (the node's hot path:
+        no per-row Python); the counts array is reused by the next call."""
         rows = np.array(rows, dtype=np.float64)     # writable (as on_step's)
         if rows.shape != (self.k, len(P.BATCH_COMMAND_FIELDS)):
             return None
-        K.world_submit(self._wc_t, self._w_t, int(robot), rows, self._status)
-        return np.bincount(self._status, minlength=len(K.SUBMIT_STATUS))
+        ready = K.world_submit_ready(self._wc_t, self._w_t, int(robot), rows, self._status,
+                                     self._counts)
+        return self._counts, ready
 
     def ready(self) -> bool:
         """Every world whose robots act this tick has all their actions."""
@@ -193,16 +202,19 @@ class BatchWorldSim:
         episode boundary); then the record, then the summaries of the episodes that
         ended.  Ticks in which no world waits for a command follow at once."""
         while True:
-            late = K.world_tick(self._wc_t, self._c_t, self._w_t)
+            # the moves, the record and whether to stop: one compiled call (world_step)
+            late, ended, done, waits = K.world_step(self._wc_t, self._c_t, self._w_t,
+                                                    self._record)
             if late >= 0:
                 raise RuntimeError(f"world {late}: a robot has not acted at tick "
                                    f"{self.worlds[late].tick}")
             self.tick += 1
-            summaries = [self._summary(k) for k in np.flatnonzero(self.w.ended)]
-            sink.publish_record(self.record())
+            summaries = [self._summary(k) for k in np.flatnonzero(self.w.ended)] \
+                if ended else ()
+            sink.publish_record(self._record.ravel().copy())
             for summary in summaries:
                 sink.publish_episode(summary)
-            if self.done or self.waits_for_commands():
+            if done or waits:
                 return
 
     def rewind_row(self, k: int, episode: int, tick: int) -> None:
@@ -471,11 +483,10 @@ class BatchLearnerCore:
             return
         rec = rec.reshape(self.k, self.row_length)
         present = np.zeros(self.k, dtype=np.bool_)
-        K.accept_steps(self._cfg_t, self._rows_t, rec, present)
-        rewinds = int(self.rows.ints[:, K.REWINDS].sum())
+        n_present, rewinds = K.accept_steps(self._cfg_t, self._rows_t, rec, present)
         if rewinds != self._rewinds:        # a row went back to an episode start
             self._rewinds, self._progress_due = rewinds, True
-        if present.any():
+        if n_present:
             self._records.append((rec, present))
 
     def on_delta(self, topic_robot: int, data):
@@ -512,8 +523,8 @@ class BatchLearnerCore:
                 self._current = self._records.popleft()
                 self._stream_keys(*self._current)
             rec, present = self._current
-            waiting, made, acts = K.advance(self._cfg_t, self._c_t, self._rows_t, rec, present,
-                                            begin)
+            waiting, made, acts, snap, done = K.advance(self._cfg_t, self._c_t, self._rows_t,
+                                                        rec, present, begin)
             if made:
                 out.append(BatchDelta(rows.delta.copy()))
             if waiting:
@@ -522,12 +533,12 @@ class BatchLearnerCore:
                 out.append(BatchCommand(rows.cmd.copy()))
             if self._progress_due:
                 self._update_progress()
-            if rows.snapshot.any():
+            if snap:
                 for k in np.flatnonzero(rows.snapshot):
                     out.append(Snapshot(self._snapshot_header(k), rows.q[k].copy()))
                 self._progress_due = True    # the next record starts an episode, or ends
             self._current = None
-            self._done = None
+            self._done = bool(done)
 
     def progress(self) -> list:
         """Each row's PROGRESS_FIELDS, by the K = 1 rule (``progress_of``): the newest

@@ -939,7 +939,14 @@ def _world_tick(wc, c, w):
 
 @njit
 def accept_steps(cfg_t, rows_t, rec, present):
-    return _accept_steps(Config(*cfg_t), Rows(*rows_t), rec, present)
+    """_accept_steps; returns (rows present, the rows' rewinds so far: REWINDS summed)."""
+    rows = Rows(*rows_t)
+    _accept_steps(Config(*cfg_t), rows, rec, present)
+    n, rewinds = 0, 0
+    for k in range(present.shape[0]):
+        n += present[k]
+        rewinds += rows.ints[k, REWINDS]
+    return n, rewinds
 
 @njit
 def accept_deltas(cfg_t, rows_t, topic_robot, rec, peer_identity):
@@ -948,7 +955,15 @@ def accept_deltas(cfg_t, rows_t, topic_robot, rec, peer_identity):
 
 @njit
 def advance(cfg_t, c_t, rows_t, rec, present, begin):
-    return _advance(Config(*cfg_t), Constants(*c_t), Rows(*rows_t), rec, present, begin)
+    """_advance's (waiting, made, acts), then (a row's episode ended: ``snapshot``, every
+    row is done)."""
+    rows = Rows(*rows_t)
+    waiting, made, acts = _advance(Config(*cfg_t), Constants(*c_t), rows, rec, present, begin)
+    snap, done = False, True
+    for k in range(rows.ints.shape[0]):
+        snap = snap or rows.snapshot[k]
+        done = done and rows.ints[k, STAGE] == DONE
+    return waiting, made, acts, snap, done
 
 @njit
 def world_record(wc_t, c_t, w_t, out):
@@ -965,6 +980,34 @@ def world_ready(wc_t, w_t):
 @njit
 def world_tick(wc_t, c_t, w_t):
     return _world_tick(WorldConfig(*wc_t), Constants(*c_t), Worlds(*w_t))
+
+@njit
+def world_submit_ready(wc_t, w_t, robot, rows, status, counts):
+    """world_submit, its outcomes counted (``counts[s]``: rows of SUBMIT_STATUS s), then
+    world_ready's first flag: every world whose robots act has all their actions (one
+    call per command instead of two)."""
+    wc, w = WorldConfig(*wc_t), Worlds(*w_t)
+    _world_submit(wc, w, robot, rows, status)
+    counts[:] = 0
+    for k in range(status.shape[0]):
+        counts[status[k]] += 1
+    return _world_ready(wc, w)[0]
+
+@njit
+def world_step(wc_t, c_t, w_t, out):
+    """world_tick, then (no row late) world_record into ``out``: (-1 or the late row,
+    rows whose episode ended, every row done, some world waits for commands), one call
+    per tick instead of three."""
+    wc, c, w = WorldConfig(*wc_t), Constants(*c_t), Worlds(*w_t)
+    late = _world_tick(wc, c, w)
+    if late >= 0:
+        return late, 0, False, False
+    _world_record(wc, c, w, out)
+    ended, done = 0, True
+    for k in range(w.ints.shape[0]):
+        ended += w.ended[k]
+        done = done and w.ints[k, W_DONE] != 0
+    return -1, ended, done, _world_ready(wc, w)[1]
 
 @njit
 def start_episode(wc_t, w_t, k):

@@ -3,8 +3,8 @@
 ``record_batch_bag`` runs :class:`boxpush_ros.team.batch.BatchLoopback` (the in-memory
 batched team, messages in order) and writes what the batched world node records
 (``nodes/batch.py`` ``BatchWorldSimNode``, ``record:=``): the robots' ``ready``, the
-batched step records, the episode summaries, each robot's batched commands and deltas
-and the snapshots ``record_tables`` keeps, each topic's messages the same bytes in the
+batched step records, the episode summaries, each robot's batched commands (and deltas,
+``record_deltas``) and the snapshots ``record_tables`` keeps, each topic's messages the same bytes in the
 same order with the same log time (the world's tick times ``tick_ns``).  The MCAP file
 itself may chunk differently (over DDS the topics interleave as they arrive).
 
@@ -27,18 +27,19 @@ __all__ = ["record_batch_bag"]
 
 
 def record_batch_bag(path, params, algorithm, trials, base_seed=0, *, metadata="{}",
-                     record_tables="last"):
+                     record_tables="last", record_deltas=False):
     """Run a K = ``trials`` batched team and record it to the bag directory ``path`` as
     the batched world does with ``record:=path record_metadata:=metadata
-    record_tables:=...``.  Returns (world, learners, {(robot, trial): final table})."""
+    record_tables:=... record_deltas:=...``.  Returns (world, learners, {(robot, trial): final table})."""
     from std_msgs.msg import Float64MultiArray  # noqa: F401 - rclpy's types for the bag
 
     from ..nodes.batch import CMD_LEAF, batch_topics
     from ..nodes.recording import open_world_bag
 
-    team = _RecordingBatchTeam(params, algorithm, trials, base_seed, record_tables)
-    team.bag = open_world_bag(_NoNode(), str(path), metadata, batch_topics(team.n), {},
-                              team.write)
+    team = _RecordingBatchTeam(params, algorithm, trials, base_seed, record_tables,
+                               record_deltas)
+    team.bag = open_world_bag(_NoNode(), str(path), metadata,
+                              batch_topics(team.n, record_deltas), {}, team.write)
     try:
         team.cmd_leaf = CMD_LEAF
         team.announce()
@@ -55,10 +56,11 @@ class _NoNode:
 
 
 class _RecordingBatchTeam(BatchLoopback):
-    def __init__(self, params, algorithm, trials, base_seed, record_tables):
+    def __init__(self, params, algorithm, trials, base_seed, record_tables, record_deltas):
         super().__init__(params, algorithm, trials, base_seed)
         self.n = self.world.spec.n_robots
         self.record_tables = record_tables
+        self.record_deltas = record_deltas
         self.last_episode = n_episodes(params) - 1
         self.step_encoder = cdr.Float64ArrayEncoder(self.world.layout,
                                                     trials * self.world.row_length)
@@ -111,7 +113,7 @@ class _RecordingBatchTeam(BatchLoopback):
         if isinstance(msg, BatchCommand):
             self.write(P.robot_topic(robot, self.cmd_leaf),
                        self.cmd_encoder.encode(np.ravel(msg.rows).tolist()))
-        elif isinstance(msg, BatchDelta):
+        elif isinstance(msg, BatchDelta) and self.record_deltas:
             self.write(P.robot_topic(robot, "q_delta"),
                        self.delta_encoder.encode(np.ravel(msg.rows).tolist()))
         elif isinstance(msg, Snapshot):
