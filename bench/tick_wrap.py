@@ -7,7 +7,8 @@ bench/bench_ticks.py starts each process of a team through this.  At exit it wri
 the executor's creation to exit, and the CPU time (``time.thread_time``, inclusive) and
 call count of the node's hot methods, the compiled kernels' entry points and rclpy's
 ``Publisher.publish``; what the main thread spent outside them is the executor's own
-work (rclpy's callback dispatch, waking up).
+work (rclpy's callback dispatch, waking up).  With ``TICK_WRAP_PROFILE=1`` the main
+thread also runs under cProfile from the executor's creation (``PREFIX.<pid>.prof``).
 """
 
 import json
@@ -80,6 +81,10 @@ def _instrument():
 
 
 def _mark(*args, **kwargs):
+    if os.environ.get("TICK_WRAP_PROFILE"):     # cProfile of the main thread, to exit
+        import cProfile
+        _spin["profile"] = cProfile.Profile()
+        _spin["profile"].enable()
     _spin["threads"] = _threads()
     _spin["t"] = time.monotonic()
     for acc in _calls.values():
@@ -115,6 +120,9 @@ def _ticks() -> int:
 
 
 def _report():
+    if "profile" in _spin:
+        _spin["profile"].disable()
+        _spin["profile"].dump_stats(f"{os.environ['TICK_WRAP_OUT']}.{os.getpid()}.prof")
     end = _spin.get("end") or _threads()
     start = _spin.get("threads", {})
     threads = {tid: (name, ns - start.get(tid, (name, 0))[1]) for tid, (name, ns) in end.items()}
