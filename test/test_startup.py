@@ -219,7 +219,23 @@ class Trap(Waitable):
             time.sleep(0.3)
         return NumberOfEntities()
 
+class Late(Node_):
+    # gets the signal while the executor takes it (between its creation and the spin)
+    @property
+    def executor(self):
+        return Node_.executor.fget(self)
+
+    @executor.setter
+    def executor(self, new):
+        if not Trap.fired:
+            Trap.fired = True
+            os.kill(os.getpid(), {sig})
+            time.sleep(0.3)
+        Node_.executor.fset(self, new)
+
 def factory():
+    if "{moment}" == "add_node":
+        return Late()
     node = Node_()
     node.add_waitable(Trap(node.default_callback_group))
     return node
@@ -232,18 +248,23 @@ sys.exit(code)
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("module, cls, sig", [("world_sim", "WorldSimNode", signal.SIGINT),
-                                              ("learner", "LearnerNode", signal.SIGTERM)])
+@pytest.mark.parametrize("module, cls, sig, moment", [
+    ("world_sim", "WorldSimNode", signal.SIGINT, "register"),
+    ("learner", "LearnerNode", signal.SIGTERM, "register"),
+    ("world_sim", "WorldSimNode", signal.SIGTERM, "add_node")])
 def test_a_signal_while_the_executor_registers_the_node_exits_cleanly(module, cls, sig,
-                                                                      ros_env):
-    """The abort's mechanism, made deterministic: with rclpy's own signal handlers, the
-    context was shut down half-way through the first spin's registration of the node's
-    entities, the rest failed, the callbacks registered so far were never removed, and
-    the executor aborted when it was freed (exit -6 / 134).  With spin_node's handlers
-    the node exits 128 + the signal after its clean close."""
-    script = _SIGNAL_IN_FIRST_SPIN.format(module=module, cls=cls, sig=int(sig))
+                                                                      moment, ros_env):
+    """The abort's mechanism, made deterministic (``register``): with rclpy's own signal
+    handlers, the context was shut down half-way through the first spin's registration
+    of the node's entities, the rest failed, the callbacks registered so far were never
+    removed, and the executor aborted when it was freed (exit -6 / 134).  With
+    spin_node's handlers the node exits 128 + the signal after its clean close, also
+    when the signal comes while the executor takes the node, before the spin
+    (``add_node``: a first version of those handlers missed that moment and spun on)."""
+    script = _SIGNAL_IN_FIRST_SPIN.format(module=module, cls=cls, sig=int(sig),
+                                          moment=moment)
     r = subprocess.run([sys.executable, "-c", script], env=ros_env, capture_output=True,
-                       text=True, timeout=60)
+                       text=True, timeout=90)
     out = r.stdout + r.stderr
     assert r.returncode == 128 + sig, out
     assert "Destroying callback manager" not in out and "Traceback" not in out, out

@@ -174,10 +174,13 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         print(f"{prog}: error: {rcl_error_line(e)}", file=sys.stderr)
         return 2
     node = spinner = None
+    stop = Future()     # done when the node finishes or a signal comes
     if signals:
         # from here a signal is recorded, not raised: raised inside the node's __init__
-        # it would lose the node (and, for the recorder, leave its bag unclosed)
+        # it would lose the node (and, for the recorder, leave its bag unclosed); and it
+        # stops the spin, whenever it comes (also before the spin begins)
         signals.spinning = True
+        signals.stop = lambda: _complete(stop)
     try:
         try:
             node = node_factory()
@@ -191,11 +194,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         startup_mark(f"{prog}: node created")
         spinner = make_executor(executor_kind)
         spinner.add_node(node)
-        # until the node finishes or a signal comes (signals.stop)
-        stop = Future()
         node.finished.add_done_callback(lambda _: _complete(stop))
-        if signals:
-            signals.stop = lambda: _complete(stop)
         # EventsExecutor busy-waits without ever running callbacks when
         # spin_until_future_complete has no timeout: spin in bounded slices instead
         # (which also bound how long a signal waits for Python to run its handler).
