@@ -146,10 +146,14 @@ class BatchWorldSim:
         self._record = np.empty((trials, self.row_length))
         self._status = np.zeros(trials, dtype=np.int64)
         self._counts = np.zeros(len(K.SUBMIT_STATUS), dtype=np.int64)
+        self._done = None           # cached: set by step(), cleared where a row changes
 
     @property
     def done(self) -> bool:
-        return bool(self.w.ints[:, K.W_DONE].all())
+        """Every world has finished its trial (the node asks on every command)."""
+        if self._done is None:
+            self._done = bool(self.w.ints[:, K.W_DONE].all())
+        return self._done
 
     def record(self) -> np.ndarray:
         """The batched step record of this tick: the K worlds' rows, flat."""
@@ -209,6 +213,7 @@ class BatchWorldSim:
                 raise RuntimeError(f"world {late}: a robot has not acted at tick "
                                    f"{self.worlds[late].tick}")
             self.tick += 1
+            self._done = bool(done)
             summaries = [self._summary(k) for k in np.flatnonzero(self.w.ended)] \
                 if ended else ()
             sink.publish_record(self._record.ravel().copy())
@@ -226,6 +231,7 @@ class BatchWorldSim:
             raise ValueError(f"cannot rewind world {k} to episode {episode}")
         trial = int(ints[K.W_TRIAL]) - (1 if ints[K.W_DONE] else 0)
         ints[K.W_TRIAL], ints[K.W_EPISODE], ints[K.W_DONE] = trial, episode, 0
+        self._done = None
         K.start_episode(self._wc_t, self._w_t, k)
         ints[K.W_TICK] = ints[K.W_START_TICK] = tick
         done = self.worlds[k].episodes_done
@@ -328,6 +334,7 @@ class BatchWorldSim:
         if not ints[K.W_DONE]:
             ints[K.W_TRIAL] += 1        # as the kernel's boundary after the last episode
         ints[K.W_DONE], ints[K.W_OVER] = 1, 0
+        self._done = None
         ints[K.W_TICK] = ints[K.W_START_TICK] = tick
         self.w.submitted[k] = False
 
