@@ -16,6 +16,12 @@
 * ``--batch K``: the same on a trial-batched team (K trials per tick; the respawned world
   resumes each of its K worlds at its own episode), and the fault-free rate of a batched
   team.
+* ``--stall SECONDS [--lease SECONDS]``: instead of the kills, learner 1, then (another
+  run) the world, SIGSTOPped for SECONDS after the first episode, with that DDS
+  participant lease (``BOXPUSH_DDS_LEASE``; default the nodes' 120 s).  Reported:
+  seconds from the SIGCONT to the stopped process's "rejoined" line (when the stall
+  outlasted 3/4 of the lease) and the run's wall time beyond a fault-free run's and the
+  stall itself (what the stall cost on top of its length).
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ print("RATE", run.steady_rate)
 """
 
 LOG_TIME = re.compile(r"\[(\d+\.\d+)\] \[world_sim\]: (.*)")
+ANY_LOG_TIME = re.compile(r"\[(\d+\.\d+)\] \[[\w.]+\]: (.*)")
 
 
 def team_rate(pythonpath, episodes, iters, batch=0) -> float:
@@ -87,6 +94,56 @@ def recovery_time(which, episodes: int, iters: int, needle: str, batch: int = 0)
     return times[-1] - killed[0], run.wall_time
 
 
+def stall_cost(which, seconds: float, lease: float | None, batch: int = 0):
+    """(seconds from SIGCONT to the "rejoined" line or None, run wall time) of a team
+    whose process ``which`` is SIGSTOPped for ``seconds`` after the first episode;
+    ``which`` None: fault-free."""
+    from boxpush_ros.core.params import ModelParams
+    from boxpush_ros.nodes.launch import run_team_processes
+    params = ModelParams().with_overrides({"episodes": "3", "max_iterations": "250"})
+    stopped, resumed = [], []
+
+    def fault(team, monitor):
+        if which is None:
+            return
+        if not stopped and len(monitor.episodes) >= max(batch, 1):
+            team.procs[which].send_signal(signal.SIGSTOP)
+            stopped.append(time.monotonic())
+        elif stopped and not resumed and time.monotonic() - stopped[0] >= seconds:
+            team.procs[which].send_signal(signal.SIGCONT)
+            resumed.append(time.time())
+
+    env = dict(os.environ, **({"BOXPUSH_DDS_LEASE": str(lease)} if lease else {}))
+    with tempfile.TemporaryDirectory() as logs:
+        run = run_team_processes(params, "cooperative", timeout=1800, log_dir=logs,
+                                 fault=fault, trials=max(batch, 1), batch=bool(batch),
+                                 env=env)
+        if which is None:
+            return None, run.wall_time
+        kind = ("batch_" if batch else "") + ("world_sim" if which == -1 else "learner")
+        log = open(os.path.join(logs, f"{kind}_{which % 4}.log")).read()
+    times = [float(m.group(1)) for m in ANY_LOG_TIME.finditer(log)
+             if "rejoined the team" in m.group(2)]
+    return (times[0] - resumed[0] if times else None), run.wall_time
+
+
+def stall_costs(repeat, seconds, lease, batch=0):
+    clean = statistics.median(stall_cost(None, 0, lease, batch)[1] for _ in range(repeat))
+    team = f"K = {batch} trials per tick, " if batch else ""
+    print(f"fault-free run (cooperative, {team}4 episodes of at most 250 moves, lease "
+          f"{lease or 120:g} s): wall time {clean:.1f} s (median of {repeat})")
+    for name, which in (("learner 1", 1), ("world_sim", -1)):
+        costs = [stall_cost(which, seconds, lease, batch) for _ in range(repeat)]
+        rejoins = [c[0] for c in costs if c[0] is not None]
+        extra = [c[1] - clean - seconds for c in costs]
+        rejoin = (f"rejoined {statistics.median(rejoins):.2f} s after SIGCONT (median of "
+                  f"{len(rejoins)}; max {max(rejoins):.2f})" if rejoins else "no rejoin")
+        print(f"SIGSTOP of {name} for {seconds:g} s after episode 0: {rejoin}; run wall "
+              f"time beyond the fault-free run and the stall: median "
+              f"{statistics.median(extra):+.1f} s (min {min(extra):+.1f}, max "
+              f"{max(extra):+.1f}; load {os.getloadavg()[0]:.1f})", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=3)
@@ -97,9 +154,18 @@ def main():
     ap.add_argument("--baseline", help="commit to compare the fault-free rate with")
     ap.add_argument("--rate-only", action="store_true",
                     help="only the fault-free rate against --baseline (no recovery runs)")
+    ap.add_argument("--stall", type=float, metavar="SECONDS",
+                    help="SIGSTOP instead of SIGKILL, for this long (no respawn)")
+    ap.add_argument("--lease", type=float, metavar="SECONDS",
+                    help="the DDS participant lease of the --stall runs (BOXPUSH_DDS_LEASE)")
     a = ap.parse_args()
     if a.rate_only and not a.baseline:
         ap.error("--rate-only needs --baseline")
+    if a.stall is not None:
+        print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
+              f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC")
+        stall_costs(a.repeat, a.stall, a.lease, a.batch)
+        return
     print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
           f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC")
     if not a.rate_only:

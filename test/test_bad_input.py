@@ -138,6 +138,20 @@ def test_missing_or_malformed_params_file(exe, tmp_path, ros_env):
     assert_one_line_error(r, "--params-file", str(path), needle)
 
 
+@pytest.mark.parametrize("value", ["abc", "1", "nan", "-5"])
+def test_a_bad_dds_lease_is_one_line(value, ros_env, cli, monkeypatch):
+    """BOXPUSH_DDS_LEASE (the participant lease, msg_docs/recovery.md "Stalls"): a
+    node and experiment name the variable and the range, exit 2."""
+    from boxpush_ros.nodes.launch import executable_path
+    env = dict(ros_env, BOXPUSH_DDS_LEASE=value)
+    r = subprocess.run([executable_path("learner"), "--ros-args", "-p", "algorithm:=single"],
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert_one_line_error(r, f"BOXPUSH_DDS_LEASE='{value}'", "from 2 to 86400")
+    monkeypatch.setenv("BOXPUSH_DDS_LEASE", value)
+    assert_one_line_error(cli(["experiment", "--algorithm", "single", "--trials", "1"]),
+                          "BOXPUSH_DDS_LEASE")
+
+
 def test_learner_checkpoint_in_a_missing_folder(tmp_path, ros_env):
     from boxpush_ros.nodes.launch import executable_path
     path = tmp_path / "no" / "such" / "ckpt.npz"

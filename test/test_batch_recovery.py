@@ -540,3 +540,35 @@ def test_batched_world_killed_and_restarted_resumes_exactly_into_one_bag(tmp_pat
     assert sorted(data.paths) == [(t, e) for t in range(2) for e in range(n_eps)]
     for (t, e), path in data.paths.items():     # cooperative: one move per iteration
         assert len(path) == ref.episodes["iterations"][t, e] + 1, (t, e)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("which", [1, -1], ids=["learner", "world"])
+def test_batched_member_stopped_for_60_s_recovers_exactly(which, tmp_path):
+    """A batched cooperative team (K = 2, separate processes): the world or a learner
+    SIGSTOPped for 60 s once both trials' first episodes are done, then SIGCONT (the
+    120 s participant lease keeps it in discovery): the waiting world's re-sent record
+    and the learners' re-sent answers restart the lockstep; every trial's episodes and
+    final tables equal train's."""
+    from boxpush_ros.nodes.launch import run_team_processes
+    from test_recovery import StopFor
+    from test_ros_team import assert_matches_engine
+    stall = StopFor(which, 60.0, after=2)
+    run = run_team_processes(ROS_SHORT, "cooperative", trials=2, timeout=400, batch=True,
+                             log_dir=str(tmp_path), fault=stall)
+    assert stall.resumed_at is not None, "the run ended before the stall was over"
+    assert_matches_engine(run, ROS_SHORT, "cooperative", 2)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("which", [1, -1], ids=["learner", "world"])
+def test_batched_member_stalled_past_the_lease_rejoins_and_recovers_exactly(which, tmp_path):
+    """As test_recovery's K = 1 test: a 5 s participant lease, a 15 s SIGSTOP; the
+    resumed member rejoins with a new DDS participant, the run equals train's."""
+    from test_recovery import stall_past_the_lease
+    log = stall_past_the_lease(which, tmp_path, batch=True)
+    assert log.count("rejoined the team with a new DDS participant") == 1

@@ -439,6 +439,42 @@ def test_participant_stopped_for_60_s_recovers_exactly(which, tmp_path):
     assert_matches_engine(run, SHORT, "cooperative", 1)
 
 
+# a short participant lease (BOXPUSH_DDS_LEASE) and a stall of three times it: the peers
+# drop the stopped member from discovery long before it resumes
+SHORT_LEASE_S = 5.0
+
+
+def stall_past_the_lease(which, tmp_path, batch=False, seconds=3 * SHORT_LEASE_S):
+    """SIGSTOP of process ``which`` for ``seconds`` (3 x the lease) after the first
+    episode, on a team with a 5 s participant lease; the run (bounded: the team gives up
+    after 60 s without progress) and the stopped process's log."""
+    stall = StopFor(which, seconds, after=2 if batch else 1)
+    trials = 2 if batch else 1
+    run = run_team_processes(SHORT, "cooperative", trials=trials, timeout=240, batch=batch,
+                             log_dir=str(tmp_path), fault=stall,
+                             env=dict(os.environ, BOXPUSH_DDS_LEASE=str(SHORT_LEASE_S)),
+                             world_extra={"give_up_after": 60.0},
+                             learner_extra={"world_timeout": 60.0})
+    assert stall.resumed_at is not None, "the run ended before the stall was over"
+    assert_matches_engine(run, SHORT, "cooperative", trials)
+    kind = ("batch_" if batch else "") + ("world_sim" if which == -1 else "learner")
+    (path,) = glob.glob(str(tmp_path / f"{kind}_{which % 4}.log"))
+    return open(path).read()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("which", [1, -1], ids=["learner", "world"])
+def test_a_stall_longer_than_the_lease_rejoins_and_recovers_exactly(which, tmp_path):
+    """Stopped for 3 x the DDS participant lease, the member is dropped by its peers; on
+    SIGCONT it finds the gap in its own clock, makes a new DDS participant with its
+    identity and memory (nodes/runner.py, "rejoin"), every peer discovers it afresh and
+    takes it back, and the run equals the engine's (msg_docs/recovery.md, "Stalls")."""
+    log = stall_past_the_lease(which, tmp_path)
+    assert log.count("rejoined the team with a new DDS participant") == 1
+
+
 class Forger:
     """Another participant on the team's topics: for every real delta of robot 1 it sends
     well-formed deltas of robot 1 for the next steps (before the real ones), with wrong

@@ -98,6 +98,15 @@ def test_fastdds_profile_is_set_unless_the_user_has_one(tmp_path):
     lease = root.find(".//{*}participant//{*}leaseAnnouncement/{*}nanosec")
     assert int(lease.text) == discovery.ANNOUNCEMENT_PERIOD_NS
     assert root.find(".//{*}participant").get("is_default_profile") == "true"
+    lease = root.find(".//{*}participant//{*}leaseDuration")
+    assert int(lease.find("{*}sec").text) == discovery.LEASE_DURATION_S == 120
+    short = {discovery.LEASE_VAR: "2.5"}        # a test's short lease: another file
+    discovery.apply_discovery_defaults(short)
+    lease = ET.parse(short[discovery.PROFILE_VARS[0]]).getroot().find(
+        ".//{*}participant//{*}leaseDuration")
+    assert (int(lease.find("{*}sec").text), int(lease.find("{*}nanosec").text)) \
+        == (2, 500_000_000)
+    assert discovery.rejoin_after(short) == 0.75 * 2.5
     own = {"FASTDDS_DEFAULT_PROFILES_FILE": str(tmp_path / "mine.xml")}
     discovery.apply_discovery_defaults(own)
     assert discovery.PROFILE_VARS[0] not in own

@@ -316,6 +316,11 @@ def experiment(argv=None) -> int:
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
     domain = chosen_domain(args)
+    from ..nodes.discovery import lease_seconds
+    try:
+        lease_seconds(os.environ)       # what every node of its teams reads
+    except ValueError as e:
+        raise CliError(str(e)) from None
     if not args.in_process:     # the nodes fork from it: its preload overlaps what follows
         from ..nodes.zygote import start_early
         start_early(batch=batch)

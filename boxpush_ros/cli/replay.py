@@ -100,7 +100,10 @@ def replay(argv=None) -> int:
     from rclpy.executors import ExternalShutdownException
 
     from ..nodes.discovery import apply_discovery_defaults
-    apply_discovery_defaults(os.environ)
+    try:
+        apply_discovery_defaults(os.environ)
+    except ValueError as e:     # a bad BOXPUSH_DDS_LEASE
+        raise CliError(str(e)) from None
     # no rclpy signal handlers: Ctrl-C / SIGTERM raise KeyboardInterrupt here (run_cli),
     # between two publishes, and the replay closes cleanly with exit 0 (its normal stop)
     from rclpy.signals import SignalHandlerOptions

@@ -51,7 +51,7 @@ from . import qos
 from . import world_sim as single_world
 from .handshake import announce_ready, endpoints_matched, learners_matched, ready_identity
 from . import learner as single_learner
-from .recording import open_world_bag, write_record
+from .recording import listen_for_bag, open_world_bag, write_record
 from .ros_params import NodeParam, read_config, team_parameters
 from .runner import spin_node
 from .status import DropReport
@@ -125,26 +125,41 @@ WORLD_PARAMETERS = (
 
 
 class BatchWorldSimNode(Node):
-    def __init__(self, **node_kwargs):
+    # what a rejoin (nodes/runner.py: a new DDS participant after a stall) carries over
+    CARRIED = ("world", "started", "ready_robots", "dropped", "identity", "progress",
+               "snapshots", "restarted", "handed_back", "recent_records", "bag", "unflushed",
+               "finals_recorded", "last_episode")
+
+    def __init__(self, carry: dict | None = None, **node_kwargs):
         super().__init__("world_sim", **node_kwargs)
         self.cfg = cfg = read_config(self, BatchWorldConfig, WORLD_PARAMETERS)
-        self.world = BatchWorldSim(cfg.params, cfg.algorithm, cfg.trials, base_seed=cfg.seed,
-                                   tick_ns=max(int(round(cfg.tick_period * 1e9)), 1))
+        self.handed_over = False
+        if carry is None:
+            self.world = BatchWorldSim(cfg.params, cfg.algorithm, cfg.trials,
+                                       base_seed=cfg.seed,
+                                       tick_ns=max(int(round(cfg.tick_period * 1e9)), 1))
+            self.started = False
+            self.ready_robots = set()
+            self.dropped = {}
+            # recovery (msg_docs/recovery.md, "A batched learner restarts"): each learner's
+            # identity (its ready stamp) and its last snapshot of each trial (bytes)
+            self.identity = {}
+            self.progress = {}      # robot -> its K progress rows (a restarted world resumes)
+            self.snapshots = {}     # (robot, trial) -> (header, bytes)
+            self.restarted = set()
+            self.handed_back = {}   # robot -> snapshot bytes sent on its restore topic
+            # the last step records, re-sent in order while the world waits (as world_sim:
+            # a learner that lost the record of a tick in which it did not act, e.g. an
+            # episode's end, waits for it, and the world would not know)
+            self.recent_records = deque(maxlen=P.resend_window(self.world.spec.n_robots))
+            self.bag = None
+            self.unflushed = False  # episode summaries recorded since the last flush
+        else:
+            self.__dict__.update(carry)
         self.n_robots = self.world.spec.n_robots
         self.finished = Future()
-        self.started = False
-        self.ready_robots = set()
-        self.dropped = {}
         self.last_publish = self.last_progress = time.monotonic()
-        # recovery (msg_docs/recovery.md, "A batched learner restarts"): each learner's
-        # identity (its ready stamp) and its last snapshot of each trial (bytes)
-        self.identity = {}
-        self.progress = {}          # robot -> its K progress rows (a restarted world resumes)
-        self.snapshots = {}         # (robot, trial) -> (header, bytes)
-        self.restarted = set()
-        self.handed_back = {}       # robot -> snapshot bytes sent on its restore topic
-        self.last_record = None
-        self.rejoining = False
+        self.rejoining = carry is not None     # after a rejoin: fast re-sends
         self.step_pub = self.create_publisher(Float64MultiArray, P.STEP_TOPIC, qos.STEP_QOS)
         self.episode_pub = self.create_publisher(Float64MultiArray, P.EPISODE_TOPIC,
                                                  qos.EPISODE_QOS)
@@ -176,10 +191,10 @@ class BatchWorldSimNode(Node):
         self.restore_pubs = [self.create_publisher(Float64MultiArray, P.robot_topic(i, "restore"),
                                                    restore_qos(cfg.trials))
                              for i in range(self.n_robots)]
-        self.bag = None
-        self.unflushed = False      # episode summaries recorded since the last flush
-        if cfg.record:
+        if cfg.record and carry is None:
             self._open_bag()
+        elif cfg.record:       # the bag stays open: only its subscriptions are new
+            listen_for_bag(self, self._bag_listen(), self._record)
         self.timer = self.create_timer(0.05, self.on_timer)
         self.drop_report = DropReport(self, self.dropped)
         self.get_logger().info(f"{cfg.algorithm}: {self.n_robots} robot(s), {cfg.trials} trials "
@@ -199,6 +214,8 @@ class BatchWorldSimNode(Node):
                 and not self.world.done:
             self.restarted.add(robot)
             self.replay_for_restarted()
+        elif self.started and known == identity:
+            self.rejoining = True   # it rejoined (a new DDS participant): fast re-sends
         self.try_start()
 
     def on_progress(self, robot, data: bytes):
@@ -237,6 +254,7 @@ class BatchWorldSimNode(Node):
             f"the start of their episodes ({len(sent)} snapshot(s) handed back), tick "
             f"{self.world.tick}")
         self.rejoining = True
+        self.recent_records.clear()         # the abandoned attempt's records
         self.publish_record(self.world.record())
 
     def stop(self, reason):
@@ -335,16 +353,18 @@ class BatchWorldSimNode(Node):
             self._count("timeouts")
             self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) "
                                    f"{self.world.missing()} ({stalled:.1f} s; re-sending the "
-                                   "step record)", throttle_duration_sec=self.cfg.step_timeout)
+                                   "step records)", throttle_duration_sec=self.cfg.step_timeout)
             self.resend()
 
     # --- the sink of BatchWorldSim.step ----------------------------------------------
     def resend(self):
-        """While a restarted learner rejoins: the replay's first record (and the
-        snapshots handed back) again; it may precede the match of a new reader here.
-        Receivers drop what they have (duplicate; a row already started ignores a
-        restore)."""
-        self.step_pub.publish(self.last_record)
+        """The last 2N + 2 step records again, in order (``protocol.resend_window``, as
+        world_sim: a learner may have lost one of a tick in which it did not act), and
+        the snapshots handed back to a restarted learner (its replay's first record may
+        precede the match of its reader here).  Receivers drop what they have
+        (duplicate; a row already started ignores a restore)."""
+        for data in self.recent_records:
+            self.step_pub.publish(data)
         for robot, sent in self.handed_back.items():
             for data in sent:
                 self.restore_pubs[robot].publish(data)
@@ -358,7 +378,7 @@ class BatchWorldSimNode(Node):
             self.bag.flush()
             self.unflushed = False
         data = self.step_encoder.encode(data)
-        self.last_record = data
+        self.recent_records.append(data)
         self.step_pub.publish(data)
         self._record(P.STEP_TOPIC, data)
         self.last_publish = time.monotonic()
@@ -384,13 +404,26 @@ class BatchWorldSimNode(Node):
     def _open_bag(self):
         cfg = self.cfg
         self.last_episode = n_episodes(cfg.params) - 1
-        listen = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS
-                  for i in range(self.n_robots)} if cfg.record_deltas else {}
         # chunks compressed off the lockstep's thread: ~0.1 ms a tick at K = 30
         self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
-                                  batch_topics(self.n_robots, cfg.record_deltas), listen,
+                                  batch_topics(self.n_robots, cfg.record_deltas),
+                                  self._bag_listen(),
                                   self._record, background_chunks=True)
         self.finals_recorded = {i: set() for i in range(self.n_robots)}   # their trials
+
+    def _bag_listen(self) -> dict:
+        """The topics only the bag takes (the learners' deltas when ``record_deltas``),
+        and their QoS."""
+        return {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS
+                for i in range(self.n_robots)} if self.cfg.record_deltas else {}
+
+    def handover(self) -> dict | None:
+        """What a rejoin carries over (nodes/runner.py); from here this node's
+        destroy_node leaves the bag open for the new node.  None once the run is done."""
+        if self.finished.done() or self.world.done:
+            return None
+        self.handed_over = True
+        return {name: getattr(self, name, None) for name in self.CARRIED}
 
     def on_table(self, robot, data: bytes):
         """A learner's per-trial snapshot: into the bag as ``record_tables`` says."""
@@ -403,6 +436,8 @@ class BatchWorldSimNode(Node):
             self._count("bad_table")
             return
         old = self.snapshots.get((robot, int(header["trial"])))
+        if old is not None and old[1] == data:
+            return      # the same one again (latched: re-delivered after a rejoin)
         if old is None or old[0]["episode"] <= header["episode"]:
             self.snapshots[(robot, int(header["trial"]))] = (header, bytes(data))
         if self.bag is None:
@@ -426,7 +461,7 @@ class BatchWorldSimNode(Node):
             write_record(self.bag, topic, data, self.world.tick * self.world.worlds[0].tick_ns)
 
     def destroy_node(self):
-        if self.bag is not None:
+        if self.bag is not None and not self.handed_over:
             self.bag.close()
         super().destroy_node()
 
@@ -454,11 +489,16 @@ LEARNER_PARAMETERS = (
 
 
 class BatchLearnerNode(Node):
-    def __init__(self, name: str = "learner", **node_kwargs):
+    # what a rejoin (nodes/runner.py: a new DDS participant after a stall) carries over:
+    # its identity and memory (the core), what it knows of its peers, what it last sent
+    CARRIED = ("core", "known_peers", "last_step", "recent")
+
+    def __init__(self, name: str = "learner", carry: dict | None = None, **node_kwargs):
         super().__init__(name, **node_kwargs)
         self.cfg = cfg = read_config(self, BatchLearnerConfig, LEARNER_PARAMETERS)
         self.robot_id = me = cfg.robot_id
-        self.core = BatchLearnerCore(cfg.params, cfg.algorithm, me, cfg.trials, cfg.seed)
+        self.core = carry["core"] if carry else \
+            BatchLearnerCore(cfg.params, cfg.algorithm, me, cfg.trials, cfg.seed)
         spec = self.core.spec
         self.finished = Future()
         self.ready_sent = False
@@ -494,10 +534,15 @@ class BatchLearnerNode(Node):
         # the rows' progress (msg_docs/recovery.md): at start-up and whenever it changes
         self.progress_encoder = cdr.Float64ArrayEncoder(progress_layout(cfg.trials),
                                                         cfg.trials * len(P.PROGRESS_FIELDS))
-        self.publish_progress()
         self.known_peers = set()
-        self.last_step = None       # the last step record's bytes (a repeat: re-send)
+        self.last_step = None       # the newest step record's bytes (a repeat: re-send)
         self.recent = deque(maxlen=P.resend_window(spec.n_robots))   # (publisher, bytes) sent last
+        if carry:
+            self.known_peers, self.last_step = carry["known_peers"], carry["last_step"]
+            new_pub = {id(carry["cmd_pub"]): self.cmd_pub, id(carry["delta_pub"]): self.delta_pub}
+            self.recent.extend((new_pub[id(pub)], data) for pub, data in carry["recent"])
+            self.core.progress_changed = True   # its latched progress, on the new writer
+        self.publish_progress()
         n_cmd, n_delta = len(P.BATCH_COMMAND_FIELDS), len(P.DELTA_FIELDS)
         self.cmd_encoder = cdr.Float64ArrayEncoder(
             P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * n_cmd)
@@ -516,6 +561,12 @@ class BatchLearnerNode(Node):
         self.drop_report = DropReport(self, self.core.dropped)
         self.get_logger().info(f"robot {me} ({cfg.algorithm}, {cfg.trials} trials per tick) "
                                "waiting for the world and its peers")
+
+    def handover(self) -> dict | None:
+        """What a rejoin carries over (nodes/runner.py)."""
+        if self.finished.done():
+            return None
+        return {name: getattr(self, name) for name in (*self.CARRIED, "cmd_pub", "delta_pub")}
 
     def check_ready(self):
         if self.ready_sent:
@@ -565,15 +616,15 @@ class BatchLearnerNode(Node):
     def on_step(self, data: bytes):
         self.last_step_time = time.monotonic()
         values = self.step_reader.view(data)
-        if values is not None:
-            self.core.on_step(values)
+        new = values is not None and self.core.on_step(values)
         if data == self.last_step:
-            # the waiting world re-sent its last record: what it or a peer waits for may
-            # be lost (msg_docs/recovery.md, "Stalls"): my recent commands and deltas
+            # the waiting world re-sent its newest record: what it or a peer waits for
+            # may be lost (msg_docs/recovery.md, "Stalls"): my recent commands and deltas
             # again (receivers drop what they have: stale, duplicate)
             for pub, msg in self.recent:
                 pub.publish(msg)
-        self.last_step = data
+        if new:     # (the world re-sends its last records in order: the older ones not)
+            self.last_step = data
         self.pump()
 
     def on_restore(self, data: bytes):

@@ -121,35 +121,23 @@ class LearnerConfig:
 
 
 class LearnerNode(Node):
-    def __init__(self, name: str = "learner", **node_kwargs):
+    # what a rejoin (nodes/runner.py: a new DDS participant after a stall) carries over:
+    # its identity and memory (the core), its checkpoint and the thread writing it
+    CARRIED = ("core", "checkpoint", "saver", "last_save", "last_snapshot", "last_table")
+
+    def __init__(self, name: str = "learner", carry: dict | None = None, **node_kwargs):
         super().__init__(name, **node_kwargs)
         self.config = cfg = read_config(self, LearnerConfig, PARAMETERS)
         self.robot_id = cfg.robot_id
-        self.core = LearnerCore(cfg.params, cfg.algorithm, cfg.robot_id, cfg.seed)
+        self.handed_over = False
         output_file_parameter(self, "checkpoint")   # its folder exists and is writable
-        self.checkpoint = cfg.checkpoint or default_checkpoint(self, cfg)
-        if not cfg.checkpoint:
-            try:
-                os.makedirs(os.path.dirname(self.checkpoint), exist_ok=True)
-            except OSError as e:
-                raise ValueError(f"parameter 'checkpoint' = '': cannot create the default "
-                                 f"folder {os.path.dirname(self.checkpoint)} ({e.strerror}); "
-                                 f"set ROS_HOME or checkpoint") from None
-        if os.path.exists(self.checkpoint):
-            header, table = load_checkpoint(self.checkpoint)
-            if not self.core.restore(header, table):
-                raise ValueError(f"parameter 'checkpoint': '{self.checkpoint}' holds robot "
-                                 f"{int(header['robot'])}'s table, not robot {self.robot_id}'s")
-            self.get_logger().warn(f"restored Q-table from {self.checkpoint} (trial "
-                                   f"{self.core.trial}, episode {self.core.episode}"
-                                   + ("" if cfg.checkpoint else "; left by an unfinished run "
-                                      "of this command") + ")")
-        self.saver = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
-        self.last_save = None
+        if carry is None:
+            self._start_state(cfg)
+        else:
+            self.__dict__.update(carry)
         self.last_step_time = time.monotonic()
         self.finished = Future()
         self.ready_sent = False
-        self.last_snapshot = None
         self.published_progress = None
         n = self.core.spec.n_robots
         self.peers = [j for j in range(n) if j != self.robot_id] \
@@ -170,8 +158,44 @@ class LearnerNode(Node):
         self.advanced_to = None     # the last tick processed, as last seen
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
         self.publish_progress()
+        if carry is not None and self.last_table is not None:
+            # its latched last snapshot, on the new writer (the old one's went with it)
+            self.table_pub.publish(self.last_table)
         self.get_logger().info(f"robot {self.robot_id} ({cfg.algorithm}) waiting for the world "
                                "and its peers")
+
+    def _start_state(self, cfg):
+        """The state a rejoin carries over (``CARRIED``), at the process's start."""
+        self.core = LearnerCore(cfg.params, cfg.algorithm, cfg.robot_id, cfg.seed)
+        self.checkpoint = cfg.checkpoint or default_checkpoint(self, cfg)
+        if not cfg.checkpoint:
+            try:
+                os.makedirs(os.path.dirname(self.checkpoint), exist_ok=True)
+            except OSError as e:
+                raise ValueError(f"parameter 'checkpoint' = '': cannot create the default "
+                                 f"folder {os.path.dirname(self.checkpoint)} ({e.strerror}); "
+                                 f"set ROS_HOME or checkpoint") from None
+        if os.path.exists(self.checkpoint):
+            header, table = load_checkpoint(self.checkpoint)
+            if not self.core.restore(header, table):
+                raise ValueError(f"parameter 'checkpoint': '{self.checkpoint}' holds robot "
+                                 f"{int(header['robot'])}'s table, not robot {self.robot_id}'s")
+            self.get_logger().warn(f"restored Q-table from {self.checkpoint} (trial "
+                                   f"{self.core.trial}, episode {self.core.episode}"
+                                   + ("" if cfg.checkpoint else "; left by an unfinished run "
+                                      "of this command") + ")")
+        self.saver = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
+        self.last_save = None
+        self.last_snapshot = None
+        self.last_table = None      # the last snapshot message (a rejoin publishes it again)
+
+    def handover(self) -> dict | None:
+        """What a rejoin carries over (nodes/runner.py); from here this node's
+        destroy_node leaves the checkpoint thread running for the new node."""
+        if self.finished.done():
+            return None
+        self.handed_over = True
+        return {name: getattr(self, name) for name in self.CARRIED}
 
     def _create_publishers(self):
         me = self.robot_id
@@ -344,7 +368,8 @@ class LearnerNode(Node):
             if isinstance(out, (Command, Delta)):
                 self.send(out)
             elif isinstance(out, Snapshot):
-                self.table_pub.publish(snapshot_message(out.header, out.tables))
+                self.last_table = snapshot_message(out.header, out.tables)
+                self.table_pub.publish(self.last_table)
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),
                                       out.tables[0])
                 # written by a thread of its own, in order: the lockstep does not wait
@@ -374,7 +399,8 @@ class LearnerNode(Node):
             self.last_save.result()
 
     def destroy_node(self):
-        self.saver.shutdown(wait=True)      # the last checkpoint is on disk
+        if not self.handed_over:
+            self.saver.shutdown(wait=True)      # the last checkpoint is on disk
         super().destroy_node()
 
 

@@ -50,11 +50,18 @@ def open_world_bag(node, path: str, metadata: str, topics: dict, listen: dict,
         raise ValueError(f"parameter 'record': {e}") from None
     for topic, (type_name, qos_name) in topics.items():
         bag.add_topic(topic, type_name, getattr(qos, qos_name), chunk_group=chunk_group(topic))
+    listen_for_bag(node, listen, record)
+    return bag
+
+
+def listen_for_bag(node, listen: dict, record) -> None:
+    """``node`` subscribes (raw) to each topic of ``listen`` (name -> QoS profile) and
+    hands what arrives to ``record(topic, data)`` (also a rejoined world, whose bag stays
+    open: nodes/runner.py)."""
     for topic, profile in listen.items():
         node.create_subscription(Float64MultiArray, topic,
                                  lambda data, topic=topic: record(topic, data), profile,
                                  raw=True)
-    return bag
 
 
 def write_record(bag: BagWriter, topic: str, data, now_ns: int) -> None:

@@ -12,6 +12,7 @@ import os
 import re
 import signal
 import sys
+import time
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, \
@@ -137,6 +138,33 @@ class _Signals:
         return 128 + self.received if finite and self.received else 0
 
 
+def _clock() -> float:
+    """Seconds of a clock that counts a stopped process's time and a suspended machine's
+    (CLOCK_BOOTTIME where there is one): what the peers' DDS leases count."""
+    return time.clock_gettime(_CLOCK)
+
+
+_CLOCK = getattr(time, "CLOCK_BOOTTIME", time.CLOCK_MONOTONIC)
+
+
+class StallWatch:
+    """Notices that this process was stopped (SIGSTOP/SIGCONT, a frozen machine) for
+    ``after`` seconds or more: a gap that long between two callbacks of its timer on
+    ``node``.  Then ``gap`` is set and ``wake()`` is called (the runner's stop future)."""
+
+    def __init__(self, node, after: float, wake):
+        self.after, self.gap, self.wake = after, None, wake
+        self.last = _clock()
+        self.timer = node.create_timer(min(1.0, after / 10.0), self._tick)
+
+    def _tick(self):
+        now = _clock()
+        gap, self.last = now - self.last, now
+        if gap >= self.after and self.gap is None:
+            self.gap = gap
+            self.wake()
+
+
 def spin_node(node_factory, argv, prog: str, description: str, executor="events", *,
               params=(), finite: bool = True) -> int:
     """Run one node until it reports finished (``node.finished`` future) or is stopped.
@@ -144,7 +172,15 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
     ``params`` (NodeParam entries) are what ``--help`` lists; ``executor`` is the default
     of the ``--executor`` option.  ``finite``: the node's run has an end (world_sim,
     learner), so Ctrl-C / SIGTERM before it is an error, exit 130 / 143 after the clean
-    close; otherwise (recorder) a signal is the normal stop, exit 0."""
+    close; otherwise (recorder) a signal is the normal stop, exit 0.
+
+    **Rejoin** (msg_docs/recovery.md, "Stalls"): a node with a ``handover()`` method
+    that finds it was stopped for ``discovery.rejoin_after`` seconds (3/4 of the DDS
+    participant lease) or more -- its peers may have dropped it from discovery, and Fast
+    DDS does not always repair that -- is destroyed with its context, and a new context
+    (a new DDS participant, the same arguments) and node are made:
+    ``node_factory(carry=node.handover())``, which keeps what ``handover`` returned (its
+    identity, memory, open files) and makes every endpoint afresh."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         executor_kind, argv = node_arguments(argv, prog, description, params, executor)
@@ -154,8 +190,13 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
     if problem:
         print(f"{prog}: error: {problem}", file=sys.stderr)
         return 2
-    from .discovery import apply_discovery_defaults
-    apply_discovery_defaults(os.environ)
+    from .discovery import LEASE_VAR, REJOIN_FRACTION, apply_discovery_defaults, rejoin_after
+    try:
+        apply_discovery_defaults(os.environ)
+        rejoin_s = rejoin_after(os.environ)
+    except ValueError as e:     # a bad BOXPUSH_DDS_LEASE
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
     signals = _Signals() if _in_main_thread() else None
     try:
         # Our handlers, not rclpy's: on a signal, rclpy's shut the context down from a
@@ -166,8 +207,9 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         # with callbacks remaining", exit -6; issue 9).  Here the order is fixed: stop
         # spinning, take the node off the executor and shut the executor down, destroy
         # the node, then shut rclpy down.
-        rclpy.init(args=[prog, *argv], signal_handler_options=(
+        init = lambda: rclpy.init(args=[prog, *argv], signal_handler_options=(  # noqa: E731
             SignalHandlerOptions.NO if signals else None))
+        init()
     except KeyboardInterrupt:
         return signals.exit_code(finite) if signals else 130
     except Exception as e:  # noqa: BLE001 - rcl rejects the arguments: one line, exit 2
@@ -194,12 +236,45 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         startup_mark(f"{prog}: node created")
         spinner = make_executor(executor_kind)
         spinner.add_node(node)
-        node.finished.add_done_callback(lambda _: _complete(stop))
-        # EventsExecutor busy-waits without ever running callbacks when
-        # spin_until_future_complete has no timeout: spin in bounded slices instead
-        # (which also bound how long a signal waits for Python to run its handler).
-        while rclpy.ok() and not stop.done():
-            spinner.spin_until_future_complete(stop, timeout_sec=SPIN_SLICE_S)
+        rejoinable = hasattr(node, "handover")
+        while True:
+            # until the node finishes, a signal comes (signals.stop) or it was stopped
+            # long enough to rejoin (watch)
+            node.finished.add_done_callback(lambda _, stop=stop: _complete(stop))
+            watch = StallWatch(node, rejoin_s, lambda stop=stop: _complete(stop)) \
+                if rejoinable else None
+            # EventsExecutor busy-waits without ever running callbacks when
+            # spin_until_future_complete has no timeout: spin in bounded slices instead
+            # (which also bound how long a signal waits for Python to run its handler).
+            while rclpy.ok() and not stop.done():
+                spinner.spin_until_future_complete(stop, timeout_sec=SPIN_SLICE_S)
+            if watch is None or watch.gap is None or node.finished.done() \
+                    or (signals and signals.received) or not rclpy.ok():
+                break
+            carry = node.handover()
+            stop = Future()     # the next spin's (a signal from here on completes it)
+            if signals:
+                signals.stop = lambda stop=stop: _complete(stop)
+            if carry is None:       # it is ending anyway: spin on, no rejoin
+                rejoinable = False
+                continue
+            # a new participant: the old node and context go first (their peers see it
+            # leave), the new node takes what the old one handed over
+            _stop_spinner(prog, node, spinner)
+            spinner = None
+            node.destroy_node()
+            node = None
+            rclpy.shutdown(uninstall_handlers=False)     # (ours: rclpy has none)
+            if signals and signals.received:
+                return signals.exit_code(finite)
+            init()
+            node = node_factory(carry=carry)
+            node.get_logger().warn(
+                f"this process was stopped for {watch.gap:.1f} s (rejoin after {rejoin_s:g} s: "
+                f"{REJOIN_FRACTION:g} of the DDS participant lease, {LEASE_VAR}): rejoined "
+                f"the team with a new DDS participant, its identity and memory kept")
+            spinner = make_executor(executor_kind)
+            spinner.add_node(node)
         if node.finished.done():
             startup_mark(f"{prog}: finished")
             return int(node.finished.result() or 0)
@@ -213,21 +288,25 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         if signals:
             signals.stop = None
         if spinner is not None:
-            # the events executor aborts the process (SIGABRT, "Destroying callback manager
-            # with callbacks remaining") if it is freed while a node's callbacks are still
-            # registered with it: take the node off and stop it before anything is freed
-            for step in (lambda: spinner.remove_node(node),
-                         lambda: spinner.shutdown(timeout_sec=1.0)):
-                try:
-                    step()
-                except Exception as e:  # noqa: BLE001 - said, then the clean-up goes on
-                    print(f"{prog}: executor clean-up: {one_line(e)}", file=sys.stderr,
-                          flush=True)
+            _stop_spinner(prog, node, spinner)
             spinner = None      # freed here, while the node and the context still exist
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
         startup_mark(f"{prog}: rclpy shut down")
+
+
+def _stop_spinner(prog: str, node, spinner) -> None:
+    """Take ``node`` (or None) off ``spinner`` and shut the spinner down: the events
+    executor aborts the process (SIGABRT, "Destroying callback manager with callbacks
+    remaining") if it is freed while a node's callbacks are still registered with it."""
+    steps = ([lambda: spinner.remove_node(node)] if node is not None else []) \
+        + [lambda: spinner.shutdown(timeout_sec=1.0)]
+    for step in steps:
+        try:
+            step()
+        except Exception as e:  # noqa: BLE001 - said, then the clean-up goes on
+            print(f"{prog}: executor clean-up: {one_line(e)}", file=sys.stderr, flush=True)
 
 
 def _complete(future) -> None:

@@ -34,7 +34,7 @@ from ..team.learner import snapshot_gap
 from ..team.tool_topics import ToolEncoders
 from ..team.world_sim import WorldSim, resume_gap
 from . import qos, scene
-from .recording import open_world_bag, write_record
+from .recording import listen_for_bag, open_world_bag, write_record
 from .handshake import learners_matched, ready_identity
 from .ros_params import NodeParam, read_config, team_parameters
 from .runner import spin_node
@@ -112,35 +112,50 @@ class WorldConfig:
 
 
 class WorldSimNode(Node):
-    def __init__(self, **node_kwargs):
+    # what a rejoin (nodes/runner.py: a new DDS participant after a stall) carries over:
+    # the world, the team's identities, progress records and snapshots, the open bag
+    CARRIED = ("world", "dropped", "started", "ready_robots", "identity", "progress",
+               "snapshots", "restarted", "handed_back", "recent_steps", "bag",
+               "tables_recorded")
+
+    def __init__(self, carry: dict | None = None, **node_kwargs):
         super().__init__("world_sim", **node_kwargs)
         self.config = cfg = read_config(self, WorldConfig, PARAMETERS)
-        self.world = WorldSim(cfg.params, cfg.algorithm, trials=cfg.trials,
-                              first_trial=cfg.first_trial, base_seed=cfg.seed,
-                              tick_ns=cfg.tick_ns)
+        self.handed_over = False
+        if carry is None:
+            self.world = WorldSim(cfg.params, cfg.algorithm, trials=cfg.trials,
+                                  first_trial=cfg.first_trial, base_seed=cfg.seed,
+                                  tick_ns=cfg.tick_ns)
+            self.dropped = Counter()
+            self.started = False
+            self.ready_robots = set()
+            # Recovery (msg_docs/recovery.md): each learner's identity (its ready stamp),
+            # its progress record, and its last Q-table snapshot (bytes), handed back on
+            # restart.
+            self.identity = {}
+            self.progress = {}
+            self.snapshots = {}
+            self.restarted = set()  # robots restarted whose replay waits for their readers
+            self.handed_back = {}   # robot -> snapshot bytes sent on its restore topic
+            # the last step records, re-sent in order when the world waits: a learner
+            # that lost the record of a tick in which it did not act waits for it, and
+            # only an acting robot's answer would tell the world (msg_docs/recovery.md)
+            self.recent_steps = deque(maxlen=P.resend_window(self.world.spec.n_robots))
+            self.bag = None
+            self.tables_recorded = {}
+        else:
+            self.__dict__.update(carry)
         self.n_robots = self.world.spec.n_robots
-        self.dropped = Counter()
         self.finished = Future()
-        self.started = False
-        self.ready_robots = set()
         self.last_publish = self.last_progress = time.monotonic()
-        # Recovery (msg_docs/recovery.md): each learner's identity (its ready stamp), its
-        # progress record, and its last Q-table snapshot (bytes), handed back on restart.
-        self.identity = {}
-        self.progress = {}
-        self.snapshots = {}
-        self.restarted = set()      # robots restarted whose replay waits for their readers
-        self.handed_back = {}       # robot -> snapshot bytes sent on its restore topic
-        self.rejoining = False      # in a replayed or resumed episode (fast re-sends)
-        # the last step records, re-sent in order when the world waits: a learner that
-        # lost the record of a tick in which it did not act waits for it, and only an
-        # acting robot's answer would tell the world (msg_docs/recovery.md)
-        self.recent_steps = deque(maxlen=P.resend_window(self.n_robots))
+        # in a replayed or resumed episode, or after a rejoin: fast re-sends
+        self.rejoining = carry is not None
         self._create_publishers()
         self._create_subscriptions()
-        self.bag = None
-        if cfg.record:
+        if cfg.record and carry is None:
             self._open_bag(cfg.record, cfg.record_metadata)
+        elif cfg.record:       # the bag stays open: only its subscriptions are new
+            listen_for_bag(self, self._bag_listen(), self._record)
         self._make_encoders()
         self.drop_report = DropReport(self, self.dropped)
         self.timer = self.create_timer(min(0.05, cfg.step_timeout / 4), self.on_timer)
@@ -190,6 +205,8 @@ class WorldSimNode(Node):
         if self.started and known is not None and known != identity:
             self.restarted.add(robot)
             self.replay_for_restarted()
+        elif self.started and known == identity:
+            self.rejoining = True   # it rejoined (a new DDS participant): fast re-sends
         self.try_start()
 
     def on_progress(self, robot: int, data: bytes):
@@ -210,6 +227,9 @@ class WorldSimNode(Node):
 
     def on_table(self, robot: int, data: bytes):
         """Keep each robot's last snapshot: a restarted learner gets it back."""
+        kept = self.snapshots.get(robot)
+        if kept is not None and kept[1] == data:
+            return      # the same one again (latched: re-delivered after a rejoin)
         self._record(P.robot_topic(robot, "q_table"), data)
         if self.bag is not None:
             self.tables_recorded[robot] = self.tables_recorded.get(robot, 0) + 1
@@ -445,10 +465,21 @@ class WorldSimNode(Node):
         topics = {**P.team_topics(self.n_robots), P.TF_TOPIC: ("tf2_msgs/msg/TFMessage",
                                                                 "STEP_QOS")}
         # (q_table: on_table records it)
-        deltas = {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS
-                  for i in range(self.n_robots)}
-        self.bag = open_world_bag(self, path, metadata, topics, deltas, self._record)
-        self.tables_recorded = {}
+        self.bag = open_world_bag(self, path, metadata, topics, self._bag_listen(),
+                                  self._record)
+
+    def _bag_listen(self) -> dict:
+        """The topics only the bag takes (the learners' deltas), and their QoS."""
+        return {P.robot_topic(i, "q_delta"): qos.STEP_READER_QOS for i in range(self.n_robots)}
+
+    def handover(self) -> dict | None:
+        """What a rejoin carries over (nodes/runner.py); from here this node's
+        destroy_node leaves the bag open for the new node.  None once the run is done
+        (the node is finishing)."""
+        if self.finished.done() or self.world.done:
+            return None
+        self.handed_over = True
+        return {name: getattr(self, name) for name in self.CARRIED}
 
     def _record(self, topic, data):
         """Serialized bytes (received or sent) into the bag.  One time base: log and
@@ -477,7 +508,7 @@ class WorldSimNode(Node):
             pub.publish(data)
 
     def destroy_node(self):
-        if self.bag is not None:
+        if self.bag is not None and not self.handed_over:
             self.bag.close()
         super().destroy_node()
 

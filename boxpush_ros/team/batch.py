@@ -481,7 +481,9 @@ class BatchLearnerCore:
         self._update_progress()
         return True
 
-    def on_step(self, data):
+    def on_step(self, data) -> bool:
+        """Take a batched step record; True when some row takes it as a new observation
+        (a record it has, or one older than its newest, is dropped: False)."""
         # a writable copy: a read-only view (the node's bytes) would be another compiled
         # signature of every entry point
         rec = np.array(data, dtype=np.float64)
@@ -495,6 +497,7 @@ class BatchLearnerCore:
             self._rewinds, self._progress_due = rewinds, True
         if n_present:
             self._records.append((rec, present))
+        return bool(present.any())
 
     def on_delta(self, topic_robot: int, data):
         rec = np.array(data, dtype=np.float64)
