@@ -110,8 +110,8 @@ def run_ros(out: str, params, trials: int, seed: int, timeout: float, batch: boo
     log(f"step 1/5: the paper's protocol through ROS 2 ({params.episodes} episodes, cap "
         f"{params.max_iterations}, {trials} trial(s) of seed {seed}, "
         + (f"one trial-batched team per algorithm, K = {trials}" if batch else
-           "K = 1 teams, trial after trial") + ", the four algorithms one after another, "
-        "recorded)")
+           "K = 1 teams, trial after trial") + ", the four algorithms' teams side by side, "
+        "each in its own ROS domain, recorded)")
     log("  $ " + " ".join(shlex.quote(c) for c in ["python", "-m", "boxpush_ros",
                                                     "experiment", *argv]))
     t0 = time.monotonic()
