@@ -75,8 +75,8 @@ import json, sys
 import numpy as np
 from boxpush_ros.core.params import ModelParams
 from boxpush_ros.nodes.launch import run_team_processes
-ns, host_ip, domain, log_dir, out = sys.argv[1:6]
-params = ModelParams().with_overrides(dict(episodes=2, max_iterations=60))
+ns, host_ip, domain, log_dir, out, episodes, iterations = sys.argv[1:8]
+params = ModelParams().with_overrides(dict(episodes=episodes, max_iterations=iterations))
 
 def wrap(k, cmd):   # learner 2 runs "on the other host", peering back with this one
     if k != 2:
@@ -91,28 +91,78 @@ np.savez(out, episodes=json.dumps(run.episodes),
 """
 
 
-def test_learner_in_another_network_namespace_equals_train(netns, ros_env, tmp_path):
-    """The team runs from a fresh process: Fast DDS reads FASTDDS_BUILTIN_TRANSPORTS once
-    per process, so this one (whose earlier tests used the defaults) cannot host it."""
+def _start_team(netns, ros_env, tmp_path, params, extra_env=()):
+    """The team, learner 2 in ``netns``, from a fresh process: Fast DDS reads
+    FASTDDS_BUILTIN_TRANSPORTS once per process, so this one (whose earlier tests used
+    the defaults) cannot host it."""
+    ns, host_ip, ns_ip, _host_if = netns
+    env = dict(ros_env, ROS_STATIC_PEERS=ns_ip, FASTDDS_BUILTIN_TRANSPORTS="UDPv4",
+               **dict(extra_env))
+    env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)     # the default (LOCALHOST)
+    return subprocess.Popen([sys.executable, "-c", TEAM_SCRIPT, ns, host_ip,
+                             env["ROS_DOMAIN_ID"], str(tmp_path), str(tmp_path / "team.npz"),
+                             str(params.episodes), str(params.max_iterations)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish_team(team, tmp_path, timeout=300):
+    """The team's TeamRun once its process ended (exit 0 asserted)."""
     import json
 
     import numpy as np
 
     from boxpush_ros.nodes.launch import TeamRun
-    ns, host_ip, ns_ip, host_if = netns
-    env = dict(ros_env, ROS_STATIC_PEERS=ns_ip, FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
-    env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)     # the default (LOCALHOST)
-    out = tmp_path / "team.npz"
-    before = _bytes(host_if)
-    r = subprocess.run([sys.executable, "-c", TEAM_SCRIPT, ns, host_ip, env["ROS_DOMAIN_ID"],
-                        str(tmp_path), str(out)], env=env, capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    with np.load(out) as f:
+    _out, err = team.communicate(timeout=timeout)
+    assert team.returncode == 0, err[-3000:]
+    with np.load(tmp_path / "team.npz") as f:
         headers = {int(k): v for k, v in json.loads(str(f["headers"])).items()}
-        run = TeamRun(json.loads(str(f["episodes"])),
-                      {i: (headers[i], f[f"table_{i}"]) for i in headers}, 0.0, -1, 0.0)
-    assert_matches_engine(run, TINY, "cooperative", 1)
+        return TeamRun(json.loads(str(f["episodes"])),
+                       {i: (headers[i], f[f"table_{i}"]) for i in headers}, 0.0, -1, 0.0)
+
+
+def test_learner_in_another_network_namespace_equals_train(netns, ros_env, tmp_path):
+    _ns, _host_ip, _ns_ip, host_if = netns
+    before = _bytes(host_if)
+    team = _start_team(netns, ros_env, tmp_path, TINY)
+    assert_matches_engine(_finish_team(team, tmp_path), TINY, "cooperative", 1)
     # learner 2's Q-table snapshots (384 KiB each) and its lockstep traffic crossed the veth
     assert _bytes(host_if) - before > 3 * 8192 * 6 * 8
     assert "ready" in (tmp_path / "learner_2.log").read_text()
+
+
+OUTAGE_RUN = ModelParams().with_overrides(dict(episodes=30, max_iterations=400))
+
+
+@pytest.mark.parametrize("outage_s, lease_s", [(60, None), (15, 5)],
+                         ids=["60s_default_lease", "15s_past_a_5s_lease"])
+def test_network_outage_of_a_learner_recovers_exactly(netns, ros_env, tmp_path, outage_s,
+                                                      lease_s):
+    """A network outage (issue 9 s1, "Stalls"): learner 2's link, the veth, goes down
+    while the team runs and comes back after ``outage_s``.  No clock jumps here, so no
+    node rejoins (nodes/runner.py StallWatch): within the lease DDS keeps the link and
+    re-sends; past a short lease (``BOXPUSH_DDS_LEASE``) the peers drop learner 2 and
+    rediscover it when the link is back.  Either way the results equal train's."""
+    import glob
+    import time
+    _ns, _host_ip, _ns_ip, host_if = netns
+    team = _start_team(netns, ros_env, tmp_path, OUTAGE_RUN,
+                       {"BOXPUSH_DDS_LEASE": str(lease_s)} if lease_s else {})
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and team.poll() is None:
+            logs = glob.glob(str(tmp_path / "world_sim*.log"))
+            if logs and "all learners ready" in open(logs[0]).read():
+                break
+            time.sleep(0.1)
+        assert team.poll() is None, "the team ended before the outage"
+        assert _ip("link", "set", host_if, "down").returncode == 0
+        time.sleep(outage_s)
+        assert team.poll() is None, "the team ended during the outage"
+        assert _ip("link", "set", host_if, "up").returncode == 0
+        run = _finish_team(team, tmp_path)
+    finally:
+        if team.poll() is None:
+            team.kill()
+    assert_matches_engine(run, OUTAGE_RUN, "cooperative", 1)
+    world_log = open(glob.glob(str(tmp_path / "world_sim*.log"))[0]).read()
+    assert "still waiting for robot(s) [2]" in world_log      # the outage stopped the team
