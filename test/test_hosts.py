@@ -133,15 +133,16 @@ def test_learner_in_another_network_namespace_equals_train(netns, ros_env, tmp_p
 OUTAGE_RUN = ModelParams().with_overrides(dict(episodes=30, max_iterations=400))
 
 
-@pytest.mark.parametrize("outage_s, lease_s", [(60, None), (15, 5)],
-                         ids=["60s_default_lease", "15s_past_a_5s_lease"])
+@pytest.mark.parametrize("outage_s, lease_s", [(15, 5)], ids=["15s_past_a_5s_lease"])
 def test_network_outage_of_a_learner_recovers_exactly(netns, ros_env, tmp_path, outage_s,
                                                       lease_s):
     """A network outage (issue 9 s1, "Stalls"): learner 2's link, the veth, goes down
-    while the team runs and comes back after ``outage_s``.  No clock jumps here, so no
-    node rejoins (nodes/runner.py StallWatch): within the lease DDS keeps the link and
-    re-sends; past a short lease (``BOXPUSH_DDS_LEASE``) the peers drop learner 2 and
-    rediscover it when the link is back.  Either way the results equal train's."""
+    while the team runs and comes back after ``outage_s``, past the DDS lease
+    (``BOXPUSH_DDS_LEASE``): the peers drop learner 2 and rediscover it when the link
+    is back.  No clock jumps here, so no node rejoins (nodes/runner.py StallWatch).  The
+    results equal train's.  (A 60 s outage within the default 120 s lease recovered
+    exactly too, run by hand with ``(60, None)`` here; it is left out of the suite for
+    its minute: the 60 s SIGSTOP tests cover a stop within the lease.)"""
     import glob
     import time
     _ns, _host_ip, _ns_ip, host_if = netns
