@@ -3,6 +3,7 @@ a batched learner lost and restarted gets back each trial's last snapshot from t
 world, every active world replays its own current episode, and every trial equals the
 headless engine's.  In memory here; over ROS in test_recovery_batch_ros (same file)."""
 
+import os
 import random
 import re
 
@@ -222,8 +223,9 @@ class WorldCrashingBatchLoopback(BatchLoopback):
                 self.published[learner.robot_id] = progress
         params, algorithm, trials, seed = self.args
         self.world = BatchWorldSim(params, algorithm, trials, base_seed=seed)
+        # {} for a fresh team (nobody reports an episode: all restarted without a file)
         self.plan = self.world.resume([self.published[i] for i in range(len(self.learners))])
-        assert self.plan is not None
+        self.plan = {} if self.plan is None else self.plan
         self.dead = False
         self.publish_record(self.world.record())
 
@@ -250,7 +252,10 @@ class TrialEndCrashingBatchLoopback(WorldCrashingBatchLoopback):
     """The world dies right after it published the record in which a trial ended (its
     row done), which only robot 0 received: robot 0 has finished that trial, the others
     are still in its last episode.  (Before, the new world refused: "trial t is finished
-    for robot(s) [0] and not for robot(s) [1, 2]".)"""
+    for robot(s) [0] and not for robot(s) [1, 2]".)  ``every``: the record in which the
+    last trial ends instead (every row done)."""
+
+    every = False
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
@@ -260,7 +265,7 @@ class TrialEndCrashingBatchLoopback(WorldCrashingBatchLoopback):
         rec = np.asarray(data, dtype=np.float64).reshape(self.world.k, -1)
         done = {k for k in range(rec.shape[0]) if rec[k, K.S_DONE]}
         if self.plan is None and not self.dead and done - self.seen \
-                and len(done) < rec.shape[0]:
+                and (len(done) == rec.shape[0]) == self.every:
             self.ended = sorted(done - self.seen)
             self.queue.append((0, "step", None, rec.ravel().copy()))    # robot 0's copy
             self.dead = True
@@ -351,17 +356,21 @@ def test_batched_learner_killed_and_restarted_equals_train(how, tmp_path):
         assert restored.count("from the world's snapshot") == 2
 
 
-@pytest.mark.ros
-@pytest.mark.slow
-def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path, ros_env):
-    """``experiment --trials 2`` (a batched team, as a user runs it; respawn by default):
-    one of its learners is SIGKILLed from outside, respawned, every world replays its
-    episode, and episodes.csv is byte-identical to train's."""
+def _experiment_killed(tmp_path, ros_env, needles, settle=0.0):
+    """``experiment --trials 2`` (a batched cooperative team, as a user runs it; respawn
+    by default) whose children named by ``needles`` (command-line parts) are SIGKILLed
+    together from outside once its world logged a first episode end (the team is
+    running: a learner killed before the start would only join late; seen under load
+    with the learner's own "waiting for the world" line as the marker), ``settle`` s
+    later.  Checks that it exits 0 and that episodes.csv is byte-identical to train's;
+    returns (run.json, its log folder)."""
     import json
+    import signal
     import subprocess
     import sys
+    import time
 
-    from test_recovery import kill_child_once_logged
+    from test_recovery import _child_with
     base = ["--algorithm", "cooperative", "--trials", "2", "--episodes", "3",
             "--max-iterations", "250", "--quiet"]
     out = tmp_path / "ros"
@@ -369,57 +378,50 @@ def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path,
                           "--out", str(out)],
                          env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # the kill comes once the world has ended a first episode: the team is running (a
-    # learner killed before the start would only join late; seen under load with the
-    # learner's own "waiting for the world" line as the marker)
-    err = kill_child_once_logged(p, out / "logs" / "cooperative" / "batch_world_sim_3.log",
-                                 "episode 0:", "__node:=learner_1")
+    logs = out / "logs" / "cooperative"
+    log = logs / "batch_world_sim_3.log"
+    end = time.monotonic() + 180
+    while time.monotonic() < end and p.poll() is None and not (
+            log.exists() and "episode 0:" in log.read_text(errors="replace")):
+        time.sleep(0.1)
+    time.sleep(settle)
+    victims = [_child_with(p.pid, needle) for needle in needles]
+    assert None not in victims, p.communicate()[1][-2000:]
+    for pid in victims:
+        os.kill(pid, signal.SIGKILL)
+    err = p.communicate(timeout=400)[1]
     assert p.returncode == 0, err[-2000:]
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "ok" and run["trials_per_tick"] == 2
-    assert run["restarts"] == {"cooperative": {"batch_learner_1": 1}}, run["restarts"]
-    world_log = (out / "logs" / "cooperative" / "batch_world_sim_3.log").read_text()
-    assert "robot 1 restarted (new identity)" in world_log
     tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--out",
                          str(tmp_path / "headless")], env=ros_env, capture_output=True,
                         text=True, timeout=300)
     assert tr.returncode == 0, tr.stderr[-2000:]
     assert (out / "episodes.csv").read_bytes() == \
         (tmp_path / "headless" / "episodes.csv").read_bytes()
+    return run, logs
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_experiment_respawns_a_killed_batched_learner_and_equals_train(tmp_path, ros_env):
+    """``experiment --trials 2``: one of its learners is SIGKILLed from outside,
+    respawned, every world replays its episode, and episodes.csv is byte-identical to
+    train's."""
+    run, logs = _experiment_killed(tmp_path, ros_env, ["__node:=learner_1"])
+    assert run["restarts"] == {"cooperative": {"batch_learner_1": 1}}, run["restarts"]
+    assert "robot 1 restarted (new identity)" in (logs / "batch_world_sim_3.log").read_text()
 
 
 @pytest.mark.ros
 @pytest.mark.slow
 def test_experiment_respawns_a_killed_batched_world_and_equals_train(tmp_path, ros_env):
-    """``experiment --trials 2`` (batched by default, respawn by default): its world is
-    SIGKILLed from outside inside the second episodes; it is respawned with the same
-    command, resumes every world at its episode, and episodes.csv is byte-identical to
-    train's."""
-    import json
-    import subprocess
-    import sys
-
-    from test_recovery import kill_child_once_logged
-    base = ["--algorithm", "cooperative", "--trials", "2", "--episodes", "3",
-            "--max-iterations", "250", "--quiet"]
-    out = tmp_path / "ros"
-    p = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", *base,
-                          "--out", str(out)],
-                         env=dict(ros_env, BOXPUSH_SPAWN="exec"),   # children of experiment
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = out / "logs" / "cooperative" / "batch_world_sim_3.log"
-    err = kill_child_once_logged(p, log, "episode 0:", "batch_world_sim", settle=0.3)
-    assert p.returncode == 0, err[-2000:]
-    run = json.loads((out / "run.json").read_text())
-    assert run["status"] == "ok" and run["trials_per_tick"] == 2
+    """``experiment --trials 2``: its world is SIGKILLed from outside inside the second
+    episodes; it is respawned with the same command, resumes every world at its episode,
+    and episodes.csv is byte-identical to train's."""
+    run, logs = _experiment_killed(tmp_path, ros_env, ["batch_world_sim"], settle=0.3)
     assert run["restarts"] == {"cooperative": {"batch_world_sim_3": 1}}, run["restarts"]
-    assert "resuming there" in log.read_text()
-    tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--out",
-                         str(tmp_path / "headless")], env=ros_env, capture_output=True,
-                        text=True, timeout=300)
-    assert tr.returncode == 0, tr.stderr[-2000:]
-    assert (out / "episodes.csv").read_bytes() == \
-        (tmp_path / "headless" / "episodes.csv").read_bytes()
+    assert "resuming there" in (logs / "batch_world_sim_3.log").read_text()
 
 
 def _team_past_its_first_episode(tmp_path, ros_env, world_extra):
@@ -572,3 +574,74 @@ def test_batched_member_stalled_past_the_lease_rejoins_and_recovers_exactly(whic
     from test_recovery import stall_past_the_lease
     log = stall_past_the_lease(which, tmp_path, batch=True)
     assert log.count("rejoined the team with a new DDS participant") == 1
+
+
+# --- the world and a learner lost together (msg_docs/recovery.md) -----------------------
+class LoseWorldAndLearner:
+    """SIGKILL the batched world and learner ``robot`` together once ``after`` episode
+    summaries are in, then start both again with the same commands, as a person would."""
+
+    def __init__(self, robot, after):
+        self.robot, self.after = robot, after
+        self.killed_at = None
+
+    def __call__(self, team, monitor):
+        import signal
+        import time
+        if self.killed_at is not None or len(monitor.episodes) < self.after:
+            return
+        self.killed_at = time.monotonic()
+        victims = [len(team.procs) - 1, self.robot]
+        for k in victims:
+            team.procs[k].send_signal(signal.SIGKILL)
+        for k in victims:
+            team.procs[k].wait(timeout=10)
+        for k in victims:
+            team.restart(k)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_batched_world_and_learner_lost_together_restart_with_the_same_commands(tmp_path,
+                                                                                ros_env):
+    """K = 2, cooperative, separate processes, the learners' default checkpoint location
+    (no checkpoint parameter): the world and learner 1 SIGKILLed together inside the
+    second episodes and started again with the same commands; learner 1 restores its
+    rows from its journal, the world resumes every trial where all can return, and every
+    trial's episodes and final tables equal train's.  A finished run leaves no file."""
+    import glob
+
+    from boxpush_ros.nodes.launch import run_team_processes
+    from test_ros_team import assert_matches_engine
+    home = os.path.join(ros_env["ROS_HOME"], "boxpush", "checkpoints")
+    fault = LoseWorldAndLearner(1, after=3)
+    run = run_team_processes(ROS_SHORT, "cooperative", trials=2, timeout=400, batch=True,
+                             env=ros_env, log_dir=str(tmp_path), fault=fault,
+                             checkpoint_dir="")
+    assert fault.killed_at is not None, "the run ended before the fault"
+    assert_matches_engine(run, ROS_SHORT, "cooperative", 2)
+    world = "".join(open(p).read() for p in glob.glob(str(tmp_path / "*world_sim*.log")))
+    assert "resuming there" in world, world[-2000:]
+    learner = (tmp_path / "batch_learner_1.log").read_text()
+    assert f"from {home}" in learner and "left by an unfinished run" in learner, \
+        learner[-2000:]
+    left = [f for _, _, files in os.walk(home) for f in files]
+    assert left == [], left
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_experiment_respawns_a_batched_world_and_learner_lost_together(tmp_path, ros_env):
+    """``experiment --trials 2``: its world and learner 1 SIGKILLed together from outside
+    inside the second episodes; both are respawned, the learner finds its journal (the
+    run's private folder), the world resumes, and episodes.csv is byte-identical to
+    train's.  (Before, a batched learner kept no file: the new world refused.)"""
+    run, logs = _experiment_killed(tmp_path, ros_env, ["batch_world_sim", "__node:=learner_1"],
+                                   settle=0.3)
+    assert run["restarts"] == {"cooperative": {"batch_world_sim_3": 1,
+                                               "batch_learner_1": 1}}, run["restarts"]
+    assert "resuming there" in (logs / "batch_world_sim_3.log").read_text()
+    learner = (logs / "batch_learner_1.log").read_text()
+    assert "restored " in learner and ".journal" in learner, learner[-2000:]

@@ -18,14 +18,17 @@ the batched deltas and commands) as the K = 1 nodes; a learner restarted with th
 command gets its last snapshot of each trial back from the world and every world
 replays its own episode; a world restarted with the same command resumes each world at
 its own current episode from the learners' progress rows, its bag continued in a second
-storage file (msg_docs/recovery.md); liveness (``give_up_after``, ``world_timeout``).
-No tool topics (/clock, box pose, /tf, scans, scene), no checkpoint files.  The start
-handshake is the K = 1 nodes' (nodes/handshake.py).
+storage file (msg_docs/recovery.md); a batched learner keeps its rows' snapshots in a
+checkpoint journal (``checkpoint``, or the K = 1 learner's default location;
+team/batch_checkpoint.py), so a world and learners lost together restart with the same
+commands; liveness (``give_up_after``, ``world_timeout``).  No tool topics (/clock, box
+pose, /tf, scans, scene).  The start handshake is the K = 1 nodes' (nodes/handshake.py).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -46,13 +49,14 @@ from ..team import cdr
 from ..team import protocol as P
 from ..team.batch import (BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim,
                           pack_progress, progress_layout, unpack_progress)
+from ..team import batch_checkpoint
 from ..team.learner import Snapshot
 from . import qos
 from . import world_sim as single_world
 from .handshake import announce_ready, endpoints_matched, learners_matched, ready_identity
 from . import learner as single_learner
 from .recording import listen_for_bag, open_world_bag, write_record
-from .ros_params import NodeParam, read_config, team_parameters
+from .ros_params import NodeParam, output_file_parameter, read_config, team_parameters
 from .runner import spin_node
 from .status import DropReport
 from .world_sim import labelled_array
@@ -470,6 +474,7 @@ class BatchWorldSimNode(Node):
 class BatchLearnerConfig:
     trials: int
     robot_id: int
+    checkpoint: str
     observers: int
     delta_observers: int
     world_timeout: float
@@ -479,8 +484,13 @@ class BatchLearnerConfig:
 
 
 _LEARNER = {p.name: p for p in single_learner.PARAMETERS}
+CHECKPOINT_SUFFIX = ".journal"     # the default file: robot_<i>.journal
 LEARNER_PARAMETERS = (
     _TRIALS, _LEARNER["robot_id"],
+    NodeParam("checkpoint", "", "file for the K rows' snapshots (a journal of the changed "
+              "entries, team/batch_checkpoint.py): loaded at start if it exists, appended at "
+              "each episode end; '' = a default file of this run under $ROS_HOME "
+              "(~/.ros)/boxpush/checkpoints/, removed when the run is done"),
     NodeParam("observers", 0, "subscribers of this robot's q_table to wait for before ready "
               "(monitors, and the world, which keeps the snapshots for a restarted learner)",
               0, 1000),
@@ -490,15 +500,21 @@ LEARNER_PARAMETERS = (
 
 class BatchLearnerNode(Node):
     # what a rejoin (nodes/runner.py: a new DDS participant after a stall) carries over:
-    # its identity and memory (the core), what it knows of its peers, what it last sent
-    CARRIED = ("core", "known_peers", "last_step", "recent")
+    # its identity and memory (the core), what it knows of its peers, what it last sent,
+    # its checkpoint journal (and the thread writing it)
+    CARRIED = ("core", "known_peers", "last_step", "recent", "checkpoint", "journal")
 
     def __init__(self, name: str = "learner", carry: dict | None = None, **node_kwargs):
         super().__init__(name, **node_kwargs)
         self.cfg = cfg = read_config(self, BatchLearnerConfig, LEARNER_PARAMETERS)
         self.robot_id = me = cfg.robot_id
-        self.core = carry["core"] if carry else \
-            BatchLearnerCore(cfg.params, cfg.algorithm, me, cfg.trials, cfg.seed)
+        self.handed_over = False
+        if carry:
+            self.core, self.checkpoint, self.journal = \
+                carry["core"], carry["checkpoint"], carry["journal"]
+        else:
+            self.core = BatchLearnerCore(cfg.params, cfg.algorithm, me, cfg.trials, cfg.seed)
+            self._start_checkpoint(cfg)
         spec = self.core.spec
         self.finished = Future()
         self.ready_sent = False
@@ -527,7 +543,11 @@ class BatchLearnerNode(Node):
         # announced on its latched progress topic; one identity for a robot's K learners
         self.progress_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "progress"),
                                                   qos.LATCHED_QOS)
-        for j in self.peers:
+        # (and every other robot's, peer or not: a learner that finished its trials stays
+        # until the others report theirs finished too, finish_when_all_are)
+        self.others = [j for j in range(spec.n_robots) if j != me]
+        self.others_finished = set()
+        for j in self.others:
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
                                      lambda msg, j=j: self.on_progress(j, msg),
                                      qos.LATCHED_READER_QOS)
@@ -562,10 +582,32 @@ class BatchLearnerNode(Node):
         self.get_logger().info(f"robot {me} ({cfg.algorithm}, {cfg.trials} trials per tick) "
                                "waiting for the world and its peers")
 
+    def _start_checkpoint(self, cfg):
+        """The rows' checkpoint journal (msg_docs/recovery.md, "The batched learner's
+        checkpoint"): ``checkpoint`` or the K = 1 learner's default location
+        (nodes/learner.py ``checkpoint_path``); a file left by an unfinished run is
+        taken up (each row restored from its kept snapshots) and rewritten afresh."""
+        output_file_parameter(self, "checkpoint")   # its folder exists and is writable
+        self.checkpoint = single_learner.checkpoint_path(self, cfg, CHECKPOINT_SUFFIX)
+        rows = {}
+        if os.path.exists(self.checkpoint):
+            rows, torn = batch_checkpoint.load(self.checkpoint, cfg.trials, cfg.robot_id)
+            restored = batch_checkpoint.restore_rows(self.core, rows)
+            at = ", ".join(f"{k}:{e}" for k, e in restored.items())
+            self.get_logger().warn(
+                f"restored {len(restored)} trial(s) from {self.checkpoint} (trial:episode "
+                f"of the snapshot {at or 'none'}"
+                + ("" if cfg.checkpoint else "; left by an unfinished run of this command")
+                + (f"; a torn last record of {torn} bytes ignored" if torn else "") + ")")
+        self.journal = batch_checkpoint.CheckpointJournal(self.checkpoint, cfg.trials,
+                                                          cfg.robot_id, rows)
+
     def handover(self) -> dict | None:
-        """What a rejoin carries over (nodes/runner.py)."""
+        """What a rejoin carries over (nodes/runner.py); from here this node's
+        destroy_node leaves the checkpoint journal open for the new node."""
         if self.finished.done():
             return None
+        self.handed_over = True
         return {name: getattr(self, name) for name in (*self.CARRIED, "cmd_pub", "delta_pub")}
 
     def check_ready(self):
@@ -583,12 +625,20 @@ class BatchLearnerNode(Node):
 
     def on_progress(self, robot, msg):
         try:
-            identity = unpack_progress(msg.data, self.cfg.trials)[0]["identity"]
+            rows = unpack_progress(msg.data, self.cfg.trials)
         except P.MessageError:
             self.core.dropped.add("malformed")
             return
+        identity = rows[0]["identity"]
+        n_eps = self.core.cfg.n_episodes
+        if all(r["episode"] >= n_eps or r["trial"] > k for k, r in enumerate(rows)):
+            self.others_finished.add(robot)
+        else:
+            self.others_finished.discard(robot)
         self.core.set_peer_identity(robot, identity)
         self.known_peers.add(robot)
+        if self.core.done:
+            self.pump()         # it may wait for this one to finish
 
     def _send(self, pub, data: bytes):
         pub.publish(data)
@@ -600,17 +650,18 @@ class BatchLearnerNode(Node):
             self.progress_pub.publish(self.progress_encoder.encode(pack_progress(progress)))
 
     def check_world(self):
-        """Liveness: a learner whose world is gone gives up.  It keeps no file: a
-        restarted batched learner gets its snapshots from the world."""
+        """Liveness: a learner whose world is gone gives up (its rows' snapshots are in
+        its checkpoint journal, where the same command finds them)."""
         waited = time.monotonic() - self.last_step_time
         if waited < self.cfg.world_timeout or self.finished.done():
             return
+        self.journal.wait()
         rows = self.core.rows.ints
         at = ", ".join(f"{int(t)}:{int(e)}" for t, e in rows[:, [K.TRIAL, K.EPISODE]])
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from batch_world_sim for {waited:.0f} s "
-            f"(world_timeout), giving up with its trials at (trial:episode) {at}; no state "
-            f"saved (the world keeps its snapshots); dropped: {self.drop_report.close()}")
+            f"(world_timeout), giving up with its trials at (trial:episode) {at}; state "
+            f"saved in {self.checkpoint}; dropped: {self.drop_report.close()}")
         self.finished.set_result(1)
 
     def on_step(self, data: bytes):
@@ -652,6 +703,10 @@ class BatchLearnerNode(Node):
     def pump(self):
         for out in self.core.poll():
             if isinstance(out, BatchCommand):
+                # the snapshots of the records before this one are in the file first
+                # (msg_docs/recovery.md: a row's file never lags its newest episode end
+                # when it acts in the next episode); usually written long since
+                self.journal.wait()
                 self._send(self.cmd_pub, self.cmd_encoder.encode(out.rows))   # (K, 4) array
             elif isinstance(out, BatchDelta):
                 # only to readers: a robot without peers (single, separate) has none
@@ -661,12 +716,38 @@ class BatchLearnerNode(Node):
             elif isinstance(out, Snapshot):   # raw: rclpy's data setter checks each value
                 self.table_pub.publish(self.snapshot_encoder.encode(
                     P.pack_snapshot(out.tables, out.header)))
+                self.journal.submit(out.header, out.tables[0])     # its own copy
         self.publish_progress()
-        if self.core.done and not self.finished.done():
+        if self.core.done and not self.finished.done() and self.finish_when_all_are():
+            self.finish_checkpoint()
             self.table_pub.wait_for_all_acked(Duration(seconds=5))
             self.get_logger().info(f"robot {self.robot_id} done; "
                                    f"dropped: {self.drop_report.close()}")
             self.finished.set_result(0)
+
+    def finish_when_all_are(self) -> bool:
+        """A learner that finished its trials stays (its rows can still replay a trial's
+        last episode) until every other robot's progress reports all its trials
+        finished: a world lost before the others took a trial's end resumes with it
+        (msg_docs/recovery.md).  Its checkpoint stays until then too."""
+        return self.others_finished >= set(self.others)
+
+    def finish_checkpoint(self):
+        """The run is done: the journal written and closed; the default one removed (the
+        same command starts afresh), as the K = 1 learner's."""
+        j = self.journal
+        j.close()
+        self.get_logger().info(
+            f"checkpoint journal: {j.records} snapshot(s) in {j.bytes_written} bytes written "
+            f"({j.compactions} fresh copies), {j.waits} wait(s) of the lockstep for it, "
+            f"{j.wait_s * 1e3:.1f} ms in all")
+        if not self.cfg.checkpoint and os.path.exists(self.checkpoint):
+            single_learner.remove_default_checkpoint(self.checkpoint)
+
+    def destroy_node(self):
+        if not self.handed_over:
+            self.journal.close()            # what is queued is written
+        super().destroy_node()
 
 
 def world_main(argv=None) -> int:

@@ -236,7 +236,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
                                   algorithm=algorithm)
         nodes.append(monitor)
         learners = [LearnerNode(f"learner_{i}", context=context, parameter_overrides=overrides(
-            {**learner_p, "robot_id": i, **({} if batch else _checkpoint(state.name, i))}))
+            {**learner_p, "robot_id": i, **_checkpoint(state.name, i, batch)}))
             for i in range(spec.n_robots)]
         nodes += learners
         nodes += [make(context) for make in extra_nodes]
@@ -373,7 +373,7 @@ def team_commands(params: ModelParams, algorithm: str, trials: int = 1, seed: in
     learner_exe, world_exe = (executable_path(f"{'batch_' if batch else ''}{name}")
                               for name in ("learner", "world_sim"))
     commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i,
-                                         **_checkpoint(checkpoint_dir, i)}),
+                                         **_checkpoint(checkpoint_dir, i, batch)}),
                  "-r", f"__node:=learner_{i}"] for i in range(get_spec(algorithm).n_robots)]
     commands += [list(c) for c in extra_commands]
     commands.append([world_exe,
@@ -381,8 +381,13 @@ def team_commands(params: ModelParams, algorithm: str, trials: int = 1, seed: in
     return commands
 
 
-def _checkpoint(folder: str | None, robot: int) -> dict:
-    return {"checkpoint": os.path.join(folder, f"robot_{robot}.npz")} if folder else {}
+def _checkpoint(folder: str | None, robot: int, batch: bool = False) -> dict:
+    """Learner ``robot``'s ``checkpoint`` in ``folder`` (none: its default location), by
+    the learner's file name (a batched learner's journal: nodes/batch.py)."""
+    if not folder:
+        return {}
+    return {"checkpoint": os.path.join(folder, f"robot_{robot}"
+                                       + (".journal" if batch else ".npz"))}
 
 
 class TeamCancelled(RuntimeError):
@@ -435,7 +440,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     spec = get_spec(algorithm)
     expected = trials * n_episodes(params)
     own = tempfile.TemporaryDirectory(prefix="boxpush_state_") \
-        if checkpoint_dir is None and not batch else None
+        if checkpoint_dir is None else None
     commands = team_commands(params, algorithm, trials, seed, step_timeout, world_extra,
                              learner_extra, observers, extra_commands, batch,
                              own.name if own else checkpoint_dir)

@@ -71,7 +71,7 @@ def load_checkpoint(path: str):
     return header, table
 
 
-def default_checkpoint(node, cfg) -> str:
+def default_checkpoint(node, cfg, suffix: str = ".npz") -> str:
     """Where a learner keeps its state when ``checkpoint`` is '' (msg_docs/recovery.md):
     ``$ROS_HOME/boxpush/checkpoints/<key>/robot_<i>.npz`` (``ROS_HOME`` defaults to
     ``~/.ros``), ``<key>`` a digest of what makes the run: the ROS domain, the node's
@@ -85,9 +85,35 @@ def default_checkpoint(node, cfg) -> str:
             "seed": cfg.seed, "robot": cfg.robot_id,
             "params": {k: list(v) if isinstance(v, tuple) else v
                        for k, v in cfg.params.to_dict().items()}}
+    if getattr(cfg, "trials", None) is not None:    # a batched learner's K trials
+        what["trials"] = cfg.trials
     key = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
     home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
-    return os.path.join(home, "boxpush", "checkpoints", key, f"robot_{cfg.robot_id}.npz")
+    return os.path.join(home, "boxpush", "checkpoints", key, f"robot_{cfg.robot_id}{suffix}")
+
+
+def checkpoint_path(node, cfg, suffix: str = ".npz") -> str:
+    """The file a learner keeps its state in: ``checkpoint``, or the default location
+    (:func:`default_checkpoint`, its folder created here); ValueError (one line) when
+    that folder cannot be made.  The K = 1 and the batched learner's one rule."""
+    if cfg.checkpoint:
+        return cfg.checkpoint
+    path = default_checkpoint(node, cfg, suffix)
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"parameter 'checkpoint' = '': cannot create the default "
+                         f"folder {os.path.dirname(path)} ({e.strerror}); "
+                         f"set ROS_HOME or checkpoint") from None
+    return path
+
+
+def remove_default_checkpoint(path: str) -> None:
+    """The run is done: its default checkpoint and that folder (this run's) go, so the
+    same command starts afresh next time."""
+    os.unlink(path)
+    with contextlib.suppress(OSError):
+        os.rmdir(os.path.dirname(path))
 
 
 PARAMETERS = (
@@ -167,14 +193,7 @@ class LearnerNode(Node):
     def _start_state(self, cfg):
         """The state a rejoin carries over (``CARRIED``), at the process's start."""
         self.core = LearnerCore(cfg.params, cfg.algorithm, cfg.robot_id, cfg.seed)
-        self.checkpoint = cfg.checkpoint or default_checkpoint(self, cfg)
-        if not cfg.checkpoint:
-            try:
-                os.makedirs(os.path.dirname(self.checkpoint), exist_ok=True)
-            except OSError as e:
-                raise ValueError(f"parameter 'checkpoint' = '': cannot create the default "
-                                 f"folder {os.path.dirname(self.checkpoint)} ({e.strerror}); "
-                                 f"set ROS_HOME or checkpoint") from None
+        self.checkpoint = checkpoint_path(self, cfg)
         if os.path.exists(self.checkpoint):
             header, table = load_checkpoint(self.checkpoint)
             if not self.core.restore(header, table):
@@ -381,9 +400,7 @@ class LearnerNode(Node):
             self.advanced_to, self.last_advance = self.core.last_tick, time.monotonic()
         if self.core.done and not self.config.checkpoint and os.path.exists(self.checkpoint):
             self.saved()
-            os.unlink(self.checkpoint)      # the run is done: the same command starts afresh
-            with contextlib.suppress(OSError):
-                os.rmdir(os.path.dirname(self.checkpoint))   # its folder (this run's)
+            remove_default_checkpoint(self.checkpoint)
         if self.core.done and not self.drop_report.closed:
             self.get_logger().info(f"robot {self.robot_id} done; dropped: "
                                    f"{self.drop_report.close()}")

@@ -422,6 +422,7 @@ class BatchLearnerCore:
         self.peer_identity = np.full(n, np.nan)
         self.row_length = P.step_length(n)
         self._key_trial = np.full(trials, -1.0)   # the trial each row's next_keys is for
+        self.from_file = set()       # rows restored from a checkpoint, nothing observed yet
         self._records = deque()      # (rows, present) of batched step records to process
         self._current = None         # the record in progress
         self._done = None
@@ -491,6 +492,8 @@ class BatchLearnerCore:
             self.dropped.add("malformed")          # counted once, in row 0's
             return
         rec = rec.reshape(self.k, self.row_length)
+        if self.from_file:
+            self._first_episode_afresh(rec)
         present = np.zeros(self.k, dtype=np.bool_)
         n_present, rewinds = K.accept_steps(self._cfg_t, self._rows_t, rec, present)
         if rewinds != self._rewinds:        # a row went back to an episode start
@@ -498,6 +501,35 @@ class BatchLearnerCore:
         if n_present:
             self._records.append((rec, present))
         return bool(present.any())
+
+    def restore_from_file(self, header: dict, table) -> bool:
+        """As :meth:`restore`, from this learner's own checkpoint (team/batch_checkpoint.py
+        ``restore_rows``): the row remembers that, for :meth:`_first_episode_afresh`."""
+        if not self.restore(header, table):
+            return False
+        self.from_file.add(int(header["trial"]))
+        return True
+
+    def _first_episode_afresh(self, rec):
+        """A row restored from its checkpoint that is handed its trial's first episode
+        instead (a living world that holds no snapshot of the trial replays it from the
+        start, msg_docs/recovery.md: the file can be one snapshot ahead of the world,
+        which had not received it when the learner died) starts the trial afresh, as a
+        new learner's row: its table at zeros.  Rows that observed something are no
+        longer looked at."""
+        ints = self.rows.ints
+        for k in list(self.from_file):
+            if ints[k, K.LAST_TICK] != K.NONE:
+                self.from_file.discard(k)
+            elif rec[k, K.S_TRIAL] == k and rec[k, K.S_EPISODE] == 0 and rec[k, K.S_STEP] == 0 \
+                    and not rec[k, K.S_OVER] and not rec[k, K.S_DONE] \
+                    and ints[k, K.EPISODE] != K.NONE:
+                ints[k, K.TRIAL] = ints[k, K.EPISODE] = K.NONE
+                ints[k, K.DECISIONS] = 0
+                self.rows.q[k] = 0.0
+                self.from_file.discard(k)
+                self._progress_due = True
+                self._update_progress()
 
     def on_delta(self, topic_robot: int, data):
         rec = np.array(data, dtype=np.float64)
