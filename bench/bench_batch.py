@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_batch.py [--trials 30] [--episodes 2] [--max-iterations 200]
         [--repeat 2] [--algorithm cooperative[,separate,shared,single]] [--no-k1] [--cpu]
-        [--record last|all|none]
+        [--record last|all|none | --key-cost]
 
 Each repetition runs, for each algorithm (in an order rotated by one each repetition),
 a team across processes (world + one learner per robot, forked nodes) once with one
@@ -22,6 +22,10 @@ moves least.
 ``--record TABLES``: each K-trial run is followed by the same team recording into a bag
 (``record_tables=TABLES``, as ``experiment --record``), alternating which goes first;
 the cost is 1 - recorded / unrecorded moves/s per pair (and the CPU's ratio with --cpu).
+
+``--key-cost``: likewise each K-trial run (with a team key, as every run here and
+``experiment``'s) is paired with the same team without one (``team_key=False``): the
+cost of signing and checking every message, 1 - keyed / unkeyed moves/s per pair.
 """
 
 from __future__ import annotations
@@ -45,10 +49,11 @@ from boxpush_ros.team import protocol as P  # noqa: E402
 from bench_ros import echo_rate  # noqa: E402
 
 
-def team_run(params, algorithm, trials, batch, cpu, record=None):
+def team_run(params, algorithm, trials, batch, cpu, record=None, team_key=True):
     """(moves/s once running, moves, wall s, CPU us per move or nan); ``record``: the
-    world records a bag with that record_tables."""
-    kw = {}
+    world records a bag with that record_tables; ``team_key``: the launcher's (a fresh
+    key, every message signed), False: none."""
+    kw = {"team_key": team_key}
     bag_dir = None
     if record:
         bag_dir = tempfile.TemporaryDirectory(prefix="bench_bag_")
@@ -58,7 +63,7 @@ def team_run(params, algorithm, trials, batch, cpu, record=None):
     if cpu:
         folder = tempfile.TemporaryDirectory(prefix="bench_cpu_")
         wrapper = os.path.join(ROOT, "bench", "cpu_wrap.py")
-        kw = dict(wrap=lambda k, c: [sys.executable, wrapper, *c],
+        kw.update(wrap=lambda k, c: [sys.executable, wrapper, *c],
                   env=dict(os.environ, CPU_WRAP_OUT=os.path.join(folder.name, "cpu")))
     t0 = time.monotonic()
     run = run_team_processes(params, algorithm, trials=trials, timeout=3600, batch=batch, **kw)
@@ -89,7 +94,12 @@ def main():
                     "started through bench/cpu_wrap.py)")
     ap.add_argument("--record", choices=("last", "all", "none"),
                     help="also run each K-trial team recording (record_tables)")
+    ap.add_argument("--key-cost", action="store_true",
+                    help="also run each K-trial team without a team key (the others have "
+                         "one, as experiment's), alternating which goes first")
     a = ap.parse_args()
+    if a.record and a.key_cost:
+        ap.error("--record and --key-cost: one pairing at a time")
     algorithms = a.algorithm.split(",")
     if a.repeat < 1 or a.trials < 2:
         ap.error("--repeat must be >= 1 and --trials >= 2")
@@ -104,6 +114,7 @@ def main():
     cpus = {alg: [] for alg in algorithms}
     echo_ratios = []
     record_costs = []       # (rate cost, CPU cost) per recorded/unrecorded pair
+    key_costs = []          # (rate cost, CPU cost) per keyed/unkeyed pair
     sizes = (a.trials * P.step_length(get_spec("cooperative").n_robots),
              a.trials * len(P.BATCH_COMMAND_FIELDS))
     for rep in range(a.repeat):
@@ -112,20 +123,27 @@ def main():
             for trials, batch in ((1, False), (a.trials, True)):
                 if trials == 1 and a.no_k1:
                     continue
-                if batch and a.record:
+                if batch and (a.record or a.key_cost):
                     first = rep % 2 == 0
                     pair = {}
+                    # the pair: recording or not (--record), without a key or with (--key-cost)
+                    what = (' recording ' + a.record) if a.record else ' without a team key'
                     for recorded in ((False, True) if first else (True, False)):
                         pair[recorded] = team_run(params, alg, trials, batch, a.cpu,
-                                                  a.record if recorded else None)
+                                                  a.record if recorded else None,
+                                                  team_key=not (recorded and a.key_cost))
                         r = pair[recorded]
                         print(f"[{rep + 1}/{a.repeat}] {alg} K = {trials}"
-                              f"{' recording ' + a.record if recorded else ''}: {r[0]:,.0f} "
+                              f"{what if recorded else ''}: {r[0]:,.0f} "
                               f"moves/s once running ({r[1]} moves"
                               + (f", {r[3]:.1f} CPU-us/move" if a.cpu else "")
                               + f"; load {os.getloadavg()[0]:.1f})", flush=True)
-                    record_costs.append((1 - pair[True][0] / pair[False][0],
-                                         pair[True][3] / pair[False][3] - 1))
+                    if a.key_cost:      # keyed (False) against no key (True)
+                        key_costs.append((1 - pair[False][0] / pair[True][0],
+                                          pair[False][3] / pair[True][3] - 1))
+                    else:
+                        record_costs.append((1 - pair[True][0] / pair[False][0],
+                                             pair[True][3] / pair[False][3] - 1))
                     rates[(alg, trials)].append(pair[False][0])
                     cpus[alg].append(pair[False][3])
                     continue
@@ -157,6 +175,11 @@ def main():
         if a.cpu:
             line += f"; {statistics.median(cpus[alg]):.1f} CPU-us/move"
         print(line)
+    if key_costs:
+        print(f"  team key: rate cost median {statistics.median(c[0] for c in key_costs):.1%} "
+              f"({', '.join(f'{c[0]:.1%}' for c in key_costs)})"
+              + (f"; CPU per move {statistics.median(c[1] for c in key_costs):+.1%} "
+                 f"({', '.join(f'{c[1]:+.1%}' for c in key_costs)})" if a.cpu else ""))
     if record_costs:
         print(f"  recording ({a.record}): rate cost median "
               f"{statistics.median(c[0] for c in record_costs):.0%} "

@@ -152,6 +152,24 @@ def test_a_bad_dds_lease_is_one_line(value, ros_env, cli, monkeypatch):
                           "BOXPUSH_DDS_LEASE")
 
 
+@pytest.mark.parametrize("exe", ["world_sim", "learner", "batch_world_sim", "batch_learner"])
+def test_a_missing_or_short_team_key_file_is_one_line(exe, tmp_path, ros_env):
+    """team_key_file / BOXPUSH_TEAM_KEY_FILE (msg_docs/recovery.md, "Team key"): a file
+    that is not there, or holds fewer than 16 bytes: one line naming it, exit 2."""
+    from boxpush_ros.nodes.launch import executable_path
+    short = tmp_path / "short.key"
+    short.write_text("abc\n")
+    for how, path, words in (("parameter", tmp_path / "none.key", "No such file"),
+                             ("environment", short, "3 byte(s)")):
+        args, env = [executable_path(exe), "--ros-args"], dict(ros_env)
+        if how == "parameter":
+            args += ["-p", f"team_key_file:={path}"]
+        else:
+            env["BOXPUSH_TEAM_KEY_FILE"] = str(path)
+        r = subprocess.run(args, env=env, capture_output=True, text=True, timeout=60)
+        assert_one_line_error(r, f"{exe}: error: team key file '{path}'", words)
+
+
 def test_learner_checkpoint_in_a_missing_folder(tmp_path, ros_env):
     from boxpush_ros.nodes.launch import executable_path
     path = tmp_path / "no" / "such" / "ckpt.npz"

@@ -36,8 +36,10 @@ def test_junk_burst_on_every_topic_changes_nothing(tmp_path):
     end = BurstEnd()
     junk = [sys.executable, "-m", "boxpush_ros.testing.junk", "--robots", "3", "--rate", "1000",
             "--seconds", "10"]
+    # without a team key: the checks behind it (identity, layout, stamps) are what this
+    # tests; with one, the junk's well-formed messages are 'forged' (test_forgery.py)
     run = run_team_processes(RUN, "cooperative", trials=1, timeout=600, log_dir=str(tmp_path),
-                             extra_commands=[junk], fault=end)
+                             extra_commands=[junk], fault=end, team_key=False)
     assert_matches_engine(run, RUN, "cooperative", 1)
     (log,) = [p for p in glob.glob(str(tmp_path / "*_3.log")) if "junk:" in open(p).read()]
     line = [ln for ln in open(log).read().splitlines() if ln.startswith("junk:")][0]

@@ -136,6 +136,9 @@ def test_rosbags_reads_the_bag(recorded):
             n += 1
         assert n == run.ticks + 1
         assert len(first.data) == P.step_length(3)          # fields + 3 robots' ranges
+        # the team had a key (the launcher's default): the MAC is one more dim, last
+        assert [d.label for d in first.layout.dim][:2] == [lab for lab, *_ in P.step_layout(3)]
+        assert first.layout.dim[-1].label.startswith("hmac_sha256_128:")
         assert first.data[P.STEP_FIELDS.index("tick")] == 0.0
         assert first.data[P.STEP_FIELDS.index("x")] == SHORT.start_x
 

@@ -536,7 +536,9 @@ def test_forged_deltas_and_commands_change_nothing():
     def make(context):
         forgers.append(Forger(context))
         return forgers[-1].node
-    run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180, extra_nodes=[make])
+    # no team key: the identities do it (with a key these are 'forged': test_forgery.py)
+    run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180, extra_nodes=[make],
+                              team_key=False)
     assert_matches_engine(run, SHORT, "cooperative", 1)
     assert forgers[0].sent > 50
     foreign = sum(d.get("foreign", 0) for k, d in run.dropped.items() if k != "world_sim")

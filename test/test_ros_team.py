@@ -126,8 +126,9 @@ class Rogue(Node):
 @pytest.mark.ros
 @pytest.mark.slow
 def test_bad_messages_are_dropped_counted_and_learning_continues():
+    # no team key: the checks behind it are what this tests (with one: 'forged')
     run = run_team_in_process(SHORT, "cooperative", trials=1, timeout=180,
-                              extra_nodes=[Rogue])
+                              extra_nodes=[Rogue], team_key=False)
     assert_matches_engine(run, SHORT, "cooperative", 1)
     world = run.dropped["world_sim"]
     # A duplicate of robot 0's command (its identity copied) arrives after the world has

@@ -155,11 +155,16 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         dropped = {a: r.dropped for a, r in runs.items()} | partial_dropped
         dropped = {a: dropped[a] for a in algorithms if a in dropped}
         # messages of participants that are not the team (msg_docs/recovery.md, identity)
-        foreign = {a: n for a, d in dropped.items()
-                   if (n := sum(c.get("foreign", 0) for c in d.values()))}
-        if foreign and not reason:
-            reason = ("foreign traffic seen and dropped (results unaffected): "
-                      + ", ".join(f"{a} {n} message(s)" for a, n in foreign.items()))
+        foreign, forged = ({a: n for a, d in dropped.items()
+                            if (n := sum(c.get(what, 0) for c in d.values()))}
+                           for what in ("foreign", "forged"))
+        # ... and messages without the team key's MAC (team/integrity.py)
+        seen = [f"{what} seen and dropped (results unaffected): "
+                + ", ".join(f"{a} {n} message(s)" for a, n in counts.items())
+                for counts, what in ((forged, "forged traffic (no valid team-key MAC)"),
+                                     (foreign, "foreign traffic")) if counts]
+        if seen and not reason:
+            reason = "; ".join(seen)
         result = ExperimentResult(table, runs, time.monotonic() - t0, mode)
         if out:
             write_episodes_csv(os.path.join(out, "episodes.csv"), table)
@@ -168,7 +173,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 mode=mode, algorithms=list(algorithms), trials=trials, base_seed=seed,
                 trials_per_tick=trials if batch else 1,
                 status=status, reason=reason, episodes_completed=len(table["episode"]),
-                dropped=dropped, foreign_traffic=foreign,
+                dropped=dropped, foreign_traffic=foreign, forged_traffic=forged,
                 wall_time_s=result.wall_time_s,
                 wall_time_per_algorithm_s={a: runs[a].wall_time for a in algorithms
                                            if a in runs},

@@ -46,6 +46,7 @@ from ..core.state import N_STATES
 from ..core.world import N_ACTIONS
 from ..team import batch_kernel as K
 from ..team import cdr
+from ..team import integrity
 from ..team import protocol as P
 from ..team.batch import (BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim,
                           pack_progress, progress_layout, unpack_progress)
@@ -56,7 +57,8 @@ from . import world_sim as single_world
 from .handshake import announce_ready, endpoints_matched, learners_matched, ready_identity
 from . import learner as single_learner
 from .recording import listen_for_bag, open_world_bag, write_record
-from .ros_params import NodeParam, output_file_parameter, read_config, team_parameters
+from .ros_params import NodeParam, output_file_parameter, read_config, read_team_key, \
+    team_parameters
 from .runner import spin_node
 from .status import DropReport
 from .world_sim import labelled_array
@@ -137,6 +139,7 @@ class BatchWorldSimNode(Node):
     def __init__(self, carry: dict | None = None, **node_kwargs):
         super().__init__("world_sim", **node_kwargs)
         self.cfg = cfg = read_config(self, BatchWorldConfig, WORLD_PARAMETERS)
+        self.key = key = read_team_key(self)    # None: no team key, nothing signed
         self.handed_over = False
         if carry is None:
             self.world = BatchWorldSim(cfg.params, cfg.algorithm, cfg.trials,
@@ -167,15 +170,21 @@ class BatchWorldSimNode(Node):
         self.step_pub = self.create_publisher(Float64MultiArray, P.STEP_TOPIC, qos.STEP_QOS)
         self.episode_pub = self.create_publisher(Float64MultiArray, P.EPISODE_TOPIC,
                                                  qos.EPISODE_QOS)
-        self.step_encoder = cdr.Float64ArrayEncoder(self.world.layout,
-                                                    cfg.trials * self.world.row_length)
+        self.step_encoder = integrity.array_codec(key, P.STEP_TOPIC, self.world.layout,
+                                                  cfg.trials * self.world.row_length)
         self.n_cmd = len(P.BATCH_COMMAND_FIELDS)
         # the learners' command records, read without a layout walk (cdr view)
-        self.cmd_reader = cdr.Float64ArrayEncoder(
-            P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * self.n_cmd)
+        # (with a team key: a reader of signed records, and each robot's topic's test)
+        cmd_layout = P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials)
+        self.cmd_reader = integrity.array_codec(key, P.robot_topic(0, CMD_LEAF), cmd_layout,
+                                                cfg.trials * self.n_cmd)
+        self.check_cmd = [integrity.array_check(key, P.robot_topic(i, CMD_LEAF), cmd_layout,
+                                                cfg.trials * self.n_cmd)
+                          for i in range(self.world.spec.n_robots)]
         # episode summaries as raw bytes (an rclpy message and its data setter's checks
         # cost ~1 ms a summary); their log line at most once a second
-        self.episode_encoder = cdr.Float64ArrayEncoder(
+        self.episode_encoder = integrity.array_codec(
+            key, P.EPISODE_TOPIC,
             [(",".join(P.EPISODE_FIELDS), len(P.EPISODE_FIELDS), len(P.EPISODE_FIELDS))],
             len(P.EPISODE_FIELDS))
         self.next_episode_log = 0.0
@@ -206,9 +215,9 @@ class BatchWorldSimNode(Node):
 
     def on_ready(self, robot, msg):
         self._record(P.robot_topic(robot, "ready"), msg)
-        identity = ready_identity(robot, msg)
-        if identity is None:
-            self._count("foreign")
+        identity, bad = ready_identity(robot, msg, self.key)
+        if bad:
+            self._count(bad)
             return
         known = self.identity.get(robot)
         self.identity[robot] = identity
@@ -224,6 +233,10 @@ class BatchWorldSimNode(Node):
 
     def on_progress(self, robot, data: bytes):
         """A learner's K progress rows (latched): where a restarted world resumes."""
+        bad = integrity.check_array(self.key, P.robot_topic(robot, "progress"), data)
+        if bad:
+            self._count(bad)
+            return
         values = cdr.float64_array_values(data)
         try:
             if values is None:
@@ -249,7 +262,9 @@ class BatchWorldSimNode(Node):
         if reason:
             self.stop(f"robot {robot} restarted (new identity): {reason}")
             return
-        sent = [kept[self.world.worlds[k].trial][1] for k, e in targets.items() if e > 0]
+        restore = P.robot_topic(robot, "restore")     # signed for it (team key)
+        sent = [integrity.sign_array(self.key, restore, kept[self.world.worlds[k].trial][1])
+                for k, e in targets.items() if e > 0]
         for data in sent:
             self.restore_pubs[robot].publish(data)
         self.handed_back[robot] = sent
@@ -304,6 +319,10 @@ class BatchWorldSimNode(Node):
 
     def on_cmd(self, robot, data: bytes):
         self._record(P.robot_topic(robot, CMD_LEAF), data)
+        bad = self.check_cmd[robot](data)
+        if bad:
+            self._count(bad)
+            return
         values = self.cmd_reader.view(data)
         if values is None or not self.started or self.world.done:
             self._count("malformed" if values is None else "stale")
@@ -431,6 +450,10 @@ class BatchWorldSimNode(Node):
 
     def on_table(self, robot, data: bytes):
         """A learner's per-trial snapshot: into the bag as ``record_tables`` says."""
+        bad = integrity.check_array(self.key, P.robot_topic(robot, "q_table"), data)
+        if bad:
+            self._count(bad)
+            return
         values = cdr.float64_array_head(data, len(P.SNAPSHOT_HEADER))
         if values is None or len(values) < len(P.SNAPSHOT_HEADER):
             self._count("bad_table")
@@ -508,6 +531,7 @@ class BatchLearnerNode(Node):
         super().__init__(name, **node_kwargs)
         self.cfg = cfg = read_config(self, BatchLearnerConfig, LEARNER_PARAMETERS)
         self.robot_id = me = cfg.robot_id
+        self.key = key = read_team_key(self)    # None: no team key, nothing signed
         self.handed_over = False
         if carry:
             self.core, self.checkpoint, self.journal = \
@@ -547,13 +571,14 @@ class BatchLearnerNode(Node):
         # until the others report theirs finished too, finish_when_all_are)
         self.others = [j for j in range(spec.n_robots) if j != me]
         self.others_finished = set()
-        for j in self.others:
+        for j in self.others:     # (raw: a team key's MAC is checked on the bytes)
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
-                                     lambda msg, j=j: self.on_progress(j, msg),
-                                     qos.LATCHED_READER_QOS)
+                                     lambda data, j=j: self.on_progress(j, data),
+                                     qos.LATCHED_READER_QOS, raw=True)
         # the rows' progress (msg_docs/recovery.md): at start-up and whenever it changes
-        self.progress_encoder = cdr.Float64ArrayEncoder(progress_layout(cfg.trials),
-                                                        cfg.trials * len(P.PROGRESS_FIELDS))
+        self.progress_encoder = integrity.array_codec(
+            key, P.robot_topic(me, "progress"), progress_layout(cfg.trials),
+            cfg.trials * len(P.PROGRESS_FIELDS))
         self.known_peers = set()
         self.last_step = None       # the newest step record's bytes (a repeat: re-send)
         self.recent = deque(maxlen=P.resend_window(spec.n_robots))   # (publisher, bytes) sent last
@@ -564,17 +589,23 @@ class BatchLearnerNode(Node):
             self.core.progress_changed = True   # its latched progress, on the new writer
         self.publish_progress()
         n_cmd, n_delta = len(P.BATCH_COMMAND_FIELDS), len(P.DELTA_FIELDS)
-        self.cmd_encoder = cdr.Float64ArrayEncoder(
-            P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials), cfg.trials * n_cmd)
-        self.delta_encoder = cdr.Float64ArrayEncoder(
-            P.batched_layout(P.DELTA_LAYOUT, cfg.trials), cfg.trials * n_delta)
-        self.snapshot_encoder = cdr.Float64ArrayEncoder(
-            P.snapshot_layout(1), len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS,
-            data_offset=len(P.SNAPSHOT_HEADER))
+        self.cmd_encoder = integrity.array_codec(
+            key, P.robot_topic(me, CMD_LEAF), P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials),
+            cfg.trials * n_cmd)
+        delta_layout = P.batched_layout(P.DELTA_LAYOUT, cfg.trials)
+        self.delta_encoder = integrity.array_codec(key, P.robot_topic(me, "q_delta"),
+                                                   delta_layout, cfg.trials * n_delta)
+        self.check_delta = {j: integrity.array_check(key, P.robot_topic(j, "q_delta"),
+                                                     delta_layout, cfg.trials * n_delta)
+                            for j in self.peers}
+        self.snapshot_encoder = integrity.array_codec(
+            key, P.robot_topic(me, "q_table"), P.snapshot_layout(1),
+            len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS, data_offset=len(P.SNAPSHOT_HEADER))
         # the world's batched step records, read without a layout walk (cdr view)
-        self.step_reader = cdr.Float64ArrayEncoder(
-            P.batched_layout(P.step_layout(spec.n_robots), cfg.trials),
+        self.step_reader = integrity.array_codec(
+            key, P.STEP_TOPIC, P.batched_layout(P.step_layout(spec.n_robots), cfg.trials),
             cfg.trials * P.step_length(spec.n_robots))
+        self.check_step = self.step_reader.check if key else integrity.array_check(None, "")
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.last_step_time = time.monotonic()
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
@@ -620,12 +651,24 @@ class BatchLearnerNode(Node):
                 writers=[(s, 1) for s in (self.step_sub, self.restore_sub, *self.peer_subs)]) \
                 and self.known_peers >= set(self.peers):
             announce_ready(self, self.ready_pub, self.robot_id, self.core.identity,
-                           self.ready_timer, f"robot {self.robot_id} ({self.cfg.trials} trials)")
+                           self.ready_timer, f"robot {self.robot_id} ({self.cfg.trials} trials)",
+                           self.key)
             self.ready_sent = True
 
-    def on_progress(self, robot, msg):
+    def _forged(self, bad) -> bool:
+        """Count a message the team key refuses (``bad``: check's verdict)."""
+        if bad:
+            self.core.dropped.add(bad)
+        return bool(bad)
+
+    def on_progress(self, robot, data: bytes):
+        if self._forged(integrity.check_array(self.key, P.robot_topic(robot, "progress"), data)):
+            return
         try:
-            rows = unpack_progress(msg.data, self.cfg.trials)
+            values = cdr.float64_array_values(data)
+            if values is None:
+                raise P.MessageError("not a Float64MultiArray")
+            rows = unpack_progress(values, self.cfg.trials)
         except P.MessageError:
             self.core.dropped.add("malformed")
             return
@@ -666,6 +709,8 @@ class BatchLearnerNode(Node):
 
     def on_step(self, data: bytes):
         self.last_step_time = time.monotonic()
+        if self._forged(self.check_step(data)):
+            return
         values = self.step_reader.view(data)
         new = values is not None and self.core.on_step(values)
         if data == self.last_step:
@@ -679,6 +724,9 @@ class BatchLearnerNode(Node):
         self.pump()
 
     def on_restore(self, data: bytes):
+        if self._forged(integrity.check_array(self.key, P.robot_topic(self.robot_id, "restore"),
+                                              data)):
+            return
         values = cdr.float64_array_values(data)
         try:
             if values is None:
@@ -695,6 +743,8 @@ class BatchLearnerNode(Node):
         self.pump()
 
     def on_delta(self, robot, data: bytes):
+        if self._forged(self.check_delta[robot](data)):
+            return
         values = self.delta_encoder.view(data)    # a peer's: the same layout as mine
         if values is not None:
             self.core.on_delta(robot, values)

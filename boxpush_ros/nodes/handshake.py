@@ -18,6 +18,7 @@ from __future__ import annotations
 from std_msgs.msg import Header
 
 from ..team import protocol as P
+from ..team.integrity import header_payload, open_frame, signed_frame
 
 
 def endpoints_matched(readers=(), writers=()) -> bool:
@@ -27,23 +28,32 @@ def endpoints_matched(readers=(), writers=()) -> bool:
             and all(sub.get_publisher_count() >= n for sub, n in writers))
 
 
-def announce_ready(node, ready_pub, robot_id: int, identity: int, timer, what: str) -> None:
-    """Publish this learner's ``ready`` (frame ``robot_<i>``, stamp = its identity), stop
-    the readiness timer and log it (``what``: the robot, as the node names it)."""
-    msg = Header(frame_id=P.robot_frame(robot_id))
+def announce_ready(node, ready_pub, robot_id: int, identity: int, timer, what: str,
+                   key=None) -> None:
+    """Publish this learner's ``ready`` (frame ``robot_<i>``, with the team ``key``'s MAC
+    when it has one; stamp = its identity), stop the readiness timer and log it
+    (``what``: the robot, as the node names it)."""
+    msg = Header()
     msg.stamp.sec, msg.stamp.nanosec = P.split_stamp(identity)
+    msg.frame_id = signed_frame(key, P.robot_topic(robot_id, "ready"), P.robot_frame(robot_id),
+                                header_payload(msg.stamp.sec, msg.stamp.nanosec))
     ready_pub.publish(msg)
     timer.cancel()
     node.get_logger().info(f"{what} ready")
 
 
-def ready_identity(robot: int, msg: Header):
-    """The identity a ``ready`` of ``robot``'s topic announces, or None when the message
-    is not that robot's (a wrong frame or an invalid stamp: foreign)."""
+def ready_identity(robot: int, msg: Header, key=None):
+    """(the identity a ``ready`` of ``robot``'s topic announces, None), or (None, the
+    drop counter) when the message is not that robot's: ``forged`` (the team ``key``'s
+    MAC missing or wrong), ``foreign`` (a wrong frame or an invalid stamp)."""
+    frame, bad = open_frame(key, P.robot_topic(robot, "ready"), msg.frame_id,
+                            header_payload(msg.stamp.sec, msg.stamp.nanosec))
+    if bad:
+        return None, bad
     identity = P.stamp_ns(msg.stamp.sec, msg.stamp.nanosec)
-    if P.parse_robot_frame(msg.frame_id) != robot or not P.valid_identity(identity):
-        return None
-    return float(identity)
+    if P.parse_robot_frame(frame) != robot or not P.valid_identity(identity):
+        return None, "foreign"
+    return float(identity), None
 
 
 def learners_matched(node, observers: int) -> bool:

@@ -112,6 +112,23 @@ class TeamRun:
     replayed: int = 0       # episode summaries superseded by a replay (recovery)
 
 
+@contextlib.contextmanager
+def team_key_file(team_key):
+    """The team key file of a run (team/integrity.py): ``team_key`` True makes a fresh
+    key in a private folder of the run's own (mode 0700, the file 0600), removed at the
+    end; a str is a key file of the caller's (checked); False or None: no key, nothing
+    signed.  Yields the path or ''."""
+    from ..team.integrity import load_key, new_key_file
+    if not team_key:
+        yield ""
+    elif isinstance(team_key, str):
+        load_key(team_key)
+        yield team_key
+    else:
+        with tempfile.TemporaryDirectory(prefix="boxpush_key_") as folder:
+            yield new_key_file(folder)
+
+
 class Team:
     """The processes of a team run: started as ``ros2 run`` starts them; ``restart(k)``
     starts process k again with the same command (a respawn, or a person's restart)."""
@@ -195,7 +212,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
                         timeout: float = 600.0, executor: str = "events", domain_id=None,
                         extra_nodes=(), step_timeout: float = 5.0, observers: int = 0,
                         world_extra: dict | None = None, progress=None,
-                        on_domain=None, batch: bool = False) -> TeamRun:
+                        on_domain=None, batch: bool = False, team_key=True) -> TeamRun:
     """All nodes on one executor in this process; ``extra_nodes(context)`` adds more.
 
     ``observers``: extra subscribers of the episode topic (e.g. a recorder) that the
@@ -205,8 +222,18 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     known (``exclusive``: no other run on this machine holds its lease).  An
     exception leaving here carries ``team_run``: what had arrived by then
     (:func:`_partial`), so a caller can keep the finished episodes.  ``batch``: the
-    trials run together, K = ``trials`` per tick (nodes/batch.py).
+    trials run together, K = ``trials`` per tick (nodes/batch.py).  ``team_key``: as
+    :func:`team_key_file` (default: a fresh key for this team; False: no key).
     """
+    with team_key_file(team_key) as key_file:
+        return _run_team_in_process(params, algorithm, trials, seed, timeout, executor,
+                                    domain_id, extra_nodes, step_timeout, observers,
+                                    world_extra, progress, on_domain, batch, key_file)
+
+
+def _run_team_in_process(params, algorithm, trials, seed, timeout, executor, domain_id,
+                         extra_nodes, step_timeout, observers, world_extra, progress,
+                         on_domain, batch, key_file) -> TeamRun:
     import rclpy
     from rclpy.parameter import Parameter
     from rclpy.task import Future
@@ -223,6 +250,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
     expected = trials * n_episodes(params)
     world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
         params, algorithm, trials, seed, step_timeout, world_extra)
+    world_p["team_key_file"] = learner_p["team_key_file"] = key_file
     lease = DomainLease(exact=domain_id) if domain_id is not None else DomainLease()
     apply_discovery_defaults(os.environ)
     context = rclpy.Context()
@@ -233,7 +261,7 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         def overrides(d):
             return [Parameter(k, value=v) for k, v in d.items()]
         monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context,
-                                  algorithm=algorithm)
+                              algorithm=algorithm, key=_key(key_file))
         nodes.append(monitor)
         learners = [LearnerNode(f"learner_{i}", context=context, parameter_overrides=overrides(
             {**learner_p, "robot_id": i, **_checkpoint(state.name, i, batch)}))
@@ -281,6 +309,11 @@ def run_team_in_process(params: ModelParams, algorithm: str, trials: int = 1, se
         rclpy.try_shutdown(context=context)
         lease.close()
         state.cleanup()
+
+
+def _key(key_file: str):
+    from ..team.integrity import load_key
+    return load_key(key_file) if key_file else None
 
 
 def _partial(monitor, t0) -> TeamRun | None:
@@ -402,7 +435,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                        env=None, wrap=None, spawn: str | None = None,
                        batch: bool = False, learner_extra: dict | None = None,
                        respawn: int = 0, fault=None,
-                       checkpoint_dir: str | None = None, cancel=None) -> TeamRun:
+                       checkpoint_dir: str | None = None, cancel=None,
+                       team_key=True) -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -431,7 +465,23 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     ``checkpoint_dir``: where the learners keep their state (a respawned learner finds
     it); None: a folder of this run's own, removed at the end, so that no other run
     finds it; '': the learners' default location (nodes/learner.py).
+    ``team_key``: as :func:`team_key_file` (default: a fresh key for this team, its file
+    named by every member's ``team_key_file`` parameter, so a respawn has it too; False:
+    no key).
     """
+    with team_key_file(team_key) as key_file:
+        keyed = {"team_key_file": key_file} if key_file else {}
+        return _run_team_processes(
+            params, algorithm, trials, seed, timeout, log_dir, extra_commands, step_timeout,
+            observers, extras_required, {**(world_extra or {}), **keyed}, progress,
+            domain_id, on_domain, env, wrap, spawn, batch, {**(learner_extra or {}), **keyed},
+            respawn, fault, checkpoint_dir, cancel, key_file)
+
+
+def _run_team_processes(params, algorithm, trials, seed, timeout, log_dir, extra_commands,
+                        step_timeout, observers, extras_required, world_extra, progress,
+                        domain_id, on_domain, env, wrap, spawn, batch, learner_extra,
+                        respawn, fault, checkpoint_dir, cancel, key_file) -> TeamRun:
     import rclpy
 
     from .monitor import TeamMonitor
@@ -473,7 +523,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
         phases = {"start": time.time()}
         try:
             monitor = TeamMonitor(spec.n_robots, expected, progress=progress, context=context,
-                                  algorithm=algorithm)
+                                  algorithm=algorithm, key=_key(key_file))
             ex = make_executor("events", context=context)
             ex.add_node(monitor)
             t0 = time.monotonic()

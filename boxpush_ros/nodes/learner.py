@@ -29,12 +29,14 @@ from ..core.params import ModelParams
 from ..core.state import N_STATES
 from ..core.world import N_ACTIONS
 from ..team import cdr
+from ..team import integrity
 from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from ..util import atomic_path
 from . import qos
 from .handshake import announce_ready, endpoints_matched
-from .ros_params import NodeParam, output_file_parameter, read_config, team_parameters
+from .ros_params import (NodeParam, output_file_parameter, read_config, read_team_key,
+                         team_parameters)
 from .runner import spin_node
 from .status import DropReport, dropped_text
 
@@ -155,6 +157,7 @@ class LearnerNode(Node):
         super().__init__(name, **node_kwargs)
         self.config = cfg = read_config(self, LearnerConfig, PARAMETERS)
         self.robot_id = cfg.robot_id
+        self.key = read_team_key(self)      # None: no team key, nothing signed
         self.handed_over = False
         output_file_parameter(self, "checkpoint")   # its folder exists and is writable
         if carry is None:
@@ -174,10 +177,22 @@ class LearnerNode(Node):
         self.cmd_msg = TwistStamped()
         self.cmd_msg.header.frame_id = P.robot_frame(self.robot_id)
         self.cmd_msg.twist.linear.z = float(self.core.identity)    # cmd.md: the identity
-        self.delta_encoder = cdr.Float64ArrayEncoder(P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
-        self.progress_encoder = cdr.Float64ArrayEncoder(
+        me, key = self.robot_id, self.key
+        self.delta_encoder = integrity.array_codec(key, P.robot_topic(me, "q_delta"),
+                                                   P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
+        self.progress_encoder = integrity.array_codec(
+            key, P.robot_topic(me, "progress"),
             [(",".join(P.PROGRESS_FIELDS), len(P.PROGRESS_FIELDS), len(P.PROGRESS_FIELDS))],
             len(P.PROGRESS_FIELDS))
+        self.snapshot_encoder = integrity.array_codec(
+            key, P.robot_topic(me, "q_table"), P.snapshot_layout(1),
+            len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS, data_offset=len(P.SNAPSHOT_HEADER))
+        # the receivers' MAC tests (team key; none without one)
+        self.check_step = integrity.array_check(key, P.STEP_TOPIC, P.step_layout(
+            self.core.spec.n_robots), P.step_length(self.core.spec.n_robots))
+        self.check_delta = {j: integrity.array_check(key, P.robot_topic(j, "q_delta"),
+                                                     P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
+                            for j in self.peers}
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
         self.last_waiting_log = self.last_advance = time.monotonic()
@@ -218,6 +233,7 @@ class LearnerNode(Node):
 
     def _create_publishers(self):
         me = self.robot_id
+        self.cmd_topic = P.robot_topic(me, "cmd")
         self.cmd_pub = self.create_publisher(TwistStamped, P.robot_topic(me, "cmd"), qos.STEP_QOS)
         self.delta_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_delta"),
                                                qos.STEP_QOS)
@@ -238,19 +254,21 @@ class LearnerNode(Node):
             for j in self.peers]
         # Peers' identities (their deltas count only with them), the world's hand-back of
         # this robot's episode-start snapshot after a restart (msg_docs/recovery.md).
+        # (raw: a team key's MAC is checked on the bytes)
         for j in self.peers:
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "progress"),
-                                     lambda msg, j=j: self.on_progress(j, msg),
-                                     qos.LATCHED_READER_QOS)
+                                     lambda data, j=j: self.on_progress(j, data),
+                                     qos.LATCHED_READER_QOS, raw=True)
+        restore = P.robot_topic(self.robot_id, "restore")
         self.restore_sub = self.create_subscription(
-            Float64MultiArray, P.robot_topic(self.robot_id, "restore"),
-            lambda msg: self.on_table(self.robot_id, msg), qos.RESTORE_READER_QOS)
+            Float64MultiArray, restore, lambda data: self.on_table(self.robot_id, data, restore),
+            qos.RESTORE_READER_QOS, raw=True)
         # Its own last snapshot (a restart, while another publisher of it lives); a shared
         # replica also reads its peers' (to compare replicas).
         for j in ([self.robot_id] + (self.peers if self.core.shared else [])):
             self.create_subscription(Float64MultiArray, P.robot_topic(j, "q_table"),
-                                     lambda msg, j=j: self.on_table(j, msg),
-                                     qos.LATCHED_READER_QOS)
+                                     lambda data, j=j: self.on_table(j, data),
+                                     qos.LATCHED_READER_QOS, raw=True)
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
     def check_ready(self):
@@ -267,7 +285,8 @@ class LearnerNode(Node):
             writers=[(s, 1) for s in (*self.world_subs, *self.peer_subs, self.restore_sub)])
         if matched and all(j in self.core.peer_identity for j in self.peers):
             announce_ready(self, self.ready_pub, self.robot_id, self.core.identity,
-                           self.ready_timer, f"robot {self.robot_id} ({self.core.algorithm})")
+                           self.ready_timer, f"robot {self.robot_id} ({self.core.algorithm})",
+                           self.key)
             self.ready_sent = True
 
     # --- inputs -----------------------------------------------------------------------
@@ -278,16 +297,29 @@ class LearnerNode(Node):
             self.core.dropped["malformed"] += 1
         return values
 
+    def _forged(self, bad) -> bool:
+        """Count a message the team key refuses (``bad``: check's verdict)."""
+        if bad:
+            self.core.dropped[bad] += 1
+        return bool(bad)
+
     def on_step(self, data: bytes):
         self.last_step_time = time.monotonic()
+        if self._forged(self.check_step(data)):
+            return
         values = self._values(data)
         if values is not None:
             self.core.on_step(values)   # a record again: poll sends my answers again
         self.pump()
 
-    def on_progress(self, robot, msg):
+    def on_progress(self, robot, data: bytes):
+        if self._forged(integrity.check_array(self.key, P.robot_topic(robot, "progress"), data)):
+            return
         try:
-            identity = P.unpack(P.PROGRESS_FIELDS, msg.data, "progress")["identity"]
+            values = cdr.float64_array_values(data)
+            if values is None:
+                raise P.MessageError("not a Float64MultiArray")
+            identity = P.unpack(P.PROGRESS_FIELDS, values, "progress")["identity"]
         except P.MessageError:
             self.core.dropped["malformed"] += 1
             return
@@ -343,13 +375,20 @@ class LearnerNode(Node):
                 + (f", q_delta writers of robots {{{peers}}}" if peers else ""))
 
     def on_delta(self, robot, data: bytes):
+        if self._forged(self.check_delta[robot](data)):
+            return
         values = self._values(data)
         if values is not None:
             self.core.on_delta(robot, values)
         self.pump()
 
-    def on_table(self, robot, msg):
-        got = self.core.on_snapshot(msg.data)
+    def on_table(self, robot, data: bytes, topic: str | None = None):
+        """A snapshot on robot's q_table (or, ``topic``, this robot's restore)."""
+        if self._forged(integrity.check_array(self.key, topic or P.robot_topic(robot, "q_table"),
+                                              data)):
+            return
+        values = self._values(data)
+        got = None if values is None else self.core.on_snapshot(values)
         if got is None:
             self.get_logger().warn(f"dropped a malformed Q-table on robot {robot}'s topic "
                                    f"(dropped so far: {dropped_text(self.core.dropped)})",
@@ -375,8 +414,12 @@ class LearnerNode(Node):
     def send(self, out):
         if isinstance(out, Command):
             msg = self.cmd_msg
-            msg.header.stamp.sec, msg.header.stamp.nanosec = P.split_stamp(out.stamp_ns)
+            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec = P.split_stamp(out.stamp_ns)
             msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = out.effect
+            if self.key is not None:    # the team key's MAC in the frame (cmd.md)
+                msg.header.frame_id = integrity.signed_frame(
+                    self.key, self.cmd_topic, P.robot_frame(self.robot_id),
+                    integrity.twist_payload(sec, nsec, *out.effect, msg.twist.linear.z))
             self.cmd_pub.publish(msg)
         else:
             self.delta_pub.publish(self.delta_encoder.encode(P.pack(P.DELTA_FIELDS, out.fields)))
@@ -387,7 +430,8 @@ class LearnerNode(Node):
             if isinstance(out, (Command, Delta)):
                 self.send(out)
             elif isinstance(out, Snapshot):
-                self.last_table = snapshot_message(out.header, out.tables)
+                self.last_table = self.snapshot_encoder.encode(
+                    P.pack_snapshot(out.tables, out.header))
                 self.table_pub.publish(self.last_table)
                 self.last_snapshot = (float(out.header["trial"]), float(out.header["episode"]),
                                       out.tables[0])

@@ -12,6 +12,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
 from ..team import cdr
+from ..team import integrity
 from ..team import protocol as P
 from . import qos
 from .status import parse_status
@@ -19,7 +20,7 @@ from .status import parse_status
 
 class TeamMonitor(Node):
     def __init__(self, n_robots: int, expected_episodes: int, progress=None, algorithm="",
-                 **node_kwargs):
+                 key: bytes | None = None, **node_kwargs):
         # one name per team: an experiment runs its teams side by side in one process,
         # and rcl's rosout logging keys its publisher by node name
         super().__init__(f"team_monitor_{algorithm}" if algorithm else "team_monitor",
@@ -31,12 +32,14 @@ class TeamMonitor(Node):
         self.tables = {}
         self.table_counts = {i: 0 for i in range(n_robots)}   # snapshots received per robot
         self.dropped = 0
+        self.key = key          # the team key: summaries and snapshots without its MAC dropped
+        self.forged = 0         # ... and counted here
         self.status = {}        # node name -> (dropped-message counts, final) from /boxpush/status
         self.create_subscription(String, P.STATUS_TOPIC, self.on_status, qos.LATCHED_READER_QOS)
         self.replayed = 0       # summaries that superseded an earlier one (recovery)
         self._index = {}        # (trial, episode) -> position in episodes
         self.create_subscription(Float64MultiArray, P.EPISODE_TOPIC, self.on_episode,
-                                 qos.EPISODE_READER_QOS)
+                                 qos.EPISODE_READER_QOS, raw=True)
         for i in range(n_robots):
             # a deep history (the writers keep 1): every episode's snapshot is counted.
             # Raw: rclpy's conversion of a snapshot's 49,158 values costs ~1.3 ms, a
@@ -45,9 +48,22 @@ class TeamMonitor(Node):
                                      lambda data, i=i: self.on_table(i, data),
                                      qos.LATCHED_READER_QOS, raw=True)
 
-    def on_episode(self, msg):
+    def _refused(self, topic, data) -> bool:
+        bad = integrity.check_array(self.key, topic, data)
+        if bad == integrity.FORGED:
+            self.forged += 1
+        elif bad:
+            self.dropped += 1
+        return bool(bad)
+
+    def on_episode(self, data: bytes):
+        if self._refused(P.EPISODE_TOPIC, data):
+            return
         try:
-            summary = P.unpack(P.EPISODE_FIELDS, msg.data, "episode")
+            values = cdr.float64_array_values(data)
+            if values is None:
+                raise P.MessageError("not a Float64MultiArray")
+            summary = P.unpack(P.EPISODE_FIELDS, values, "episode")
         except P.MessageError:
             self.dropped += 1
             return
@@ -63,6 +79,8 @@ class TeamMonitor(Node):
             self.progress(len(self.episodes), self.expected)
 
     def on_table(self, robot, data: bytes):
+        if self._refused(P.robot_topic(robot, "q_table"), data):
+            return
         values = cdr.float64_array_view(data)     # read-only, a view of the bytes
         try:
             if values is None:
@@ -83,8 +101,12 @@ class TeamMonitor(Node):
         self.status[node] = (counts, final)
 
     def dropped_counts(self) -> dict:
-        """node -> its latest dropped-message counts."""
-        return {node: counts for node, (counts, _final) in sorted(self.status.items())}
+        """node -> its latest dropped-message counts (the monitor's own ``forged``
+        summaries and snapshots as ``team_monitor``)."""
+        out = {node: counts for node, (counts, _final) in sorted(self.status.items())}
+        if self.forged:
+            out["team_monitor"] = {"forged": self.forged}
+        return out
 
     def finals(self) -> int:
         return sum(1 for _counts, final in self.status.values() if final)

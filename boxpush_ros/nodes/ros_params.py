@@ -102,9 +102,21 @@ def model_parameters() -> tuple:
 
 
 def team_parameters(seed_doc: str) -> tuple:
-    """``algorithm``, ``seed`` and every model parameter (world_sim and learner)."""
+    """``algorithm``, ``seed``, ``team_key_file`` and every model parameter (world_sim
+    and learner, trial-batched or not)."""
     return (NodeParam("algorithm", "single", "algorithm of the team", choices=ALGORITHMS),
-            NodeParam("seed", 0, seed_doc, 0, SEED_MAX)) + model_parameters()
+            NodeParam("seed", 0, seed_doc, 0, SEED_MAX),
+            NodeParam("team_key_file", "", "file holding the team key: every lockstep message "
+                      "is signed with it and messages without its MAC are dropped (forged); "
+                      "'' = the file named by BOXPUSH_TEAM_KEY_FILE, else no key "
+                      "(msg_docs/recovery.md)")) + model_parameters()
+
+
+def read_team_key(node):
+    """The node's team key (bytes; team/integrity.py) or None; ValueError (one line)
+    for a missing or bad key file."""
+    from ..team.integrity import KEY_PARAMETER, key_from
+    return key_from(node.get_parameter(KEY_PARAMETER).value)
 
 
 def read_config(node, config_class, params):

@@ -29,6 +29,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ..core.params import ModelParams
 from ..team import cdr
+from ..team import integrity
 from ..team import protocol as P
 from ..team.learner import snapshot_gap
 from ..team.tool_topics import ToolEncoders
@@ -36,7 +37,7 @@ from ..team.world_sim import WorldSim, resume_gap
 from . import qos, scene
 from .recording import listen_for_bag, open_world_bag, write_record
 from .handshake import learners_matched, ready_identity
-from .ros_params import NodeParam, read_config, team_parameters
+from .ros_params import NodeParam, read_config, read_team_key, team_parameters
 from .runner import spin_node
 from .status import DropReport, dropped_text
 
@@ -121,6 +122,7 @@ class WorldSimNode(Node):
     def __init__(self, carry: dict | None = None, **node_kwargs):
         super().__init__("world_sim", **node_kwargs)
         self.config = cfg = read_config(self, WorldConfig, PARAMETERS)
+        self.key = read_team_key(self)      # None: no team key, nothing signed
         self.handed_over = False
         if carry is None:
             self.world = WorldSim(cfg.params, cfg.algorithm, trials=cfg.trials,
@@ -194,9 +196,9 @@ class WorldSimNode(Node):
     # --- callbacks ----------------------------------------------------------------
     def on_ready(self, robot: int, msg: Header):
         self._record(P.robot_topic(robot, "ready"), msg)
-        identity = ready_identity(robot, msg)
-        if identity is None:
-            self.dropped["foreign"] += 1
+        identity, bad = ready_identity(robot, msg, self.key)
+        if bad:
+            self.dropped[bad] += 1
             return
         known = self.identity.get(robot)
         self.identity[robot] = identity
@@ -210,7 +212,12 @@ class WorldSimNode(Node):
         self.try_start()
 
     def on_progress(self, robot: int, data: bytes):
-        self._record(P.robot_topic(robot, "progress"), data)
+        topic = P.robot_topic(robot, "progress")
+        self._record(topic, data)
+        bad = integrity.check_array(self.key, topic, data)
+        if bad:
+            self.dropped[bad] += 1
+            return
         values = cdr.float64_array_values(data)
         try:
             if values is None:
@@ -230,6 +237,10 @@ class WorldSimNode(Node):
         kept = self.snapshots.get(robot)
         if kept is not None and kept[1] == data:
             return      # the same one again (latched: re-delivered after a rejoin)
+        bad = integrity.check_array(self.key, P.robot_topic(robot, "q_table"), data)
+        if bad:         # (not recorded: the bag's snapshots are the analysis's)
+            self.dropped[bad] += 1
+            return
         self._record(P.robot_topic(robot, "q_table"), data)
         if self.bag is not None:
             self.tables_recorded[robot] = self.tables_recorded.get(robot, 0) + 1
@@ -264,9 +275,10 @@ class WorldSimNode(Node):
             self.stop(f"robot {robot} restarted (new identity) and cannot rejoin trial "
                       f"{target[0]} episode {target[1]} exactly: {gap}")
             return
-        if kept is not None:
-            self.restore_pubs[robot].publish(kept[1])
-            self.handed_back[robot] = kept[1]
+        if kept is not None:     # signed for the restore topic (team key)
+            data = integrity.sign_array(self.key, P.robot_topic(robot, "restore"), kept[1])
+            self.restore_pubs[robot].publish(data)
+            self.handed_back[robot] = data
         self.get_logger().warn(f"robot {robot} restarted (new identity): replaying trial "
                                f"{target[0]} episode {target[1]} from its start")
         self.world.rewind_to(*target, self.world.tick + 1)   # a fresh stamp
@@ -311,6 +323,13 @@ class WorldSimNode(Node):
             self.dropped["malformed"] += 1
             return
         sec, nanosec, frame, tx, ty, rot, identity = fields
+        if self.key is not None:    # the team key's MAC in the frame (cmd.md)
+            frame, bad = integrity.open_frame(self.key, self.cmd_topics[robot], frame,
+                                              integrity.twist_payload(sec, nanosec, tx, ty, rot,
+                                                                      identity))
+            if bad:
+                self.dropped[bad] += 1
+                return
         if P.parse_robot_frame(frame) != robot or identity != self.identity.get(robot):
             self.dropped["foreign"] += 1
             return
@@ -413,8 +432,13 @@ class WorldSimNode(Node):
         sending them, so the world publishes serialized bytes (boxpush_ros.team.cdr)."""
         self.tools = ToolEncoders(self.n_robots, self.world.params.sensing_radius,
                                   self.world.contacts)
-        self.step_encoder = cdr.Float64ArrayEncoder(P.step_layout(self.n_robots),
-                                                    P.step_length(self.n_robots))
+        self.step_encoder = integrity.array_codec(self.key, P.STEP_TOPIC,
+                                                  P.step_layout(self.n_robots),
+                                                  P.step_length(self.n_robots))
+        n = len(P.EPISODE_FIELDS)
+        self.episode_encoder = integrity.array_codec(
+            self.key, P.EPISODE_TOPIC, [(",".join(P.EPISODE_FIELDS), n, n)], n)
+        self.cmd_topics = [P.robot_topic(i, "cmd") for i in range(self.n_robots)]
 
     def _finish_recording(self):
         """Exit once the learners' last snapshots are in the bag (or after 5 s)."""
@@ -427,8 +451,9 @@ class WorldSimNode(Node):
 
     # --- the WorldSink: what team.world_sim.WorldSim.step publishes ---------------------
     def publish_episode(self, summary: dict):
-        self._send(self.episode_pub, P.EPISODE_TOPIC, labelled_array(
-            ",".join(P.EPISODE_FIELDS), P.pack(P.EPISODE_FIELDS, summary)))
+        data = self.episode_encoder.encode(P.pack(P.EPISODE_FIELDS, summary))
+        self.episode_pub.publish(data)
+        self._record(P.EPISODE_TOPIC, data)
         self.rejoining = False
         if self.bag is not None:
             # the episode's records on disk now: a killed world loses no completed

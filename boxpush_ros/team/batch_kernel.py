@@ -57,8 +57,8 @@ IDLE, OBSERVE, TD, POOL, SHARE, SYNC, DECIDE, DONE = range(8)
 
 # --- dropped-message reasons (the names LearnerCore counts) ----------------------------
 DROP_REASONS = ("malformed", "stale", "duplicate", "foreign", "unknown_robot",
-                "before_start", "overflow")
-MALFORMED, STALE, DUPLICATE, FOREIGN, UNKNOWN_ROBOT, BEFORE_START, OVERFLOW = range(7)
+                "before_start", "overflow", "forged")   # forged: team key (team/integrity.py)
+MALFORMED, STALE, DUPLICATE, FOREIGN, UNKNOWN_ROBOT, BEFORE_START, OVERFLOW, FORGED = range(8)
 
 # --- a row's ints: the memory (saved at an episode's start) first ----------------------
 (TRIAL, EPISODE, DECISIONS, PREV_HAS, PREV_TRIAL, PREV_EPISODE, PREV_LEN, APP_HAS,

@@ -22,6 +22,10 @@ _STAMP = struct.Struct("<iI")    # builtin_interfaces/Time: sec, nanosec
 
 
 _ENDIAN = {b"\x00\x01": "<", b"\x00\x00": ">"}   # CDR_LE, CDR_BE encapsulation ids
+# a team key's MAC in a Float64MultiArray: the label of a trailing layout dim (size 0,
+# stride 0), this prefix and 32 hex digits (team/integrity.py, msg_docs/recovery.md)
+MAC_LABEL = "hmac_sha256_128:"
+MAC_LABEL_BYTES = MAC_LABEL.encode()
 
 
 def byte_order(buf: bytes) -> Optional[str]:
@@ -33,9 +37,11 @@ def _align(pos: int, n: int) -> int:
     return 4 + (-(-(pos - 4) // n)) * n
 
 
-def _walk_float64_array(buf: bytes):
+def _walk_float64_array(buf: bytes, dims: list | None = None):
     """(end of the layout and length fields, offset of data[0], len(data), alignment
-    padding spans [(start, end), ...] inside the layout, byte order '<' or '>') or None."""
+    padding spans [(start, end), ...] inside the layout, byte order '<' or '>') or None.
+    ``dims``: a list that gets each layout dim as (label bytes, size, stride, offset of
+    the label's first byte), then data_offset."""
     try:
         order = byte_order(buf)
         if len(buf) < 16 or order is None:
@@ -57,10 +63,18 @@ def _walk_float64_array(buf: bytes):
         for _ in range(n_dims):
             pos = align(pos, 4)
             (n,) = struct.unpack_from(u32, buf, pos)
+            label_at = pos + 4
             pos += 4 + n
             pos = align(pos, 4)
+            if dims is not None:
+                if n < 1 or buf[label_at + n - 1] != 0 or pos + 8 > len(buf):
+                    return None
+                dims.append((bytes(buf[label_at:label_at + n - 1]),
+                             *struct.unpack_from(order + "II", buf, pos), label_at))
             pos += 8                  # size, stride
         pos = align(pos, 4)
+        if dims is not None:
+            dims.append(struct.unpack_from(u32, buf, pos)[0])
         pos += 4                      # data_offset
         pos = align(pos, 4)
         (count,) = struct.unpack_from(u32, buf, pos)
@@ -88,11 +102,18 @@ def float64_array_layout(buf: bytes) -> Optional[Tuple[int, int, int]]:
 
 
 def float64_array_padding(buf: bytes) -> Optional[list]:
-    """The alignment padding spans [(start, end), ...] inside the layout of a serialized
-    Float64MultiArray (after label strings), or None.  rclpy leaves these bytes
-    uninitialised, so two messages with equal layouts may differ there."""
-    walked = _walk_float64_array(buf)
-    return None if walked is None else walked[3]
+    """The spans [(start, end), ...] inside the layout of a serialized Float64MultiArray
+    in which two messages of one layout may differ, or None: the alignment padding
+    after label strings (rclpy leaves these bytes uninitialised) and the hex digits of
+    a team key's MAC (the label of a trailing dim ``MAC_LABEL``<32 hex digits>,
+    team/integrity.py)."""
+    dims = []
+    walked = _walk_float64_array(buf, dims)
+    if walked is None:
+        return None
+    macs = [(at + len(MAC_LABEL_BYTES), at + len(label)) for label, _s, _t, at in dims[:-1]
+            if label.startswith(MAC_LABEL_BYTES)]
+    return walked[3] + macs
 
 
 def float64_array_values(buf: bytes) -> Optional[tuple]:
@@ -160,11 +181,15 @@ class Float64ArrayEncoder:
     def encode(self, values) -> bytes:
         """The record of ``values``: a sequence of ``count`` floats, or a float64 numpy
         array of that size (any shape, row-major: one copy, no per-value packing)."""
+        return self.prefix + self.data(values)
+
+    def data(self, values) -> bytes:
+        """The bytes of ``data`` in a record of ``values`` (what follows the prefix)."""
         if isinstance(values, np.ndarray):
             if values.size != self.count:
                 raise ValueError(f"expected {self.count} values, got {values.size}")
-            return self.prefix + np.ascontiguousarray(values, dtype="<f8").tobytes()
-        return self.prefix + self._pack(*values)
+            return np.ascontiguousarray(values, dtype="<f8").tobytes()
+        return self._pack(*values)
 
 
 def twist_stamped_fields(buf: bytes) -> Optional[tuple]:

@@ -183,10 +183,8 @@ def main(argv=None) -> int:
     ap.add_argument("--after-tick", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
-    apply_discovery_defaults(__import__("os").environ)
-    rclpy.init()
-    node = Junk(a.robots, a.seed)
-    try:
+
+    def work(node):
         while node.last is None or node.last["tick"] < a.after_tick:
             rclpy.spin_once(node, timeout_sec=0.1)
         tick = node.last["tick"]
@@ -196,6 +194,17 @@ def main(argv=None) -> int:
               f"{len(node.sent)} topics in {took:.1f} s ({n / max(took, 1e-9):.0f}/s per topic; "
               f"{dict(sorted(node.kinds.items()))}){' (the world was done)' if node.done else ''}",
               flush=True)
+    return run_participant(lambda: Junk(a.robots, a.seed), work)
+
+
+def run_participant(make, work) -> int:
+    """Another participant's process (junk, thief): rclpy up with the nodes' discovery
+    defaults, ``work(make())``, exit 0 (also on Ctrl-C / the launcher's SIGINT)."""
+    apply_discovery_defaults(__import__("os").environ)
+    rclpy.init()
+    node = make()
+    try:
+        work(node)
     except KeyboardInterrupt:
         return 0
     finally:
