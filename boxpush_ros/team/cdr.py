@@ -67,7 +67,7 @@ def _walk_float64_array(buf: bytes, dims: list | None = None):
             pos += 4 + n
             pos = align(pos, 4)
             if dims is not None:
-                if n < 1 or buf[label_at + n - 1] != 0 or pos + 8 > len(buf):
+                if n < 1 or pos + 8 > len(buf) or buf[label_at + n - 1] != 0:
                     return None
                 dims.append((bytes(buf[label_at:label_at + n - 1]),
                              *struct.unpack_from(order + "II", buf, pos), label_at))

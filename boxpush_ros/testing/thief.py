@@ -16,7 +16,7 @@ wire) and sends well-formed messages that carry them:
 
 Without the team key a world and peers take them (the results change); with it they
 drop every one (``forged``).  It prints one line with what it sent and exits 0 at the
-world's ``done``.
+world's ``done`` (or when stopped).
 """
 
 from __future__ import annotations
@@ -144,10 +144,12 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     def work(node):
-        while not node.done:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        print(f"thief: copied identities {sorted(node.identity)}; sent {node.sent['cmd']} "
-              f"command(s), {node.sent['delta']} delta(s)", flush=True)
+        try:
+            while not node.done:
+                rclpy.spin_once(node, timeout_sec=0.1)
+        finally:        # also when the launcher stops it (SIGINT) before it saw 'done'
+            print(f"thief: copied identities {sorted(node.identity)}; sent "
+                  f"{node.sent['cmd']} command(s), {node.sent['delta']} delta(s)", flush=True)
     return run_participant(lambda: Thief(a.robots, a.batch, a.tick_ns), work)
 
 
