@@ -32,6 +32,14 @@ def signed_step(values=None, key=KEY, topic=STEP):
     return enc.encode(values or step_values())
 
 
+def test_the_mac_is_hmac_sha256_of_topic_and_payload_truncated():
+    import hmac
+    for key in (KEY, b"k" * 16, b"long" * 40):        # (a key longer than a block: hashed)
+        for payload in (b"", b"x", bytes(range(256)) * 3):
+            assert I.mac(key, STEP, payload) == hmac.digest(
+                key, STEP.encode() + b"\0" + payload, "sha256")[:16]
+
+
 def test_signed_array_round_trip_and_readers_see_the_same_record():
     data = signed_step()
     enc = I.array_codec(KEY, STEP, P.step_layout(3), P.step_length(3))

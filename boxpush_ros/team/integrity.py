@@ -25,6 +25,8 @@ checked.  Pure: no rclpy.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import hmac
 import os
 import secrets
@@ -85,7 +87,32 @@ def new_key_file(folder: str) -> str:
 def mac(key: bytes, topic: str, payload: bytes) -> bytes:
     """The MAC of ``payload`` sent on ``topic``: HMAC-SHA256(key, topic NUL payload),
     its first 16 bytes.  The one signing rule of every message type."""
-    return hmac.digest(key, topic.encode() + b"\0" + payload, "sha256")[:TAG_BYTES]
+    return _hmac_of(key, topic).digest(payload)
+
+
+class _Hmac:
+    """HMAC-SHA256(key, prefix + data)[:16] with the two SHA-256 states after the
+    padded key (and ``prefix``) computed once: the RFC 2104 construction that
+    ``hmac.digest`` computes, at half its cost per message (test_integrity checks they
+    agree)."""
+
+    def __init__(self, key: bytes, prefix: bytes):
+        block = hashlib.sha256().block_size
+        key = hashlib.sha256(key).digest() if len(key) > block else key
+        key = key.ljust(block, b"\0")
+        self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in key) + prefix)
+        self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in key))
+
+    def digest(self, data) -> bytes:
+        inner, outer = self._inner.copy(), self._outer.copy()
+        inner.update(data)
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_BYTES]
+
+
+@functools.lru_cache(maxsize=1024)
+def _hmac_of(key: bytes, topic: str) -> _Hmac:
+    return _Hmac(key, topic.encode() + b"\0")
 
 
 def mac_ok(key: bytes, topic: str, payload: bytes, tag) -> bool:
@@ -182,13 +209,10 @@ class SignedArrayEncoder(Float64ArrayEncoder):
         label = MAC_LABEL_BYTES + b"0" * TAG_HEX
         self._at = self.prefix.index(label) + len(MAC_LABEL_BYTES)   # the hex digits
         self._before, self._after = self.prefix[:self._at], self.prefix[self._at + TAG_HEX:]
-        self._inner = hmac.new(key, topic.encode() + b"\0" + _array_head(dims, data_offset,
-                                                                          count), "sha256")
+        self._mac = _Hmac(key, topic.encode() + b"\0" + _array_head(dims, data_offset, count))
 
     def _tag(self, data: bytes) -> bytes:
-        h = self._inner.copy()
-        h.update(data)
-        return h.digest()[:TAG_BYTES].hex().encode()
+        return self._mac.digest(data).hex().encode()
 
     def encode(self, values) -> bytes:
         data = self.data(values)
