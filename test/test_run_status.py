@@ -157,7 +157,8 @@ def test_dropped_counts_cross_processes_into_the_team_run(tmp_path, ros_env, mon
     params = ModelParams().with_overrides(dict(episodes=40, max_iterations=400))
     run = run_team_processes(params, "cooperative", trials=1, timeout=240, log_dir=str(tmp_path),
                              domain_id=int(ros_env["ROS_DOMAIN_ID"]),
-                             extra_commands=[[sys.executable, "-c", ROGUE]])
+                             extra_commands=[[sys.executable, "-c", ROGUE]],
+                             team_key=False)     # (with a key its deltas are 'forged')
     assert_matches_engine(run, params, "cooperative", 1)
     got = [run.dropped[f"learner_{i}"].get("malformed", 0) for i in (1, 2)]
     assert min(got) > 0, run.dropped
