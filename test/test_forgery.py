@@ -18,16 +18,18 @@ from boxpush_ros.core.trials import run_comparison
 from boxpush_ros.nodes.launch import run_team_processes
 from test_ros_team import assert_matches_engine
 
-RUN = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
+RUN = ModelParams().with_overrides(dict(episodes=6, max_iterations=250))
 
 
 def run_with_thief(tmp_path, batch: bool, team_key: bool):
     thief = [sys.executable, "-m", "boxpush_ros.testing.thief", "--robots", "3"] \
         + (["--batch"] if batch else [])
     trials = 2 if batch else 1
-    run = run_team_processes(RUN, "cooperative", trials=trials, timeout=300, batch=batch,
+    # (without a key the forged deltas of a batched team hold it up, and the world's
+    # re-sends every step_timeout get it going again: a short one)
+    run = run_team_processes(RUN, "cooperative", trials=trials, timeout=400, batch=batch,
                              log_dir=str(tmp_path), extra_commands=[thief],
-                             team_key=team_key)
+                             team_key=team_key, step_timeout=5.0 if team_key else 0.5)
     (log,) = [p for p in glob.glob(str(tmp_path / "*_3.log")) if "thief:" in open(p).read()]
     line = [ln for ln in open(log).read().splitlines() if ln.startswith("thief:")][0]
     print(line)
@@ -46,9 +48,9 @@ def test_identity_thief_is_dropped_with_a_team_key(tmp_path, batch):
     assert_matches_engine(run, RUN, "cooperative", trials)
     assert commands > 20 and deltas > 10
     world = run.dropped["world_sim"].get("forged", 0)
-    peers = sum(run.dropped[f"learner_{i}"].get("forged", 0) for i in (0, 2))
-    assert world >= commands * 0.8, run.dropped      # (a few may miss the world: its end)
-    assert peers >= deltas, run.dropped               # robots 0 and 2 each drop each one
+    peers = [run.dropped[f"learner_{i}"].get("forged", 0) for i in (0, 2)]
+    # (the thief goes on after the world's end with what it has not answered yet)
+    assert world > 20 and min(peers) > 20, run.dropped
     assert not any(d.get("foreign") for d in run.dropped.values()), run.dropped
 
 

@@ -10,9 +10,9 @@ wire) and sends well-formed messages that carry them:
 * for every step record in which robot 0 acts, robot 0's command (action 1,
   ``push_x_neg``) at once, before the real learner can answer (a batched team: a
   ``cmd_batch`` row for each trial in which robot 0 acts);
-* for every real delta of robot 1, robot 1's delta of its next turns (step + 3, + 6,
-  the stamp of that step, the value + 1000), so that the real one, when it comes, is a
-  duplicate.
+* for every real delta of robot 1, robot 1's deltas of its next ten turns (step + 3,
+  + 6, ..., + 30, the stamp of that step, the value + 1000), so that the real one, when
+  it comes, is a duplicate.
 
 Without the team key a world and peers take them (the results change); with it they
 drop every one (``forged``).  It prints one line with what it sent and exits 0 at the
@@ -28,6 +28,7 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import TwistStamped
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from std_msgs.msg import Float64MultiArray
 
 from ..nodes import qos
@@ -36,6 +37,9 @@ from ..team import protocol as P
 from .junk import run_participant
 
 CMD_BATCH = "cmd_batch"
+# robot 1's next turns (cooperative: every 3rd step): far enough ahead that a forgery
+# arrives before the real delta even when the thief lags a fast (batched) team
+AHEAD = tuple(range(3, 31, 3))
 
 
 class Thief(Node):
@@ -49,10 +53,14 @@ class Thief(Node):
             self.create_subscription(Float64MultiArray, P.robot_topic(r, "progress"),
                                      lambda data, r=r: self.on_progress(r, data),
                                      qos.LATCHED_READER_QOS, raw=True)
-        self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step,
-                                 qos.STEP_READER_QOS, raw=True)
+        # only the newest step record and delta: a thief that lags behind the team's
+        # ticks forges for ticks that are over (a fast batched team outruns this node)
+        newest = QoSProfile(depth=1, reliability=qos.STEP_QOS.reliability,
+                            durability=qos.STEP_QOS.durability)
+        self.create_subscription(Float64MultiArray, P.STEP_TOPIC, self.on_step, newest,
+                                 raw=True)
         self.create_subscription(Float64MultiArray, P.robot_topic(1, "q_delta"), self.on_delta,
-                                 qos.STEP_READER_QOS, raw=True)
+                                 newest, raw=True)
         self.cmd = self.create_publisher(
             Float64MultiArray if batch else TwistStamped,
             P.robot_topic(0, CMD_BATCH if batch else "cmd"), qos.STEP_QOS)
@@ -110,7 +118,7 @@ class Thief(Node):
             return
         rows = np.array(values).reshape(-1, n)
         col = {name: i for i, name in enumerate(P.DELTA_FIELDS)}
-        for ahead in (3, 6):
+        for ahead in AHEAD:
             forged = rows.copy()
             ns = (rows[:, col["stamp_sec"]] * 1e9 + rows[:, col["stamp_nanosec"]]
                   + ahead * self.tick_ns)
