@@ -1,7 +1,7 @@
 """Benchmark (not a test): what the batched learners' checkpoint journals write.
 
     .venv/bin/python bench/bench_checkpoint.py [--trials 30] [--episodes 80]
-        [--max-iterations 2000] [--algorithm cooperative]
+        [--max-iterations 2000] [--algorithm cooperative] [--ros]
 
 Runs a trial-batched team in memory (team/batch.py BatchLoopback, the learners' compiled
 kernels, no DDS) with every learner keeping its checkpoint journal as the node does
@@ -9,7 +9,12 @@ kernels, no DDS) with every learner keeping its checkpoint journal as the node d
 waited for before each command), and prints per learner: snapshots written, bytes
 written (records and fresh copies), the file's size at the end, what whole tables would
 have taken (384 KiB per snapshot), the lockstep's waits for the thread, and the thread's
-CPU time (time.thread_time around each write).
+CPU time (time.thread_time around each write).  In memory the next record is processed
+at once (no DDS round trip for the thread to write in), so the waits are an upper bound.
+
+``--ros``: the same team over ROS 2 instead (run_team_processes, separate processes, a
+log folder): each learner's own line at its end (``checkpoint journal: ... wait(s) of
+the lockstep for it``), as the node counts them.
 """
 
 from __future__ import annotations
@@ -52,11 +57,28 @@ def main():
     ap.add_argument("--episodes", type=int, default=80)
     ap.add_argument("--max-iterations", type=int, default=2000)
     ap.add_argument("--algorithm", default="cooperative")
+    ap.add_argument("--ros", action="store_true", help="over ROS 2, separate processes")
     a = ap.parse_args()
     params = ModelParams().with_overrides({"episodes": str(a.episodes),
                                            "max_iterations": str(a.max_iterations)})
     print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; {a.algorithm}, "
           f"K = {a.trials}, {a.episodes} episodes (+ evaluation) x <= {a.max_iterations}")
+    if a.ros:
+        import glob
+        from boxpush_ros.nodes.launch import run_team_processes
+        with tempfile.TemporaryDirectory(prefix="bench_ckpt_logs_") as logs:
+            t0 = time.monotonic()
+            run = run_team_processes(params, a.algorithm, trials=a.trials, timeout=3600,
+                                     batch=True, log_dir=logs)
+            moves = sum(int(e["iterations"]) for e in run.episodes)
+            for path in sorted(glob.glob(os.path.join(logs, "batch_learner_*.log"))):
+                for line in open(path):
+                    if "checkpoint journal:" in line:
+                        said = line.split("checkpoint journal:")[1].strip()
+                        print(f"{os.path.basename(path)}: {said}")
+            print(f"{moves} box moves, {run.steady_rate:,.0f} moves/s once running, "
+                  f"{time.monotonic() - t0:.1f} s (load {os.getloadavg()[0]:.1f})")
+        return
     with tempfile.TemporaryDirectory(prefix="bench_ckpt_") as folder:
         JournalLoopback.folder = folder
         team = JournalLoopback(params, a.algorithm, a.trials)
