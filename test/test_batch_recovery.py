@@ -352,8 +352,13 @@ def test_batched_learner_killed_and_restarted_equals_train(how, tmp_path):
     assert "robot 1 restarted (new identity): replaying 2 trial(s)" in log
     if how == "by_hand":
         assert "(2 snapshot(s) handed back)" in log
+        # each trial from its own checkpoint journal (the launcher's private folder) or
+        # from the world's snapshot (a row that has observed nothing takes the last one
+        # it gets; once it has, a later one is stale): both are the same snapshot
         restored = open(tmp_path / "batch_learner_1.log").read()
-        assert restored.count("from the world's snapshot") == 2
+        from_file = re.search(r"restored (\d+) trial\(s\) from", restored)
+        assert restored.count("from the world's snapshot") \
+            + (int(from_file.group(1)) if from_file else 0) >= 2, restored[-2000:]
 
 
 def _experiment_killed(tmp_path, ros_env, needles, settle=0.0):
