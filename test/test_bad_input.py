@@ -179,6 +179,27 @@ def test_learner_checkpoint_in_a_missing_folder(tmp_path, ros_env):
     assert not path.parent.exists()
 
 
+def test_batch_learner_checkpoint_that_is_not_its_journal(tmp_path, ros_env):
+    """batch_learner's checkpoint (team/batch_checkpoint.py): a file that is not a
+    journal, or another robot's, is one line and exit 2, and the file is left as it was;
+    a missing folder as for the K = 1 learner."""
+    from boxpush_ros.nodes.launch import executable_path
+    from boxpush_ros.team.batch_checkpoint import CheckpointJournal
+    npz = tmp_path / "ckpt.npz"
+    npz.write_bytes(b"PK\x03\x04 not a journal")
+    other = tmp_path / "robot_2.journal"
+    CheckpointJournal(str(other), 2, 2).close()
+    for path, words in ((npz, "is not a batched learner's checkpoint"),
+                        (other, "holds robot 2's 2 trials, not robot 0's 2"),
+                        (tmp_path / "no" / "x.journal", "does not exist")):
+        before = path.read_bytes() if path.exists() else None
+        r = subprocess.run([executable_path("batch_learner"), "--ros-args", "-p",
+                            f"checkpoint:={path}"], env=ros_env, capture_output=True,
+                           text=True, timeout=60)
+        assert_one_line_error(r, "checkpoint", words)
+        assert (path.read_bytes() if path.exists() else None) == before
+
+
 @pytest.mark.slow
 def test_executables_work_without_env_sh(tmp_path, ros_env):
     """No AMENT_PREFIX_PATH, no activated venv: experiment still finds its executables
