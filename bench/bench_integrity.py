@@ -1,6 +1,6 @@
 """Benchmark (not a test): what the team key costs per message (team/integrity.py).
 
-    .venv/bin/python bench/bench_integrity.py [--repeat 5] [--trials 30]
+    .venv/bin/python bench/bench_integrity.py [--repeat 5] [--trials 30] [--teams N]
 
 CPU microseconds (process time, so the machine's load moves them little) of signing
 and checking each lockstep message as the nodes do it, without a key (the plain
@@ -10,6 +10,12 @@ delta) and a snapshot; then the added CPU per tick of a K = 1 cooperative team (
 world signs a step record and checks a command; each learner checks a step record and,
 a third of the ticks, signs a command and a delta and checks two deltas).  Medians over
 ``--repeat`` rounds.
+
+``--teams N``: then N pairs of K = 1 cooperative teams (separate processes started
+through bench/cpu_wrap.py, 10 episodes of at most 500 moves), one with a team key and
+one without, alternating which goes first: the median keyed / unkeyed ratio of the
+moves/s once running and of the CPU microseconds per box move (every process, every
+thread; the figure the machine's load moves least).
 """
 
 from __future__ import annotations
@@ -68,6 +74,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--teams", type=int, default=0, help="pairs of K = 1 team runs")
     a = ap.parse_args()
     k, n_rob = a.trials, 3
     cases = {
@@ -104,6 +111,29 @@ def main():
     print(f"K = 1 cooperative, added CPU per tick: world {world:.1f} us, each learner "
           f"{learner:.1f} us, team {world + 3 * learner:.1f} us (load "
           f"{os.getloadavg()[0]:.1f} at the end)")
+    if a.teams:
+        team_pairs(a.teams)
+
+
+def team_pairs(n: int):
+    """K = 1 cooperative teams with and without a key, alternated (bench_batch.team_run)."""
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    from bench_batch import team_run
+    from boxpush_ros.core.params import ModelParams
+    params = ModelParams().with_overrides({"episodes": "10", "max_iterations": "500"})
+    rate, cpu = [], []
+    for rep in range(n):
+        got = {}
+        for keyed in ((True, False) if rep % 2 == 0 else (False, True)):
+            got[keyed] = team_run(params, "cooperative", 1, False, True, team_key=keyed)
+        rate.append(got[True][0] / got[False][0])
+        cpu.append(got[True][3] / got[False][3])
+        print(f"[{rep + 1}/{n}] K = 1 cooperative: key {got[True][0]:.0f} moves/s "
+              f"{got[True][3]:.0f} CPU-us/move, no key {got[False][0]:.0f} moves/s "
+              f"{got[False][3]:.0f} CPU-us/move (load {os.getloadavg()[0]:.1f})", flush=True)
+    print(f"K = 1 keyed / unkeyed: rate median {statistics.median(rate):.3f} "
+          f"({', '.join(f'{r:.3f}' for r in rate)}), CPU per move median "
+          f"{statistics.median(cpu):.3f} ({', '.join(f'{c:.3f}' for c in cpu)})")
 
 
 if __name__ == "__main__":
