@@ -223,8 +223,8 @@ class SignedArrayEncoder(Float64ArrayEncoder):
         at, n = self._at, len(self.prefix)
         if type(buf) is bytes and len(buf) == self._size and buf.startswith(self._before) \
                 and buf[at + TAG_HEX:n] == self._after:
-            return None if hmac.compare_digest(self._tag(buf[n:]), buf[at:at + TAG_HEX]) \
-                else FORGED
+            return None if hmac.compare_digest(self._tag(memoryview(buf)[n:]),
+                                               buf[at:at + TAG_HEX]) else FORGED
         return check_array(self.key, self.topic, buf)
 
     def view(self, buf):
