@@ -68,3 +68,27 @@ def test_identity_thief_changes_results_without_a_team_key(tmp_path, batch):
     assert not (np.array_equal(iterations, ref.episodes["iterations"])
                 and np.array_equal(returns, ref.episodes["return"]))
     assert not any(d.get("forged") for d in run.dropped.values()), run.dropped
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize("flag", [[], ["--no-team-key"]], ids=["key", "no_key"])
+def test_experiment_gives_each_team_a_key_unless_told_not_to(flag, tmp_path, ros_env):
+    """``experiment`` (the CLI): a team key by default, none with --no-team-key; run.json
+    says which; the episodes are train's either way."""
+    import json
+    import subprocess
+
+    from boxpush_ros.results import read_episodes_csv
+    out = tmp_path / "ros"
+    p = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", "--algorithm",
+                        "single", "--episodes", "2", "--max-iterations", "60", "--quiet",
+                        "--out", str(out), *flag], env=ros_env, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["team_key"] is (not flag) and run["forged_traffic"] == {}
+    ref = run_comparison(ModelParams().with_overrides(dict(episodes=2, max_iterations=60)),
+                         ["single"], 1, 0)
+    assert list(read_episodes_csv(out / "episodes.csv")["iterations"]) == \
+        list(ref.episodes["iterations"][0])

@@ -77,6 +77,11 @@ def build_parser() -> Parser:
                    help="run the algorithms' teams side by side, each in its own ROS domain "
                         "(default); --no-parallel: one after another (always so with "
                         "--domain / ROS_DOMAIN_ID or --in-process)")
+    p.add_argument("--team-key", action=argparse.BooleanOptionalAction, default=True,
+                   help="a fresh secret key per team (default): every lockstep message is "
+                        "signed with it and forged ones are dropped (msg_docs/recovery.md, "
+                        "'Team key'); --no-team-key: none, as before (less CPU: "
+                        "BENCHMARKS.md, 'Team key')")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress, no summary")
     return p
@@ -115,7 +120,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    log=None, progress=None, domain: int | None = None,
                    batch: bool = False, respawn: int = DEFAULT_RESPAWN,
                    record_tables: str = "last", record_deltas: bool = False,
-                   parallel: bool = True) -> ExperimentResult:
+                   parallel: bool = True, team_key: bool = True) -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, its own team; the teams side by side
     (``parallel``, see :func:`teams_at_once`) or one after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``, the
@@ -128,6 +133,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     printed on stderr in any case, so a user can watch the live run.  ``batch``: each
     team runs its ``trials`` together (K = trials per tick), its bag keeping
     the snapshots ``record_tables`` says (and the Q-deltas with ``record_deltas``).
+    ``team_key``: each team gets a fresh team key (nodes/launch.py ``team_key_file``).
 
     When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the
     episodes completed so far still go to episodes.csv, and run.json says ``status``
@@ -174,6 +180,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 trials_per_tick=trials if batch else 1,
                 status=status, reason=reason, episodes_completed=len(table["episode"]),
                 dropped=dropped, foreign_traffic=foreign, forged_traffic=forged,
+                team_key=bool(team_key),
                 wall_time_s=result.wall_time_s,
                 wall_time_per_algorithm_s={a: runs[a].wall_time for a in algorithms
                                            if a in runs},
@@ -206,7 +213,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 return run_team_in_process(
                     params, alg, trials, seed, timeout, executor=executor,
                     step_timeout=step_timeout, world_extra=extra, progress=bar,
-                    domain_id=domain, on_domain=announce, batch=batch)
+                    domain_id=domain, on_domain=announce, batch=batch, team_key=team_key)
             log_dir = os.path.join(out, "logs", alg) if out else None
             if log_dir:
                 os.makedirs(log_dir, exist_ok=True)
@@ -214,7 +221,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 params, alg, trials, seed, timeout, log_dir=log_dir,
                 step_timeout=step_timeout, world_extra=extra, progress=bar,
                 domain_id=domain, on_domain=announce, batch=batch, respawn=respawn,
-                cancel=cancel)
+                cancel=cancel, team_key=team_key)
 
     def keep_partial(alg, e):
         got = getattr(e, "team_run", None)
@@ -341,7 +348,8 @@ def experiment(argv=None) -> int:
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),
-                            domain=domain, batch=batch, parallel=args.parallel)
+                            domain=domain, batch=batch, parallel=args.parallel,
+                            team_key=args.team_key)
     if not args.quiet:
         print(format_summary(summarize(result.table, params.max_iterations)))
         if out:
