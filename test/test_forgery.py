@@ -33,9 +33,10 @@ def run_with_thief(tmp_path, batch: bool, team_key: bool):
     (log,) = [p for p in glob.glob(str(tmp_path / "*_3.log")) if "thief:" in open(p).read()]
     line = [ln for ln in open(log).read().splitlines() if ln.startswith("thief:")][0]
     print(line)
-    got = re.match(r"thief: copied identities \[0, 1\]; sent (\d+) command\(s\), (\d+) delta",
-                   line)
+    got = re.match(r"thief: copied identities \[0, 1\]; sent (\d+) command\(s\), (\d+) "
+                   r"delta\(s\), (\d+) replay", line)
     assert got, line
+    run.replays = int(got.group(3))
     return run, trials, int(got.group(1)), int(got.group(2))
 
 
@@ -52,6 +53,12 @@ def test_identity_thief_is_dropped_with_a_team_key(tmp_path, batch):
     # (the thief goes on after the world's end with what it has not answered yet)
     assert world > 20 and min(peers) > 20, run.dropped
     assert not any(d.get("foreign") for d in run.dropped.values()), run.dropped
+    # replays of genuine messages (valid MACs) are dropped by their step ids
+    assert run.replays > 40
+    assert run.dropped["world_sim"].get("stale", 0) + \
+        run.dropped["world_sim"].get("duplicate", 0) > 10, run.dropped
+    assert sum(run.dropped[f"learner_{i}"].get(c, 0) for i in range(3)
+               for c in ("stale", "duplicate")) > 10, run.dropped
 
 
 @pytest.mark.ros

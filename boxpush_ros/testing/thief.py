@@ -14,8 +14,10 @@ wire) and sends well-formed messages that carry them:
   + 6, ..., + 30, the stamp of that step, the value + 1000), so that the real one, when
   it comes, is a duplicate.
 
-Without the team key a world and peers take them (the results change); with it they
-drop every one (``forged``).  It prints one line with what it sent and exits 0 at the
+It also replays genuine messages, whose MACs are valid: every step record again 5 ticks
+later, and each of robot 0's commands again after its next one.  Without the team key
+a world and peers take the forgeries (the results change); with it they drop every one
+(``forged``), and the replays as ``stale`` / ``duplicate`` by their step ids.  It prints one line with what it sent and exits 0 at the
 world's ``done`` (or when stopped).
 """
 
@@ -23,12 +25,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import deque
 
 import numpy as np
 import rclpy
 from geometry_msgs.msg import TwistStamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
+from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 
 from ..nodes import qos
@@ -47,7 +51,7 @@ class Thief(Node):
         super().__init__("thief")
         self.robots, self.batch, self.tick_ns = robots, batch, tick_ns
         self.identity = {}          # robot -> the identity copied from its progress
-        self.sent = {"cmd": 0, "delta": 0}
+        self.sent = {"cmd": 0, "delta": 0, "replay": 0}
         self.done = False
         for r in (0, 1):
             self.create_subscription(Float64MultiArray, P.robot_topic(r, "progress"),
@@ -67,7 +71,28 @@ class Thief(Node):
         self.delta = self.create_publisher(Float64MultiArray, P.robot_topic(1, "q_delta"),
                                            qos.STEP_QOS)
         self.seen_ticks = set()
-        self.mine = set()           # the deltas it sent (its own reader gets them too)
+        self.mine = set()           # what it sent (its own readers get it too)
+        # replays of genuine messages (valid MACs): step records 5 ticks old, robot 0's
+        # previous command again
+        self.step_pub = self.create_publisher(Float64MultiArray, P.STEP_TOPIC, qos.STEP_QOS)
+        self.old_steps = deque(maxlen=6)
+        self.last_cmd = None
+        self.create_subscription(Float64MultiArray if batch else TwistStamped,
+                                 P.robot_topic(0, CMD_BATCH if batch else "cmd"), self.on_cmd,
+                                 newest, raw=True)
+
+    def on_cmd(self, data):
+        if data in self.mine:
+            self.mine.discard(data)
+            return
+        if self.last_cmd is not None:       # the previous genuine command again: stale
+            self._publish(self.cmd, self.last_cmd)
+            self.sent["replay"] += 1
+        self.last_cmd = data
+
+    def _publish(self, pub, data: bytes):
+        self.mine.add(data)
+        pub.publish(data)
 
     def on_progress(self, robot, data):
         values = cdr.float64_array_values(data)
@@ -84,9 +109,15 @@ class Thief(Node):
         f = {name: rows[:, i] for i, name in enumerate(P.STEP_FIELDS)}
         self.done = self.done or bool(f["done"].all())
         tick = int(f["tick"][0])
-        if 0 not in self.identity or tick in self.seen_ticks:
-            return
+        if tick in self.seen_ticks:
+            return                      # (its own replays among them)
         self.seen_ticks.add(tick)
+        self.old_steps.append(data)
+        if len(self.old_steps) == self.old_steps.maxlen:
+            self.step_pub.publish(self.old_steps[0])      # a genuine record 5 ticks old
+            self.sent["replay"] += 1
+        if 0 not in self.identity:
+            return
         acts = (~f["episode_over"].astype(bool)) & (~f["done"].astype(bool)) \
             & ((f["acting_robot"] == P.ALL_ROBOTS) | (f["acting_robot"] == 0))
         if not acts.any():
@@ -95,7 +126,7 @@ class Thief(Node):
             out = np.column_stack([f["stamp_sec"], f["stamp_nanosec"], f["trial"],
                                    np.where(acts, 1.0, float(P.NO_ACTION))])
             dims = P.batched_layout(P.BATCH_COMMAND_LAYOUT, k)
-            self.cmd.publish(cdr.Float64ArrayEncoder(dims, out.size).encode(out))
+            self._publish(self.cmd, cdr.Float64ArrayEncoder(dims, out.size).encode(out))
         else:
             cmd = TwistStamped()
             cmd.header.frame_id = P.robot_frame(0)
@@ -103,7 +134,7 @@ class Thief(Node):
                 int(f["stamp_nanosec"][0])
             cmd.twist.linear.x = -10.0          # action 1, push_x_neg (step_length 10)
             cmd.twist.linear.z = self.identity[0]
-            self.cmd.publish(cmd)
+            self._publish(self.cmd, serialize_message(cmd))
         self.sent["cmd"] += 1
 
     def on_delta(self, data):
@@ -127,8 +158,7 @@ class Thief(Node):
             forged[:, col["value"]] += 1000.0
             forged[:, col["sender"]] = self.identity[1]
             out = cdr.Float64ArrayEncoder(_layout_of(data), forged.size).encode(forged)
-            self.mine.add(out)
-            self.delta.publish(out)
+            self._publish(self.delta, out)
             self.sent["delta"] += 1
 
 
@@ -157,7 +187,8 @@ def main(argv=None) -> int:
                 rclpy.spin_once(node, timeout_sec=0.1)
         finally:        # also when the launcher stops it (SIGINT) before it saw 'done'
             print(f"thief: copied identities {sorted(node.identity)}; sent "
-                  f"{node.sent['cmd']} command(s), {node.sent['delta']} delta(s)", flush=True)
+                  f"{node.sent['cmd']} command(s), {node.sent['delta']} delta(s), "
+                  f"{node.sent['replay']} replay(s)", flush=True)
     return run_participant(lambda: Thief(a.robots, a.batch, a.tick_ns), work)
 
 
