@@ -21,7 +21,7 @@ import yaml
 from boxpush_ros.core.params import ModelParams
 from boxpush_ros.nodes.launch import Team, run_team_processes, team_commands
 from boxpush_ros.team.learner import LearnerCore, introduce, snapshot_gap
-from boxpush_ros.team.loopback import Loopback
+from boxpush_ros.team.loopback import Loopback, Stalled
 from boxpush_ros.team.world_sim import WorldSim
 from test_ros_team import assert_matches_engine
 
@@ -144,6 +144,19 @@ def _after_first_episode(world):
     return len(world.episodes_done) >= 1 and world.step_index >= 1
 
 
+def _restart_given_resent_records(params, algorithm, at, lost, seed):
+    """A learner (2, or 1 of separate) restarted at ``at`` that first gets the world's
+    re-sent records (``lost``: the world lacks its last snapshot), delivery interleaved by
+    ``seed``; checked equal to the engine: (team, learners)."""
+    team = CrashingLoopback(params, algorithm, 2 if algorithm != "separate" else 1, at,
+                            resent_first=True, lost_snapshot=lost,
+                            interleave=random.Random(seed))
+    world, learners, finals = team.run()
+    assert team.crashed
+    _assert_equals_engine(params, algorithm, world, finals)
+    return team, learners
+
+
 @pytest.mark.parametrize("algorithm", ["shared", "cooperative", "separate"])
 @pytest.mark.parametrize("at, lost", [(_after_first_episode, True), (_after_first_episode, False),
                                       (100, True), (2, True)],
@@ -158,17 +171,52 @@ def test_restarted_learner_that_first_gets_resent_records_rejoins(algorithm, at,
     the records) it rejoins at episode 1.  Each run (two interleaved delivery orders)
     equals the engine; without the rule (``LearnerCore._drop_superseded``) the first
     case stalls in every algorithm."""
-    params = SHORT
     for seed in range(2):
-        team = CrashingLoopback(params, algorithm, 2 if algorithm != "separate" else 1, at,
-                                resent_first=True, lost_snapshot=lost,
-                                interleave=random.Random(seed))
-        world, learners, finals = team.run()
-        assert team.crashed
-        _assert_equals_engine(params, algorithm, world, finals)
+        team, learners = _restart_given_resent_records(SHORT, algorithm, at, lost, seed)
         victim = learners[team.victim]
         # the re-sent records were there: dropped, or taken and then rewound
         assert victim.dropped["before_start"] + victim.rewinds > 0
+
+
+# Episodes shorter than the world's re-send window (2N + 2 records: a small cap), so that
+# the records a waiting world re-sent to the new learner hold episode starts, even a
+# trial's first; (algorithm, max_iterations, crash tick, lost_snapshot, delivery seed)
+SHORT_EPISODES = [("shared", 3, 6, False, 0), ("shared", 4, 7, False, 0),
+                  ("cooperative", 4, 9, True, 0), ("cooperative", 3, 7, True, 0),
+                  ("cooperative", 1, 3, False, 1), ("separate", 2, 5, True, 0),
+                  ("separate", 4, 9, True, 1)]
+
+
+@pytest.mark.parametrize("algorithm, cap, at, lost, seed", SHORT_EPISODES)
+def test_new_learner_that_began_on_resent_records_follows_the_replay(algorithm, cap, at,
+                                                                     lost, seed):
+    """A fresh learner (K = 1) takes an old re-sent episode start (a trial's first: a fresh
+    learner can begin there) and goes on through the re-sent records before the replay
+    comes (msg_docs/recovery.md, "A learner restarts", 3).  The replay is then an episode
+    it did not keep the start of: the one after the snapshot the world hands back (which
+    came after it had begun), or one before its own (the world holds no snapshot and
+    replays the trial's first episode, the peers went on too).  It begins the replay from
+    the hand-back, or from the memory it was created with (``LearnerCore._beginning``)
+    and the run equals the engine's.  Before, the first four cases stalled (the
+    hand-back was ignored, the learner waited for a tick the replay skipped), the others
+    went on with the wrong memory and differed from the engine."""
+    params = ModelParams().with_overrides(dict(episodes=4, max_iterations=cap))
+    _team, learners = _restart_given_resent_records(params, algorithm, at, lost, seed)
+    assert sum(l.rewinds for l in learners) >= 1
+
+
+def test_a_replay_no_learner_can_return_to_is_not_followed():
+    """The world replays an episode two before the peers' (it holds only an old snapshot
+    of the restarted learner: its last one lost, the peers a whole episode further): they
+    keep no start of it and nothing they can begin it from, so they do not go on with the
+    wrong memory (they did before, and the run differed from the engine); the team stops,
+    each learner saying what it cannot follow (over ROS: the world's give_up_after)."""
+    params = ModelParams().with_overrides(dict(episodes=4, max_iterations=1))
+    team = CrashingLoopback(params, "separate", 1, 5, resent_first=True, lost_snapshot=True,
+                            interleave=random.Random(0))
+    with pytest.raises(Stalled, match="nothing it can follow: the world replays trial 0 "
+                                      "episode 1, whose start it no longer keeps"):
+        team.run()
 
 
 class KillOnce:

@@ -398,8 +398,10 @@ class LearnerNode(Node):
         # A restarted learner continues from its own snapshot (the world's hand-back on
         # restore, or its own q_table while another publisher of it lives), never from a
         # peer's: the team replays the episode after this robot's own last snapshot.
-        # (LearnerCore.restore: only before it has processed an observation)
-        if header["robot"] == self.robot_id and self.core.restore(header, tables[0]):
+        # (LearnerCore.restore: only before it has processed an observation; a hand-back
+        # that comes later is kept for the replay it announces)
+        if header["robot"] == self.robot_id \
+                and self.core.restore(header, tables[0], handed_back=topic is not None):
             self.get_logger().info(f"caught up from robot {int(header['robot'])}'s snapshot "
                                    f"(trial {self.core.trial}, episode {self.core.episode})")
             self.pump()

@@ -208,6 +208,12 @@ class LearnerCore:
         self._recent = deque(maxlen=P.resend_window(self.spec.n_robots))
         self._resend = False
         self.rewinds = 0
+        # Beginnings besides the kept starts (msg_docs/recovery.md): the memory this
+        # learner was created or restored with, and the world's hand-back of its
+        # snapshot when it came after the learner had begun (on an abandoned attempt's
+        # re-sent records)
+        self._origin = self.memory.copy()
+        self._handed = None
 
     # --- the carried state, by name ---------------------------------------------------
     q = property(lambda self: self.memory.tables[0], doc="my table (8192, 6), a view")
@@ -289,13 +295,24 @@ class LearnerCore:
             return None
         return header, tables
 
-    def restore(self, header: dict, table: np.ndarray) -> bool:
+    def restore(self, header: dict, table: np.ndarray, handed_back: bool = False) -> bool:
         """Continue from a snapshot of this robot (a restarted or late-joining learner:
-        its checkpoint, or the world's hand-back on ``restore``).  Only a learner that has
-        processed no observation takes it (a snapshot sent again, or its own ``q_table``
-        coming back, changes nothing); False when ignored."""
-        if int(header["robot"]) != self.robot_id or self.last_tick is not None \
-                or self.rewinds:
+        its checkpoint, or the world's hand-back on ``restore``: ``handed_back``).  Only
+        a learner that has processed no observation takes it (a snapshot sent again, or
+        its own ``q_table`` coming back, changes nothing); False when ignored.  A
+        hand-back that comes after the learner began (it began on records of an attempt
+        the world abandoned, re-sent before the world saw its ``ready``) is kept: the
+        world replays the episode after it, and the learner begins that replay there
+        (:meth:`_beginning`)."""
+        if int(header["robot"]) != self.robot_id:
+            return False
+        if self.last_tick is not None or self.rewinds:
+            if handed_back:
+                m = self._origin.copy()
+                m.tables[0] = table
+                m.trial, m.episode = int(header["trial"]), int(header["episode"])
+                m.decisions = int(header["decisions"])
+                self._handed = m
             return False
         m = self.memory
         m.tables[0] = table
@@ -303,6 +320,7 @@ class LearnerCore:
         m.decisions = int(header["decisions"])
         self.key = self._stream_key(m.trial)
         self._starts.clear()
+        self._origin = m.copy()
         return True
 
     def restore_memory(self, memory: Memory):
@@ -341,8 +359,12 @@ class LearnerCore:
                     else f"the step record of tick {int(self.last_tick) + 1}")
         f = self._obs[min(self._obs)][0]
         if self.stage is Stage.IDLE:
-            if self._restart_point(f) == "wait":
+            point = self._restart_point(f)
+            if point == "wait":
                 return f"its episode-start snapshot (restore){have}"
+            if point == "lost":
+                return (f"nothing it can follow: the world replays trial {int(f['trial'])} "
+                        f"episode {int(f['episode'])}, whose start it no longer keeps{have}")
             if self.last_tick is not None and f["tick"] != self.last_tick + 1:
                 return f"the step record of tick {int(self.last_tick) + 1}{have}"
             return f"nothing: tick {int(f['tick'])} can be processed{have}"
@@ -375,7 +397,8 @@ class LearnerCore:
     def _rewind(self, stamp, f):
         """Back to the start of f's episode: the world replays it from ``stamp``."""
         key = (int(f["trial"]), int(f["episode"]))
-        memory, _ = self._starts[key]
+        memory = self._starts[key][0] if key in self._starts else self._beginning(key)
+        self._handed = None
         self.restore_memory(memory)
         self._starts = {k: v for k, v in self._starts.items() if k <= key}
         self._starts[key] = (memory, int(f["tick"]))
@@ -420,24 +443,46 @@ class LearnerCore:
 
     def _restart_point(self, f) -> str:
         """How an observation stands to recovery: 'rewind' (a new attempt of an episode
-        whose start I kept), 'wait' (an episode start I cannot take before a restore),
-        'skip' (a restarted learner ignores everything before an episode start), or ''."""
+        whose start I kept, or can begin from :meth:`_beginning`), 'wait' (an episode
+        start I cannot take before a restore), 'lost' (a replay of an earlier episode I
+        cannot return to: not followed), 'skip' (a restarted learner ignores everything
+        before an episode start), or ''."""
         if not P.episode_start(f):
             return "skip" if self.last_tick is None and not f["done"] else ""
         key = (int(f["trial"]), int(f["episode"]))
-        if key in self._starts and self._epoch.get(key, -1) < P.stamp_ns(
-                int(f["stamp_sec"]), int(f["stamp_nanosec"])):
-            return "rewind"
+        if key in self._starts:
+            return "rewind" if self._epoch.get(key, -1) < P.stamp_ns(
+                int(f["stamp_sec"]), int(f["stamp_nanosec"])) else ""
         if self.last_tick is None:
-            # A fresh learner starts a trial; a restored one the episode after its snapshot.
-            if self.trial is None or self.episode is None:
-                ok = key[1] == 0
-            else:
-                ok = key == self._episode_after(self.trial, self.episode) \
-                    or (key[0] != self.trial and key[1] == 0)
-            if not ok:
-                return "wait"
+            return "" if self._can_begin(self.memory, key) else "wait"
+        if self._handed is not None and self._beginning(key) is self._handed:
+            return "rewind"     # the replay the world handed my snapshot back for
+        if self.trial is not None and key < (self.trial, self.episode):
+            # an earlier episode than mine, at a later stamp: the world went back to an
+            # episode whose start I no longer keep
+            return "rewind" if self._beginning(key) is not None else "lost"
         return ""
+
+    def _can_begin(self, memory: Memory, key) -> bool:
+        """Whether a learner with ``memory`` and nothing processed since can begin at the
+        start of episode ``key``: a fresh one a trial's first episode, a restored one
+        the episode after its snapshot (or another trial's first)."""
+        if memory.trial is None or memory.episode is None:
+            return key[1] == 0
+        return key == self._episode_after(memory.trial, memory.episode) \
+            or (key[0] != memory.trial and key[1] == 0)
+
+    def _beginning(self, key):
+        """A memory to begin a replay of episode ``key`` from when I kept no start of it
+        (msg_docs/recovery.md): the world's hand-back of my snapshot (it came after I had
+        begun on an abandoned attempt's re-sent records), else the memory I was created
+        or restored with, if that can begin there exactly; else None."""
+        if snapshot_gap(self.params, self.algorithm, key[1]):
+            return None
+        for m in (self._handed, self._origin):
+            if m is not None and self._can_begin(m, key):
+                return m
+        return None
 
     # --- processing: the state machine -------------------------------------------------
     def poll(self) -> list:
@@ -468,8 +513,10 @@ class LearnerCore:
                     del self._obs[stamp]
                     self.dropped["before_start"] += 1
                     continue
-                if point == "wait":
-                    break  # a restarted learner waits for its episode-start snapshot
+                if point in ("wait", "lost"):
+                    # a restarted learner waits for its episode-start snapshot; a replay
+                    # of an episode I cannot return to is not followed (the team gives up)
+                    break
                 if self.last_tick is not None and f["tick"] != self.last_tick + 1:
                     break  # an earlier tick is still on its way
                 self.stage = Stage.OBSERVE

@@ -138,7 +138,8 @@ class Loopback:
                 elif kind == "delta":
                     self.learners[dest].on_delta(key, value)
                 elif kind == "restore":     # the world hands a restarted learner its snapshot
-                    self.learners[dest].restore(value.header, value.tables[0])
+                    self.learners[dest].restore(value.header, value.tables[0],
+                                                handed_back=True)
             learner = self.learners[item[0]]
             for msg in learner.poll():
                 routes[type(msg)](learner.robot_id, msg)
