@@ -523,6 +523,53 @@ def test_a_stall_longer_than_the_lease_rejoins_and_recovers_exactly(which, tmp_p
     assert log.count("rejoined the team with a new DDS participant") == 1
 
 
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("trials", [1, 2], ids=["K1", "batched"])
+def test_in_process_team_stopped_past_the_lease_resumes_exactly(trials, tmp_path, ros_env):
+    """experiment --in-process: every node is a thread of one process and of one DDS
+    participant, so a SIGSTOP stops the whole team together, and no member's lease expires
+    at a live peer (msg_docs/recovery.md, "Stalls"): stopped for 3 x a 5 s lease after its
+    first episode, the team simply resumes on SIGCONT (there is no rejoin: the in-process
+    launcher spins no StallWatch), and episodes.csv equals train's byte for byte."""
+    import re
+    import subprocess
+    import sys
+    base = ["--algorithm", "cooperative", "--trials", str(trials), "--episodes", "8",
+            "--max-iterations", "250"]
+    env = dict(ros_env, BOXPUSH_DDS_LEASE=str(SHORT_LEASE_S), BOXPUSH_PROGRESS="plain",
+               BOXPUSH_PROGRESS_INTERVAL="0", BOXPUSH_PROGRESS_DELAY="0")
+    proc = subprocess.Popen([sys.executable, "-m", "boxpush_ros", "experiment", *base,
+                             "--in-process", "--step-timeout", "1", "--out",
+                             str(tmp_path / "ros")], env=env, stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True)
+    lines, stopped = [], None
+    try:
+        for line in proc.stderr:
+            lines.append(line)
+            done = re.search(r" (\d+)/(\d+) episodes", line)
+            if stopped is None and done and int(done[1]) >= 1:
+                proc.send_signal(signal.SIGSTOP)
+                stopped = done[1], done[2]
+                time.sleep(3 * SHORT_LEASE_S)
+                proc.send_signal(signal.SIGCONT)
+        assert proc.wait(timeout=240) == 0, "".join(lines)[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)
+            proc.kill()
+            proc.wait()
+    assert stopped is not None and int(stopped[0]) < int(stopped[1]), \
+        "the run ended before the stop"
+    tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--quiet",
+                         "--out", str(tmp_path / "headless")], env=env, capture_output=True,
+                        text=True, timeout=240)
+    assert tr.returncode == 0, tr.stderr[-2000:]
+    assert (tmp_path / "ros" / "episodes.csv").read_bytes() == \
+        (tmp_path / "headless" / "episodes.csv").read_bytes()
+
+
 class Forger:
     """Another participant on the team's topics: for every real delta of robot 1 it sends
     well-formed deltas of robot 1 for the next steps (before the real ones), with wrong
