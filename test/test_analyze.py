@@ -258,7 +258,8 @@ def test_truncated_mcap_reads_complete_part_or_fails_in_one_line(bags, tmp_path,
     data = open(_mcap(path), "rb").read()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:int(len(data) * fraction)])
-    full = load_bag(path).table
+    whole = load_bag(path)
+    full = whole.table
     try:
         run = load_bag(cut)
     except BagError as e:
@@ -269,7 +270,7 @@ def test_truncated_mcap_reads_complete_part_or_fails_in_one_line(bags, tmp_path,
         for c in EPISODE_COLUMNS:     # the complete part, exactly
             assert np.array_equal(run.table[c], full[c][:n]), c
         for k, p in run.paths.items():
-            ref = load_bag(path).paths[k]
+            ref = whole.paths[k]
             assert np.array_equal(p, ref[:len(p)])
     out = tmp_path / "out"
     rc = analyze_main([str(cut), "--out", str(out), "--quiet"])

@@ -13,6 +13,17 @@ import pytest
 
 from boxpush_ros.cli.experiment import teams_at_once
 
+
+def assert_csv_equals_train(base, tmp_path, env):
+    """``train`` with the model arguments ``base`` writes tmp_path/headless/episodes.csv
+    byte for byte equal to tmp_path/ros/episodes.csv (an experiment's)."""
+    t = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--quiet",
+                        "--out", str(tmp_path / "headless")], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert t.returncode == 0, t.stderr[-2000:]
+    assert (tmp_path / "ros" / "episodes.csv").read_bytes() == \
+        (tmp_path / "headless" / "episodes.csv").read_bytes()
+
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 EPISODES = "2000"     # far more than the single team runs before the other team fails
 
@@ -45,12 +56,7 @@ def test_teams_side_by_side_write_trains_episodes_csv(tmp_path, ros_env):
     run = json.loads((tmp_path / "ros" / "run.json").read_text())
     assert run["teams_at_once"] == 3 and run["status"] == "ok"
     assert list(run["wall_time_per_algorithm_s"]) == ["cooperative", "single", "shared"]
-    t = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--quiet",
-                        "--out", str(tmp_path / "headless")], env=ros_env, capture_output=True,
-                       text=True, timeout=300)
-    assert t.returncode == 0, t.stderr[-2000:]
-    assert (tmp_path / "ros" / "episodes.csv").read_bytes() == \
-        (tmp_path / "headless" / "episodes.csv").read_bytes()
+    assert_csv_equals_train(base, tmp_path, ros_env)
 
 
 def test_a_failed_team_stops_the_others_and_keeps_what_completed(tmp_path, ros_env):

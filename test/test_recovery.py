@@ -23,9 +23,12 @@ from boxpush_ros.nodes.launch import Team, run_team_processes, team_commands
 from boxpush_ros.team.learner import LearnerCore, introduce, snapshot_gap
 from boxpush_ros.team.loopback import Loopback, Stalled
 from boxpush_ros.team.world_sim import WorldSim
+from test_parallel_teams import assert_csv_equals_train
 from test_ros_team import assert_matches_engine
 
 SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
+# a crash in episode 0 or 1 and its replay need no third training episode
+SHORTER = SHORT.with_overrides(dict(episodes=2))
 
 
 
@@ -172,7 +175,7 @@ def test_restarted_learner_that_first_gets_resent_records_rejoins(algorithm, at,
     equals the engine; without the rule (``LearnerCore._drop_superseded``) the first
     case stalls in every algorithm."""
     for seed in range(2):
-        team, learners = _restart_given_resent_records(SHORT, algorithm, at, lost, seed)
+        team, learners = _restart_given_resent_records(SHORTER, algorithm, at, lost, seed)
         victim = learners[team.victim]
         # the re-sent records were there: dropped, or taken and then rewound
         assert victim.dropped["before_start"] + victim.rewinds > 0
@@ -562,12 +565,7 @@ def test_in_process_team_stopped_past_the_lease_resumes_exactly(trials, tmp_path
             proc.wait()
     assert stopped is not None and int(stopped[0]) < int(stopped[1]), \
         "the run ended before the stop"
-    tr = subprocess.run([sys.executable, "-m", "boxpush_ros", "train", *base, "--quiet",
-                         "--out", str(tmp_path / "headless")], env=env, capture_output=True,
-                        text=True, timeout=240)
-    assert tr.returncode == 0, tr.stderr[-2000:]
-    assert (tmp_path / "ros" / "episodes.csv").read_bytes() == \
-        (tmp_path / "headless" / "episodes.csv").read_bytes()
+    assert_csv_equals_train(base, tmp_path, env)
 
 
 class Forger:

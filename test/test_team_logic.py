@@ -62,8 +62,12 @@ def test_duplicates_and_strays_are_dropped_and_counted():
         if kind == "step":
             return [(dest, kind, payload)]
         return []
-    learners = assert_equivalent(ModelParams().with_overrides(SHORT), "cooperative",
-                                 interleave=random.Random(5), tamper=tamper)
+    # one trial of two short episodes: every delivery is tripled, and thousands of deltas
+    # are enough to count each kind of drop
+    learners = assert_equivalent(ModelParams().with_overrides(dict(episodes=2,
+                                                                   max_iterations=200)),
+                                 "cooperative", trials=1, interleave=random.Random(5),
+                                 tamper=tamper)
     totals = sum((l.dropped for l in learners), start=__import__("collections").Counter())
     assert totals["duplicate"] > 0 and totals["foreign"] > 0 and totals["unknown_robot"] > 0
 
