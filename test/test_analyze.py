@@ -252,7 +252,8 @@ def test_bad_input_subprocess_no_traceback(bags, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("fraction", [0.3, 0.6, 0.9])
+@pytest.mark.parametrize("fraction", [pytest.param(0.3, marks=pytest.mark.slow), 0.6,
+                                      pytest.param(0.9, marks=pytest.mark.slow)])
 def test_truncated_mcap_reads_complete_part_or_fails_in_one_line(bags, tmp_path, capsys, fraction):
     path, world, _finals = bags["single"]
     data = open(_mcap(path), "rb").read()

@@ -108,7 +108,9 @@ READINGS = {"shared": {}, "cooperative": {}, "own_pair": {"coop_pool": "own_pair
 
 
 @pytest.mark.parametrize("reading", list(READINGS))
-@pytest.mark.parametrize("victim, at", [(2, 100), (0, 251), (1, 252), (None, 252), (None, 600)])
+@pytest.mark.parametrize("victim, at", [(2, 100), (1, 252)] + [
+    pytest.param(*case, marks=pytest.mark.slow)      # the full suite's part of the matrix
+    for case in ((0, 251), (None, 252), (None, 600))])
 def test_in_memory_crash_and_replay_equal_the_engine(reading, victim, at):
     """The recovery rules alone: any crash tick (mid-episode, at the boundary), any
     member, interleaved delivery; the run equals the engine's.  Under the readings whose
@@ -161,9 +163,12 @@ def _restart_given_resent_records(params, algorithm, at, lost, seed):
 
 
 @pytest.mark.parametrize("algorithm", ["shared", "cooperative", "separate"])
-@pytest.mark.parametrize("at, lost", [(_after_first_episode, True), (_after_first_episode, False),
-                                      (100, True), (2, True)],
-                         ids=["ep1-no-snapshot", "ep1-snapshot", "mid-ep0", "ep0-start"])
+@pytest.mark.parametrize("at, lost", [
+    pytest.param(_after_first_episode, True, id="ep1-no-snapshot"),   # the race of CI's failure
+    # the full suite's part of the matrix
+    pytest.param(_after_first_episode, False, id="ep1-snapshot", marks=pytest.mark.slow),
+    pytest.param(100, True, id="mid-ep0", marks=pytest.mark.slow),
+    pytest.param(2, True, id="ep0-start", marks=pytest.mark.slow)])
 def test_restarted_learner_that_first_gets_resent_records_rejoins(algorithm, at, lost):
     """The learner-restart race of CI (msg_docs/recovery.md): a respawned learner first
     receives records the waiting world re-sent before it saw the new learner's ready

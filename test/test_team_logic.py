@@ -27,7 +27,10 @@ def assert_equivalent(params, algorithm, trials=2, interleave=None, tamper=None)
     return learners
 
 
-@pytest.mark.parametrize("algorithm", ALGORITHMS)
+# interleaved delivery (below) is the harder case and runs in the fast suite for every
+# algorithm; in order, single there and the others in the full suite
+@pytest.mark.parametrize("algorithm", [a if a == "single" else pytest.param(a, marks=pytest.mark.slow)
+                                       for a in ALGORITHMS])
 def test_in_order_delivery_equals_engine(algorithm):
     learners = assert_equivalent(ModelParams().with_overrides(SHORT), algorithm)
     assert all(not l.dropped for l in learners)
