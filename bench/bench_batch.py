@@ -115,7 +115,7 @@ def main():
     echo_ratios = []
     record_costs = []       # (rate cost, CPU cost) per recorded/unrecorded pair
     key_costs = []          # (rate cost, CPU cost) per keyed/unkeyed pair
-    sizes = (a.trials * P.step_length(get_spec("cooperative").n_robots),
+    sizes = (a.trials * P.batched_step_row(get_spec("cooperative").n_robots, a.trials),
              a.trials * len(P.BATCH_COMMAND_FIELDS))
     for rep in range(a.repeat):
         order = algorithms[rep % len(algorithms):] + algorithms[:rep % len(algorithms)]

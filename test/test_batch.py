@@ -36,14 +36,92 @@ def test_batched_team_equals_the_engine_per_trial(algorithm):
 def test_batched_layout_header():
     step = P.step_layout(3)
     assert P.batched_layout(step, 1) == step            # K = 1: today's record
+    assert P.batched_step_layout(3, 1) == step and P.batched_step_row(3, 1) == P.step_length(3)
     assert P.batch_size(step) == 1 and P.batch_size(P.DELTA_LAYOUT) == 1
-    four = P.batched_layout(step, 4)
-    assert four[0] == (P.TRIALS_LABEL, 4, 4 * P.step_length(3)) and four[1:] == step
-    assert P.batch_size(four) == 4
+    four = P.batched_step_layout(3, 4)
+    # K > 1: each row is the single-trial record, then the robots' actions
+    assert four[0] == (P.TRIALS_LABEL, 4, 4 * (P.step_length(3) + 3))
+    assert four[1:] == step + [(P.ACTIONS_LABEL, 3, 1)]
+    assert P.batch_size(four) == 4 and P.record_length(four[1:]) == P.step_length(3) + 3
     world = BatchWorldSim(SHORT, "cooperative", 4)
-    assert world.layout == four and len(world.record()) == 4 * P.step_length(3)
+    assert world.layout == four and len(world.record()) == 4 * (P.step_length(3) + 3)
+    one = BatchWorldSim(SHORT, "shared", 1)             # K = 1 stays today's protocol
+    assert one.layout == step and len(one.record()) == P.step_length(3)
     with pytest.raises(P.MessageError):
         P.batch_rows([0.0] * 5, 2, 3, "x")
+
+
+def _columns_by_label(layout, label):
+    """(offset, size) of the dim ``label`` within a row, read from layout.dim alone as a
+    third-party reader would: dim[0] the trials, dim[1] the fields (size values), each
+    later dim size x stride values."""
+    assert layout[0][0] == P.TRIALS_LABEL
+    offset = layout[1][1]
+    for name, size, stride in layout[2:]:
+        if name == label:
+            return offset, size
+        offset += size * stride
+    raise AssertionError(f"no {label} dim")
+
+
+@pytest.mark.parametrize("algorithm", ["shared", "cooperative", "separate"])
+def test_batched_record_names_and_carries_the_actions_the_learners_sent(algorithm):
+    """Each row of a K > 1 step record carries, in the dim labelled "actions", every
+    robot's action in the move that led to it: the action its batched command sent for
+    the row's previous tick, NO_ACTION where it did not act (another's turn, an episode's
+    first record, a finished row)."""
+    k, n = 3, 3
+    records, sent = [], {}
+
+    class Watch(BatchLoopback):
+        def publish_record(self, data):
+            records.append(np.array(data).reshape(k, -1))
+            super().publish_record(data)
+
+        def on_command(self, robot, rows):
+            for j, row in enumerate(rows):
+                if row[3] != P.NO_ACTION:
+                    sent[(j, P.stamp_ns(row[0], row[1]), robot)] = int(row[3])
+            super().on_command(robot, rows)
+    team = Watch(SHORT, algorithm, k)
+    team.run()
+    at, size = _columns_by_label(team.world.layout, P.ACTIONS_LABEL)
+    assert size == n and records[0].shape[1] == at + n
+    f = {name: i for i, name in enumerate(P.STEP_FIELDS)}
+    previous, checked, acted = {}, 0, 0
+    for rec in records:
+        for j, row in enumerate(rec):
+            stamp = P.stamp_ns(row[f["stamp_sec"]], row[f["stamp_nanosec"]])
+            before = previous.get(j)
+            for r in range(n):
+                want = P.NO_ACTION
+                if before is not None and row[f["step"]] > 0 and not row[f["done"]]:
+                    want = sent.get((j, before, r), P.NO_ACTION)
+                assert row[at + r] == want, (j, int(row[f["tick"]]), r)
+                checked += 1
+                acted += want != P.NO_ACTION
+            previous[j] = stamp
+    assert acted == len(sent) > 0 and checked > acted
+
+
+def test_batched_shared_replica_takes_no_peer_deltas_and_equals_the_engine():
+    """K > 1 shared: each learner applies every robot's transition from the step records
+    (the robots' states from their ranges, their actions, the reward), so it reads no
+    peer's delta and waits for nobody; every trial still equals train's.  K = 1 keeps
+    today's protocol: the peers' deltas."""
+    delivered = {1: 0, 3: 0}
+
+    def count(k):
+        def tamper(dest, kind, src, data):
+            delivered[k] += kind == "delta"
+        return tamper
+    for k in (3, 1):
+        world, learners, _ = assert_batched_equals_engine(SHORT, "shared", k, tamper=count(k),
+                                                          interleave=random.Random(k))
+        assert [l.peers for l in learners] == ([[], [], []] if k > 1
+                                               else [[1, 2], [0, 2], [0, 1]])
+        assert not any(l.dropped for l in learners)
+    assert delivered[3] == 0 and delivered[1] > 0
 
 
 def test_finished_worlds_stay_as_idle_rows():
@@ -71,9 +149,26 @@ def test_finished_worlds_stay_as_idle_rows():
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm", ["cooperative", "shared"])
 def test_batched_team_over_dds_equals_the_engine(algorithm):
-    """K = 3 trials per tick through real DDS (one process), every episode as train's."""
+    """K = 3 trials per tick through real DDS (one process), every episode as train's.
+    The graph while it runs: a cooperative learner reads its peers' q_delta topics, a
+    K > 1 shared one none (it takes the transitions from the step records)."""
+    from rclpy.node import Node
+
     from boxpush_ros.nodes.launch import run_team_in_process
-    run = run_team_in_process(SHORT, algorithm, trials=3, timeout=180, batch=True)
+    readers = {i: set() for i in range(3)}
+
+    def watch(context):
+        node = Node("graph_watch", context=context)
+
+        def look():
+            for i in range(3):
+                readers[i].add(node.count_subscribers(P.robot_topic(i, "q_delta")))
+        node.create_timer(0.05, look)
+        return node
+    run = run_team_in_process(SHORT, algorithm, trials=3, timeout=180, batch=True,
+                              extra_nodes=[watch])
+    most = {i: max(seen) for i, seen in readers.items()}   # seen while the team ran
+    assert most == {i: 0 if algorithm == "shared" else 2 for i in range(3)}, readers
     ref = run_comparison(SHORT, [algorithm], 3, 0)
     got = sorted(run.episodes, key=lambda e: (e["trial"], e["episode"]))
     assert np.array_equal(np.array([e["iterations"] for e in got]).reshape(3, -1),
@@ -273,30 +368,40 @@ def test_batched_team_equals_the_engine_at_every_reading(algorithm, levels):
     assert_batched_equals_engine(params, algorithm, 3, interleave=random.Random(5))
 
 
-@pytest.mark.parametrize("algorithm", ["cooperative", "shared"])
-def test_batched_learners_drop_duplicates_and_strays(algorithm):
+@pytest.mark.parametrize("algorithm, k", [("cooperative", 3), ("shared", 1), ("shared", 3)])
+def test_batched_learners_drop_duplicates_and_strays(algorithm, k):
     """Every message delivered twice, a peer's delta also on the wrong topic, and one
-    with a stranger's identity: dropped and counted, and every trial is still train's."""
+    with a stranger's identity: dropped and counted, and every trial is still train's.
+    A K > 1 shared replica (no deltas) gets each step record also with an action out of
+    range: malformed."""
+    actions = P.batched_step_row(3, k) - 3
+
     def tamper(dest, kind, src, data):
         extra = [(dest, kind, src, data)]                   # a duplicate
+        if kind == "step" and k > 1:
+            bad = np.array(data, dtype=np.float64).reshape(k, -1)
+            bad[:, actions + 1] = 6.0
+            extra.append((dest, kind, src, bad.ravel()))
         if kind == "delta":
             wrong = (src + 1) % 3
             if wrong != dest:
                 extra.append((dest, kind, wrong, data))     # on another robot's topic
-            stranger = np.array(data, dtype=np.float64).reshape(3, -1)
+            stranger = np.array(data, dtype=np.float64).reshape(k, -1)
             stranger[:, P.DELTA_FIELDS.index("sender")] += 1.0
             extra.append((dest, kind, src, stranger.ravel()))
         return extra
 
     _world, learners, _ref = assert_batched_equals_engine(
-        SHORT, algorithm, 3, interleave=random.Random(2), tamper=tamper)
+        SHORT, algorithm, k, interleave=random.Random(2), tamper=tamper)
     total = {}
     for l in learners:
         for reason, n in l.dropped.items():
             total[reason] = total.get(reason, 0) + n
-    assert total.get("duplicate", 0) > 0 and total.get("foreign", 0) > 0
-    assert total.get("stale", 0) + total.get("duplicate", 0) > 0
-    assert set(total) <= {"duplicate", "stale", "foreign"}
+    assert total.get("duplicate", 0) > 0
+    if algorithm == "shared" and k > 1:
+        assert total.get("malformed", 0) > 0 and set(total) <= {"duplicate", "malformed"}
+    else:
+        assert total.get("foreign", 0) > 0 and set(total) <= {"duplicate", "stale", "foreign"}
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)

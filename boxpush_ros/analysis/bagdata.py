@@ -397,7 +397,7 @@ class _StepGather:
 
     def _first(self, blob: bytes) -> None:
         lay = float64_array_layout(blob)
-        self.k = _trials_per_record(blob)
+        self.k = trials_per_record(blob)
         if lay is None or lay[2] % self.k or lay[2] == _LEGACY_STEP_LEN \
                 or lay[2] not in _step_widths(self.k):
             self.ok = False
@@ -511,10 +511,13 @@ def _scene_from_params(params, table, paths, obstacles) -> None:
 
 def _step_widths(k: int = 1):
     """The step record lengths, most likely first: 3, 1, 2 robots' ranges (K rows of
-    them in a trial-batched record), then the two older layouts (17 values: no ranges;
+    them in a trial-batched record, each with the robots' actions after the ranges),
+    then the older layouts (batched rows without the actions; 17 values: no ranges;
     13: no pose either)."""
-    return (*(k * P.step_length(n) for n in (3, 1, 2)),
-            *((len(P.STEP_FIELDS), _LEGACY_STEP_LEN) if k == 1 else ()))
+    if k > 1:
+        return (*(k * P.batched_step_row(n, k) for n in (3, 1, 2)),
+                *(k * P.step_length(n) for n in (3, 1, 2)))
+    return (*(P.step_length(n) for n in (3, 1, 2)), len(P.STEP_FIELDS), _LEGACY_STEP_LEN)
 
 
 def _best_width(blobs, groups, k: int = 1):
@@ -527,7 +530,7 @@ def _best_width(blobs, groups, k: int = 1):
     return best
 
 
-def _trials_per_record(blob: bytes) -> int:
+def trials_per_record(blob: bytes) -> int:
     """K of a step record: its layout's "trials" dim (team.protocol.batch_size), else 1."""
     try:
         dims = deserialize(FLOAT64_ARRAY, blob).layout.dim
@@ -543,7 +546,7 @@ def _decode_steps(blobs, times, warnings, path) -> Optional[StepRecords]:
     if not blobs:
         return None
     n_full = len(P.STEP_FIELDS)
-    k = _trials_per_record(blobs[0])
+    k = trials_per_record(blobs[0])
     width, keep, m = _best_width(blobs, _decode_groups(blobs), k)
     legacy = width == _LEGACY_STEP_LEN and bool(keep.any())
     if legacy:

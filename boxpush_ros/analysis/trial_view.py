@@ -36,7 +36,7 @@ from ..core.world import generate_obstacles
 from ..team import cdr
 from ..team import protocol as P
 from ..team.tool_topics import ToolEncoders
-from .bagdata import params_from_custom
+from .bagdata import params_from_custom, trials_per_record
 
 __all__ = ["TrialView", "open_trial_view", "TrialViewError"]
 
@@ -60,6 +60,7 @@ class TrialView:
     obstacles: np.ndarray    # (n, 2) the trial's obstacle centres (its layout seed)
     topic_types: dict        # every topic the view has -> its type (the scene included)
     custom: dict             # the bag's custom_data (params, algorithm, base_seed, ...)
+    row_width: int = 0       # values per row of its step records (the actions: K > 1)
 
     def messages(self) -> Iterator[Tuple[str, int, bytes]]:
         """(topic, log time ns, serialized bytes) of the trial, in log-time order
@@ -79,21 +80,21 @@ class TrialView:
         """The trial's step rows, one per tick of its world, then its done row.  Row k
         of every record is world k: the row is found by the trial field of the first
         record (a done row names the trial after the last, as a single-trial world's)."""
-        width = P.step_length(self.n_robots)
+        width, single = self.row_width, P.step_length(self.n_robots)
         k = self.trials.index(self.trial)
         out, last_tick = [], None
         for msg in reader.messages(topics=[P.STEP_TOPIC]):
             values = cdr.float64_array_view(msg.data)
             if values is None or values.size != width * len(self.trials):
                 continue
-            row = values.reshape(-1, width)[k]
+            row = values.reshape(-1, width)[k, :single]     # less the actions
             tick, done = int(row[_FIELD["tick"]]), row[_FIELD["done"]] == 1.0
             if tick != last_tick or done:
                 out.append(row.copy())
                 last_tick = tick
             if done:
                 break
-        return np.array(out).reshape(-1, width)
+        return np.array(out).reshape(-1, single)
 
     def _ticks(self, rows, times) -> Iterator[Tuple[str, int, bytes]]:
         step = cdr.Float64ArrayEncoder(P.step_layout(self.n_robots), rows.shape[1])
@@ -143,10 +144,13 @@ def open_trial_view(path: str, trial: int) -> TrialView:
         n_robots = get_spec(algorithm).n_robots
         first = next(iter(reader.messages(topics=[P.STEP_TOPIC])), None)
         values = None if first is None else cdr.float64_array_view(first.data)
-        width = P.step_length(n_robots)
-        if values is None or values.size % width or values.size == width:
+        k = trials_per_record(first.data) if values is not None else 1
+        width = values.size // k if values is not None else 0
+        if k == 1 or values.size % k or width not in (P.step_length(n_robots),
+                                                     P.batched_step_row(n_robots, k)):
             raise TrialViewError(f"{path}: its step records are not trial-batched "
-                                 f"(rows of {width} values); open the bag itself")
+                                 f"(rows of {P.step_length(n_robots)} values); open the "
+                                 "bag itself")
         trials = [int(t) for t in values.reshape(-1, width)[:, _FIELD["trial"]]]
         if trial not in trials:
             raise TrialViewError(f"{path}: no trial {trial} (it holds trials "
@@ -164,4 +168,4 @@ def open_trial_view(path: str, trial: int) -> TrialView:
         types[P.robot_topic(i, "scan")] = "sensor_msgs/msg/LaserScan"
         types[P.robot_topic(i, "q_table")] = FLOAT_ARRAY
     return TrialView(path, trial, trials, algorithm, params, n_robots, obstacles, types,
-                     dict(custom))
+                     dict(custom), width)

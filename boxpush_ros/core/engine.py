@@ -225,10 +225,10 @@ def run_episode(team, learning, model, epsilon, learn, path, record_path):
             if joint_coop:  # a simultaneous move: Eq. 4 reads the values from before it
                 for i in range(n_robots):
                     neighbor_values(i, s[i], actions[i], team, learning, values[i], have[i], c)
-            for i in range(n_robots):  # robot order: matters when robots share a table
-                if acting[i]:
-                    qlearning.td_learn(q, tables[i], s[i], actions[i], reward, s2[i],
-                                       terminal, c.alpha, c.gamma)
+            # robot order: matters when robots share a table
+            qlearning.joint_td_learn(q, tables, s[:n_robots], actions[:n_robots],
+                                     acting[:n_robots], reward, s2[:n_robots], terminal,
+                                     c.alpha, c.gamma)
             if joint_coop:
                 for i in range(n_robots):
                     qlearning.pooled_update(q, tables[i], s[i], actions[i],

@@ -80,6 +80,20 @@ def td_learn(q, t, s, a, reward, s2, terminal, alpha, gamma):
 
 
 @njit
+def joint_td_learn(q, tables, states, actions, acting, reward, next_states, terminal, alpha,
+                   gamma):
+    """One move's TD steps: each acting robot i's transition (``states[i]``,
+    ``actions[i]``, the team ``reward``, ``next_states[i]``) on its table ``tables[i]``,
+    in robot order.  Robots that share a table (``shared``) update it in turn, each
+    target reading the table as the lower-numbered robots left it: the order the engine
+    and every replica of a shared table follow (msg_docs/step_protocol.md section 4)."""
+    for i in range(states.shape[0]):
+        if acting[i]:
+            td_learn(q, tables[i], states[i], actions[i], reward, next_states[i], terminal,
+                     alpha, gamma)
+
+
+@njit
 def cooperative_update(q_own, neighbor_sum, n_neighbors, omega, normalize):
     """Eq. 4: omega Q_i(s_i, a_i) + (1 - omega) * (mean, or sum, of Q_j(s_j, a_j)).
 

@@ -542,9 +542,9 @@ class BatchLearnerNode(Node):
         spec = self.core.spec
         self.finished = Future()
         self.ready_sent = False
-        shared = spec.table_of_robot.count(0) > 1
-        self.peers = [j for j in range(spec.n_robots) if j != me] \
-            if (shared or spec.cooperative) else []
+        # the peers whose deltas it reads (none for a K > 1 shared replica: it takes
+        # every robot's transition from the step records, BatchLearnerCore.peers)
+        self.peers = self.core.peers
         self.cmd_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, CMD_LEAF),
                                              qos.STEP_QOS)
         self.delta_pub = self.create_publisher(Float64MultiArray, P.robot_topic(me, "q_delta"),
@@ -603,8 +603,8 @@ class BatchLearnerNode(Node):
             len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS, data_offset=len(P.SNAPSHOT_HEADER))
         # the world's batched step records, read without a layout walk (cdr view)
         self.step_reader = integrity.array_codec(
-            key, P.STEP_TOPIC, P.batched_layout(P.step_layout(spec.n_robots), cfg.trials),
-            cfg.trials * P.step_length(spec.n_robots))
+            key, P.STEP_TOPIC, P.batched_step_layout(spec.n_robots, cfg.trials),
+            cfg.trials * self.core.row_length)
         self.check_step = self.step_reader.check if key else integrity.array_check(None, "")
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.last_step_time = time.monotonic()
@@ -759,8 +759,9 @@ class BatchLearnerNode(Node):
                 self.journal.wait()
                 self._send(self.cmd_pub, self.cmd_encoder.encode(out.rows))   # (K, 4) array
             elif isinstance(out, BatchDelta):
-                # only to readers: a robot without peers (single, separate) has none
-                # unless a world records them (record_deltas) or a tool listens
+                # only to readers: a robot without peers (single, separate, a K > 1
+                # shared replica) has none unless a world records them (record_deltas)
+                # or a tool listens
                 if self.peers or self.delta_pub.get_subscription_count():
                     self._send(self.delta_pub, self.delta_encoder.encode(out.rows))
             elif isinstance(out, Snapshot):   # raw: rclpy's data setter checks each value

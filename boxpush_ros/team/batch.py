@@ -118,8 +118,8 @@ class BatchWorldSim:
         self.first_trial = first_trial
         self.tick = 0
         self.tick_ns = int(tick_ns)
-        self.row_length = P.step_length(n)
-        self.layout = P.batched_layout(P.step_layout(n), trials)
+        self.row_length = P.batched_step_row(n, trials)
+        self.layout = P.batched_step_layout(n, trials)
         n_eps = schedule.n_episodes(params)
         self.wc = K.WorldConfig(
             n, self.turn_taking, int(tick_ns), n_eps,
@@ -128,7 +128,7 @@ class BatchWorldSim:
             np.asarray(params.contacts(algorithm), dtype=np.float64).reshape(n, 2),
             world.action_effects(params),
             np.array([params.start_x, params.start_y, np.radians(params.start_phi_deg)],
-                     dtype=np.float64))
+                     dtype=np.float64), trials > 1)
         self.seeds = [trial_seeds(base_seed, first_trial + k) for k in range(trials)]
         obstacles = np.zeros((trials, params.n_obstacles, 2))
         for k, (layout_seed, _) in enumerate(self.seeds):
@@ -137,7 +137,8 @@ class BatchWorldSim:
         self.w = K.Worlds(np.zeros((trials, K.N_WORLD_INTS), dtype=np.int64),
                           np.zeros((trials, K.N_WORLD_FLOATS)), obstacles,
                           np.zeros((trials, n), dtype=np.int64),
-                          np.zeros((trials, n), dtype=np.bool_), np.zeros(trials, dtype=np.bool_))
+                          np.zeros((trials, n), dtype=np.bool_), np.zeros(trials, dtype=np.bool_),
+                          np.full((trials, n), P.NO_ACTION, dtype=np.int64))
         self.w.ints[:, K.W_TRIAL] = first_trial + np.arange(trials)
         self._wc_t, self._c_t, self._w_t = tuple(self.wc), tuple(self.c), tuple(self.w)
         for k in range(trials):
@@ -390,6 +391,14 @@ class DropCounts:
         self.counts[0, K.DROP_REASONS.index(reason)] += n
 
 
+def relays(spec, trials: int) -> bool:
+    """Whether a batched learner of ``spec`` takes every robot's transition from the step
+    records instead of its peers' deltas: shared (robots of one table) with K > 1, whose
+    records carry the robots' actions (protocol.batched_step_layout).  K = 1 is today's
+    protocol: the peers' deltas (msg_docs/step_protocol.md section 4)."""
+    return spec.table_of_robot.count(0) > 1 and trials > 1
+
+
 class BatchLearnerCore:
     """One robot's K trials (see the module docstring): the rows are arrays, and the
     per-tick work is a few compiled calls (team/batch_kernel.py) for all K rows."""
@@ -417,10 +426,15 @@ class BatchLearnerCore:
             float(self.identity), neighbor_matrix(contacts, params.neighbor_range)[robot_id],
             np.array([qlearning.epsilon_for_episode(params, e) for e in range(n_eps)]),
             np.array([schedule.learns_in_episode(params, e) for e in range(n_eps)],
-                     dtype=np.bool_), n_eps)
+                     dtype=np.bool_), n_eps, relays(spec, trials))
         self.rows = K.new_rows(trials, n, self.cfg.own_pair, (state.N_STATES, N_ACTIONS))
         self.peer_identity = np.full(n, np.nan)
-        self.row_length = P.step_length(n)
+        self.row_length = P.batched_step_row(n, trials)
+        # the robots whose deltas this learner reads: a cooperative's neighbours, a K = 1
+        # shared replica's peers; none for single, separate and a K > 1 shared replica,
+        # which takes every robot's transition from the step records (relay)
+        self.peers = [j for j in range(n) if j != robot_id] \
+            if spec.cooperative or (self.cfg.shared and not self.cfg.relay) else []
         self._key_trial = np.full(trials, -1.0)   # the trial each row's next_keys is for
         self.from_file = set()       # rows restored from a checkpoint, nothing observed yet
         self._records = deque()      # (rows, present) of batched step records to process
@@ -684,8 +698,8 @@ class BatchLoopback:
                     self.on_command(dest, msg.rows)
                 elif isinstance(msg, BatchDelta):
                     flat = np.ravel(msg.rows)
-                    for j in range(len(self.learners)):
-                        if j != dest:
+                    for j, learner in enumerate(self.learners):
+                        if dest in learner.peers:       # its subscribers
                             self.queue.append((j, "delta", dest, flat))
                 elif isinstance(msg, Snapshot):
                     self.on_snapshot(dest, msg)

@@ -50,6 +50,7 @@ D_REWARD, D_TERMINAL, D_VALUE, D_SENDER = (_D[f] for f in ("reward", "terminal",
 N_DELTA = len(P.DELTA_FIELDS)
 ALL_ROBOTS, NO_ACTION = P.ALL_ROBOTS, P.NO_ACTION
 N_RANGES = state.N_SECTORS
+N_ACTIONS = world.N_ACTIONS
 STAMP_NS = 1_000_000_000
 
 # --- stages (LearnerCore's Stage) ----------------------------------------------------
@@ -92,6 +93,7 @@ class Config(NamedTuple):
     eps: np.ndarray          # (n_episodes,) the episode's exploration rate
     learn: np.ndarray        # (n_episodes,) bool: the tables learn in the episode
     n_episodes: int
+    relay: bool              # shared, K > 1: every robot's transition from the records
 
 
 class Rows(NamedTuple):
@@ -121,6 +123,8 @@ class Rows(NamedTuple):
     has_delta: np.ndarray    # (K,) bool
     snapshot: np.ndarray     # (K,) bool: the row's episode ended in this record
     row_done: np.ndarray     # (K,) bool: the row has finished the record in progress
+    seen: np.ndarray         # (K, n) int64: relay, every robot's state at the last record
+    seen_prev: np.ndarray    # (K, n) int64: ... at the record before it
 
 
 def new_rows(k: int, n_robots: int, own_pair: bool, n_tables_shape) -> Rows:
@@ -142,7 +146,8 @@ def new_rows(k: int, n_robots: int, own_pair: bool, n_tables_shape) -> Rows:
         np.zeros((k, 2, n_robots)), np.zeros((k, 2, n_robots), dtype=np.bool_),
         np.zeros((k, len(DROP_REASONS)), dtype=np.int64),
         np.zeros((k, len(P.BATCH_COMMAND_FIELDS))), np.full((k, N_DELTA), np.nan),
-        np.zeros(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_), np.ones(k, dtype=np.bool_))
+        np.zeros(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_), np.ones(k, dtype=np.bool_),
+        np.zeros((k, n_robots), dtype=np.int64), np.zeros((k, n_robots), dtype=np.int64))
 
 
 # --- small helpers --------------------------------------------------------------------
@@ -254,6 +259,11 @@ def _accept_steps(cfg, rows, rec, present):
         for b in range(N_RANGES):
             if not rec[k, first + b] >= 0.0:        # NaN fails too
                 ok = False
+        if cfg.relay:       # the robots' actions after the ranges: NO_ACTION or an action
+            for r in range(cfg.n_robots):
+                a = rec[k, N_STEP + cfg.n_robots * N_RANGES + r]
+                if not (_is_int(a) and NO_ACTION <= a < N_ACTIONS):
+                    ok = False
         if not ok or not _is_int(rec[k, S_SEC]) or not _is_int(rec[k, S_NSEC]):
             rows.dropped[k, MALFORMED] += 1
             continue
@@ -548,9 +558,17 @@ def _observe(cfg, c, rows, k, rec, stamp):
         _save_start(cfg, rows, k, stamp, np.int64(rec[k, S_TICK]))
     theta = state.theta_bits(rec[k, S_X], rec[k, S_Y], rec[k, S_QZ], rec[k, S_QW],
                              c.goal_x, c.goal_y)
-    first = N_STEP + cfg.robot * N_RANGES
-    ints[k, S_NOW] = state.encode_state(theta,
-                                        state.sector_code_of(rec[k, first:first + N_RANGES]))
+    if cfg.relay:       # every robot's state, by the rule of my own (the next transition's)
+        for r in range(cfg.n_robots):
+            first = N_STEP + r * N_RANGES
+            rows.seen_prev[k, r] = rows.seen[k, r]
+            rows.seen[k, r] = state.encode_state(
+                theta, state.sector_code_of(rec[k, first:first + N_RANGES]))
+        ints[k, S_NOW] = rows.seen[k, cfg.robot]
+    else:
+        first = N_STEP + cfg.robot * N_RANGES
+        ints[k, S_NOW] = state.encode_state(
+            theta, state.sector_code_of(rec[k, first:first + N_RANGES]))
     if not ints[k, PEND_HAS] or not _learning(cfg, episode):
         ints[k, PEND_HAS] = 0
         return DECIDE
@@ -656,10 +674,46 @@ def _pool_own_pair(cfg, rows, k, step, s, a, values, have):
 @njit(inline="always")
 def _share(cfg, c, rows, k, rec):
     """Shared: publish my transition; the replica takes every robot's transition of the
-    step, in robot order, before the next action (or the episode's snapshot)."""
+    step, in robot order, before the next action (or the episode's snapshot).  Relay
+    (K > 1): the record holds them all (the robots' states of this record and the one
+    before, their actions, the reward), so the replica applies the step here and
+    waits for nobody; my delta goes only to readers that want it."""
+    step = rows.ints[k, PEND_STEP]
     _send_delta(cfg, c, rows, k, rec, np.nan)
+    if cfg.relay:
+        _apply_step(cfg, c, rows, k, rows.seen_prev[k], _record_actions(cfg, rec, k),
+                    rows.seen[k], rec[k, S_REWARD], _terminal(c, rec, k))
+        _applied(rows.ints, k, rows.ints[k, TRIAL], rows.ints[k, EPISODE], step)
+        return DECIDE
     _file(rows, cfg, k, cfg.robot, rows.delta[k])
     return SYNC if rec[k, S_OVER] != 0 else DECIDE
+
+
+@njit(inline="always")
+def _record_actions(cfg, rec, k):
+    """Row k's actions column (relay): each robot's action in the move to this record."""
+    first = N_STEP + cfg.n_robots * N_RANGES
+    return rec[k, first:first + cfg.n_robots]
+
+
+@njit(inline="always")
+def _apply_step(cfg, c, rows, k, states, actions, next_states, reward, terminal):
+    """One step of every robot on row k's replica, in robot order (qlearning.joint_td_learn,
+    the engine's rule); ``actions`` NO_ACTION where a robot did not act."""
+    n = cfg.n_robots
+    a = np.empty(n, dtype=np.int64)
+    acting = np.empty(n, dtype=np.bool_)
+    for r in range(n):
+        acting[r] = actions[r] != NO_ACTION
+        a[r] = np.int64(actions[r]) if acting[r] else 0
+    qlearning.joint_td_learn(rows.q[k], np.zeros(n, dtype=np.int64), states, a, acting,
+                             reward, next_states, terminal, c.alpha, c.gamma)
+
+
+@njit(inline="always")
+def _applied(ints, k, trial, episode, step):
+    ints[k, APP_HAS], ints[k, APP_TRIAL], ints[k, APP_EPISODE], ints[k, APP_STEP] = \
+        1, trial, episode, step
 
 
 @njit(inline="always")
@@ -669,18 +723,21 @@ def _apply_shared(cfg, c, rows, k, trial, episode, step):
     if ints[k, APP_HAS] and ints[k, APP_TRIAL] == trial and ints[k, APP_EPISODE] == episode \
             and ints[k, APP_STEP] == step:
         return True
-    for r in range(cfg.n_robots):
+    n = cfg.n_robots
+    for r in range(n):
         if _find(rows, k, r, trial, episode, step) < 0:
             return False
-    for r in range(cfg.n_robots):
+    states, actions, nexts = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n, dtype=np.int64)
+    reward, terminal = 0.0, False
+    for r in range(n):
         slot = _find(rows, k, r, trial, episode, step)
         e = rows.ring[k, r, slot]
-        qlearning.td_learn(rows.q[k], 0, np.int64(e[D_STATE]), np.int64(e[D_ACTION]),
-                           e[D_REWARD], np.int64(e[D_NEXT]), e[D_TERMINAL] != 0, c.alpha,
-                           c.gamma)
+        states[r], actions[r], nexts[r] = np.int64(e[D_STATE]), e[D_ACTION], np.int64(e[D_NEXT])
+        if r == 0:      # the joint move's: every robot's delta carries the same
+            reward, terminal = e[D_REWARD], e[D_TERMINAL] != 0
         _free(rows, k, r, slot)
-    ints[k, APP_HAS], ints[k, APP_TRIAL], ints[k, APP_EPISODE], ints[k, APP_STEP] = \
-        1, trial, episode, step
+    _apply_step(cfg, c, rows, k, states, actions, nexts, reward, terminal)
+    _applied(ints, k, trial, episode, step)
     return True
 
 
@@ -782,6 +839,7 @@ class WorldConfig(NamedTuple):
     contacts: np.ndarray     # (n_robots, 2)
     effects: np.ndarray      # (6, 3)
     start: np.ndarray        # (3,) start x, y, phi
+    actions: bool            # K > 1: the records carry the robots' actions (moved)
 
 
 class Worlds(NamedTuple):
@@ -791,6 +849,8 @@ class Worlds(NamedTuple):
     actions: np.ndarray      # (K, n_robots) int64: submitted actions of the tick
     submitted: np.ndarray    # (K, n_robots) bool
     ended: np.ndarray        # (K,) bool: the row's episode ended in the last tick
+    moved: np.ndarray        # (K, n_robots) int64: each robot's action in the move to the
+    #                          row's current record, NO_ACTION where it did not act
 
 
 @njit(inline="always")
@@ -811,6 +871,7 @@ def _start_episode(wc, w, k):
     w.ints[k, W_STEP], w.ints[k, W_COLL] = 0, 0
     w.ints[k, W_COLLIDED], w.ints[k, W_REACHED], w.ints[k, W_OVER] = 0, 0, 0
     w.submitted[k] = False
+    w.moved[k] = NO_ACTION
 
 
 @njit
@@ -843,6 +904,8 @@ def _world_record(wc, c, w, out):
             px, py = state.contact_point(x, y, phi, wc.contacts[i, 0], wc.contacts[i, 1])
             state.sector_ranges(px, py, phi, w.obstacles[k], c.obstacle_radius,
                                 c.sensing_radius, o[N_STEP + i * N_RANGES:N_STEP + (i + 1) * N_RANGES])
+            if wc.actions:
+                o[N_STEP + n * N_RANGES + i] = w.moved[k, i]
 
 
 @njit
@@ -909,6 +972,7 @@ def _world_tick(wc, c, w):
             else:
                 ints[k, W_TRIAL] += 1
                 ints[k, W_DONE], ints[k, W_OVER] = 1, 0
+                w.moved[k] = NO_ACTION
             ints[k, W_TICK] += 1
             ints[k, W_START_TICK] = ints[k, W_TICK]
             continue
@@ -916,6 +980,8 @@ def _world_tick(wc, c, w):
             acting[r] = _acting(wc, w, k, r)
             if acting[r] and not w.submitted[k, r]:
                 return k
+        for r in range(n):
+            w.moved[k, r] = w.actions[k, r] if acting[r] else NO_ACTION
         tx, ty, rot = world.combined_effect(w.actions[k], acting, wc.effects, c.combine_mean)
         x, y, phi, reward, collided, reached = world.step_world(
             fl[k, W_X], fl[k, W_Y], fl[k, W_PHI], tx, ty, rot, w.obstacles[k], c)

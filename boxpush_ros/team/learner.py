@@ -708,11 +708,13 @@ class LearnerCore:
         slot = self._deltas.get((trial, episode, step), {})
         if len(slot) < self.spec.n_robots:
             return False
-        for r in range(self.spec.n_robots):
-            d = slot[r]
-            qlearning.td_learn(m.tables, 0, int(d["state"]), int(d["action"]), d["reward"],
-                               int(d["next_state"]), bool(d["terminal"]), self.c.alpha,
-                               self.c.gamma)
+        n = self.spec.n_robots
+        column = lambda name: np.array([slot[r][name] for r in range(n)], dtype=np.int64)
+        # the joint reward and terminal flag: every robot's delta carries the same
+        qlearning.joint_td_learn(m.tables, np.zeros(n, dtype=np.int64), column("state"),
+                                 column("action"), np.ones(n, dtype=np.bool_),
+                                 slot[0]["reward"], column("next_state"),
+                                 bool(slot[0]["terminal"]), self.c.alpha, self.c.gamma)
         m.applied = (trial, episode, step)
         del self._deltas[(trial, episode, step)]
         return True

@@ -67,6 +67,11 @@ STEP_FIELDS = ("stamp_sec", "stamp_nanosec", "tick", "trial", "episode", "step",
                "acting_robot", "reward", "collided", "reached_goal", "episode_over", "done",
                "x", "y", "qz", "qw")
 RANGES_LABEL = "sector_ranges"  # layout.dim[1] of a step record: n_robots x N_SECTORS
+# The last dim of a trial-batched step record's rows (K > 1): each robot's action in the
+# move that led to the row's record, NO_ACTION where it did not act (or the row is idle,
+# or at an episode's first record).  A batched shared replica takes every robot's
+# transition from the records alone (step_protocol.md section 11).
+ACTIONS_LABEL = "actions"
 DELTA_FIELDS = ("stamp_sec", "stamp_nanosec", "trial", "episode", "step", "robot", "state",
                 "action", "next_state", "reward", "terminal", "value", "sender")
 # A learner's progress (latched, msg_docs/recovery.md): its identity, the episode whose
@@ -128,10 +133,12 @@ def step_length(n_robots: int) -> int:
     return len(STEP_FIELDS) + n_robots * N_SECTORS
 
 
-def step_layout(n_robots: int) -> list:
-    """layout.dim of a step record, (label, size, stride): the fields, then the ranges."""
+def step_layout(n_robots: int, actions: bool = False) -> list:
+    """layout.dim of a step record, (label, size, stride): the fields, then the ranges
+    (and with ``actions`` the robots' actions: a trial-batched row's)."""
     n_fields = len(STEP_FIELDS)
-    return [(",".join(STEP_FIELDS), n_fields, n_fields), (RANGES_LABEL, n_robots, N_SECTORS)]
+    dims = [(",".join(STEP_FIELDS), n_fields, n_fields), (RANGES_LABEL, n_robots, N_SECTORS)]
+    return dims + [(ACTIONS_LABEL, n_robots, 1)] if actions else dims
 
 
 # layout.dim of a Q-delta record
@@ -157,6 +164,17 @@ def batched_layout(layout, k: int) -> list:
     if k == 1:
         return list(layout)
     return [(TRIALS_LABEL, k, k * record_length(layout)), *layout]
+
+
+def batched_step_layout(n_robots: int, k: int) -> list:
+    """layout.dim of a trial-batched step record of K rows: K > 1 rows carry the robots'
+    actions after their ranges; K = 1 is exactly the single-trial record."""
+    return batched_layout(step_layout(n_robots, actions=k > 1), k)
+
+
+def batched_step_row(n_robots: int, k: int) -> int:
+    """Values in one row of a trial-batched step record of K rows."""
+    return step_length(n_robots) + (n_robots if k > 1 else 0)
 
 
 def record_length(layout) -> int:
