@@ -328,12 +328,15 @@ ROS_SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
 
 @pytest.mark.ros
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["by_hand", "respawn"])
-def test_batched_learner_killed_and_restarted_equals_train(how, tmp_path):
-    """SIGKILL of one learner of a batched cooperative team (K = 2) mid-run; the same
-    command starts it again (by hand, or the launcher's respawn); the world hands it its
-    last snapshot of each trial, every world replays its episode, and every trial's
-    episodes and final tables equal train's."""
+@pytest.mark.parametrize("how, algorithm", [("by_hand", "cooperative"),
+                                            ("respawn", "cooperative"), ("respawn", "shared")])
+def test_batched_learner_killed_and_restarted_equals_train(how, algorithm, tmp_path):
+    """SIGKILL of one learner of a batched team (K = 2) mid-run; the same command starts
+    it again (by hand, or the launcher's respawn); the world hands it its last snapshot
+    of each trial, every world replays its episode, and every trial's episodes and
+    final tables equal train's.  Shared: its replicas learn from the step records alone
+    (no peer deltas); a replayed row starts at an episode's first record, where no
+    transition is pending."""
     import glob
 
     from boxpush_ros.nodes.launch import run_team_processes
@@ -341,11 +344,11 @@ def test_batched_learner_killed_and_restarted_equals_train(how, tmp_path):
     from test_ros_team import assert_matches_engine
     # by hand: late enough that both trials' first snapshots are with the world
     fault = KillOnce(1, after=3 if how == "by_hand" else 1, restart=how == "by_hand")
-    run = run_team_processes(ROS_SHORT, "cooperative", trials=2, timeout=240, batch=True,
+    run = run_team_processes(ROS_SHORT, algorithm, trials=2, timeout=240, batch=True,
                              log_dir=str(tmp_path), fault=fault,
                              respawn=1 if how == "respawn" else 0)
     assert fault.killed_at is not None, "the run ended before the fault"
-    assert_matches_engine(run, ROS_SHORT, "cooperative", 2)
+    assert_matches_engine(run, ROS_SHORT, algorithm, 2)
     if how == "respawn":
         assert run.restarts == {"batch_learner_1": 1}
     log = "".join(open(p).read() for p in glob.glob(str(tmp_path / "*world_sim*.log")))
