@@ -223,3 +223,16 @@ def test_batched_world_dead_when_every_trial_is_over_for_one_learner(algorithm):
     assert t.ended and t.plan
     replayed = [k for k, e in t.plan.items() if e is not None]
     assert replayed and all(t.plan[k] == n_eps - 1 for k in replayed)
+
+
+def test_a_row_restored_with_the_snapshot_before_can_take_the_episode_before():
+    """Progress tick -2 (restored from a snapshot, the one before it held too): the new
+    world may resume one episode earlier, where the others can return; with -1 it
+    cannot (the reason given)."""
+    from boxpush_ros.team.world_sim import SNAPSHOT_AND_BEFORE, resume_point
+    others = [{"identity": 2.0, "trial": 1, "episode": 2, "tick": 500},
+              {"identity": 3.0, "trial": 1, "episode": 2, "tick": 500}]
+    ahead = {"identity": 1.0, "trial": 1, "episode": 3}
+    assert resume_point([dict(ahead, tick=SNAPSHOT_AND_BEFORE)] + others, 100)[:2] == (1, 2)
+    with pytest.raises(ValueError, match="no common episode start"):
+        resume_point([dict(ahead, tick=-1)] + others, 100)

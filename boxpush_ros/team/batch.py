@@ -39,7 +39,7 @@ from ..core.world import N_ACTIONS
 from . import batch_kernel as K
 from . import protocol as P
 from .learner import Snapshot, introduce, progress_of, snapshot_gap
-from .world_sim import episode_ticks, resume_gap, resume_point
+from .world_sim import SNAPSHOT_AND_BEFORE, episode_ticks, resume_gap, resume_point
 
 
 @dataclass
@@ -437,6 +437,7 @@ class BatchLearnerCore:
             if spec.cooperative or (self.cfg.shared and not self.cfg.relay) else []
         self._key_trial = np.full(trials, -1.0)   # the trial each row's next_keys is for
         self.from_file = set()       # rows restored from a checkpoint, nothing observed yet
+        self._before = {}            # such a row -> the snapshot before its own (or None)
         self._records = deque()      # (rows, present) of batched step records to process
         self._current = None         # the record in progress
         self._done = None
@@ -516,12 +517,21 @@ class BatchLearnerCore:
             self._records.append((rec, present))
         return bool(present.any())
 
-    def restore_from_file(self, header: dict, table) -> bool:
+    def restore_from_file(self, header: dict, table, before=None) -> bool:
         """As :meth:`restore`, from this learner's own checkpoint (team/batch_checkpoint.py
-        ``restore_rows``): the row remembers that, for :meth:`_first_episode_afresh`."""
+        ``restore_rows``): the row remembers that, for :meth:`_first_episode_afresh`.
+        ``before``: the (header, table) of the snapshot before, or None; with it (or
+        when the snapshot ends the trial's first episode, before which a row starts
+        afresh) the row can also take the episode before the one after the snapshot,
+        and its progress says so (tick ``SNAPSHOT_AND_BEFORE``, msg_docs/recovery.md)."""
         if not self.restore(header, table):
             return False
-        self.from_file.add(int(header["trial"]))
+        k = int(header["trial"])
+        self.from_file.add(k)
+        if before is not None or int(header["episode"]) == 0:
+            self._before[k] = before
+        self._progress_due = True
+        self._update_progress()
         return True
 
     def _first_episode_afresh(self, rec):
@@ -535,6 +545,7 @@ class BatchLearnerCore:
         for k in list(self.from_file):
             if ints[k, K.LAST_TICK] != K.NONE:
                 self.from_file.discard(k)
+                self._before.pop(k, None)
             elif rec[k, K.S_TRIAL] == k and rec[k, K.S_EPISODE] == 0 and rec[k, K.S_STEP] == 0 \
                     and not rec[k, K.S_OVER] and not rec[k, K.S_DONE] \
                     and ints[k, K.EPISODE] != K.NONE:
@@ -542,8 +553,17 @@ class BatchLearnerCore:
                 ints[k, K.DECISIONS] = 0
                 self.rows.q[k] = 0.0
                 self.from_file.discard(k)
+                self._before.pop(k, None)
                 self._progress_due = True
                 self._update_progress()
+            elif self._before.get(k) is not None and rec[k, K.S_TRIAL] == k \
+                    and rec[k, K.S_EPISODE] == ints[k, K.EPISODE] and rec[k, K.S_STEP] == 0 \
+                    and not rec[k, K.S_OVER] and not rec[k, K.S_DONE]:
+                # handed the episode that its snapshot ended (the file was one episode
+                # end ahead of the others): from the snapshot before, which starts it
+                header, table = self._before.pop(k)
+                ints[k, K.LAST_TICK] = K.NONE
+                self.restore(header, table)
 
     def on_delta(self, topic_robot: int, data):
         rec = np.array(data, dtype=np.float64)
@@ -617,6 +637,8 @@ class BatchLearnerCore:
                 else (row[K.TRIAL], row[K.EPISODE])
             out.append(progress_of(self.identity, max(starts) if starts else None, memory,
                                    n_eps))
+            if k in self._before and out[-1]["tick"] == -1:
+                out[-1]["tick"] = SNAPSHOT_AND_BEFORE    # it can take the episode before too
         return out
 
     def _update_progress(self):

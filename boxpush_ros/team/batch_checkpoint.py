@@ -133,17 +133,22 @@ def restore_rows(core, rows: dict) -> dict:
     """Restore each row of ``core`` (a BatchLearnerCore that has observed nothing) from
     its kept snapshots (:func:`load`): the newest, or, when the newest ends the trial's
     last episode, the one that starts it (so the row can replay that episode with the
-    others).  Returns {row: the episode of the snapshot it took}."""
+    others).  A row restored from its newest keeps the one before as well: the file can
+    be one episode end ahead of the other learners (it took a record they never got
+    before the world died), and the new world may then hand the row the episode before
+    (BatchLearnerCore.restore_from_file).  Returns {row: the episode of the snapshot it
+    took}."""
     last = core.cfg.n_episodes - 1
     out = {}
     for k, kept in sorted(rows.items()):
         header, table = kept[-1]
+        before = kept[0] if len(kept) > 1 and kept[0][0]["episode"] == header["episode"] - 1 \
+            else None
         if header["episode"] == last:
             if last == 0:
                 continue        # its last episode's start is the trial's: a fresh row's
-            if len(kept) > 1 and kept[0][0]["episode"] == last - 1:
-                header, table = kept[0]
-        if core.restore_from_file(header, table):
+            header, table, before = (*before, None) if before else (header, table, None)
+        if core.restore_from_file(header, table, before):
             out[k] = int(header["episode"])
     return out
 

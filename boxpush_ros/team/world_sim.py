@@ -285,6 +285,12 @@ def episode_ticks(params: ModelParams, n_robots: int, turn_taking: bool) -> int:
     return schedule.move_cap(c.max_iterations, turn_taking, n_robots, c.round_unit) + 1
 
 
+# a progress record's tick when the learner was restored from a snapshot and holds the
+# snapshot before it too (msg_docs/recovery.md): it can return to the reported episode
+# or the one before; -1: to the reported one only
+SNAPSHOT_AND_BEFORE = -2
+
+
 def resume_point(progress: list, ticks_per_episode: int):
     """Where a (re)started world continues, from every learner's progress record
     (PROGRESS_FIELDS) for it: None for a fresh team, else (trial, episode, tick);
@@ -292,8 +298,9 @@ def resume_point(progress: list, ticks_per_episode: int):
 
     A learner that reports an episode from its memory can return to that episode's
     start and the previous one's (it keeps both); one restored from a snapshot
-    (tick -1) only to the reported one; a new learner (trial -1) only to a trial's
-    first episode.  The latest start they all can return to; a tick past anything the
+    (tick -1) only to the reported one, or also to the previous one when it holds the
+    snapshot before too (tick -2: a batched row restored from its checkpoint journal,
+    which keeps two); a new learner (trial -1) only to a trial's first episode.  The latest start they all can return to; a tick past anything the
     previous world can have published to them (two episodes past the newest reported
     start), so no learner takes it as stale.
     """
@@ -303,7 +310,8 @@ def resume_point(progress: list, ticks_per_episode: int):
     common = None
     for p in known:
         t, e = int(p["trial"]), int(p["episode"])
-        starts = {(t, e)} if p["tick"] < 0 or e == 0 else {(t, e), (t, e - 1)}
+        back = p["tick"] >= 0 or p["tick"] == SNAPSHOT_AND_BEFORE
+        starts = {(t, e), (t, e - 1)} if back and e > 0 else {(t, e)}
         common = starts if common is None else common & starts
     fresh = len(known) < len(progress)
     if fresh:
