@@ -713,6 +713,11 @@ class BatchLearnerNode(Node):
             return
         values = self.step_reader.view(data)
         new = values is not None and self.core.on_step(values)
+        while self.core.took_before:
+            k, episode = self.core.took_before.pop(0)
+            self.get_logger().info(f"restored trial {k} after episode {episode} from the "
+                                   "journal's snapshot before (handed the episode its newest "
+                                   "one ended)")
         if data == self.last_step:
             # the waiting world re-sent its newest record: what it or a peer waits for
             # may be lost (msg_docs/recovery.md, "Stalls"): my recent commands and deltas

@@ -438,6 +438,7 @@ class BatchLearnerCore:
         self._key_trial = np.full(trials, -1.0)   # the trial each row's next_keys is for
         self.from_file = set()       # rows restored from a checkpoint, nothing observed yet
         self._before = {}            # such a row -> the snapshot before its own (or None)
+        self.took_before = []        # (row, episode) restored from that one (the node logs)
         self._records = deque()      # (rows, present) of batched step records to process
         self._current = None         # the record in progress
         self._done = None
@@ -562,8 +563,8 @@ class BatchLearnerCore:
                 # handed the episode that its snapshot ended (the file was one episode
                 # end ahead of the others): from the snapshot before, which starts it
                 header, table = self._before.pop(k)
-                ints[k, K.LAST_TICK] = K.NONE
-                self.restore(header, table)
+                if self.restore(header, table):
+                    self.took_before.append((k, int(header["episode"])))
 
     def on_delta(self, topic_robot: int, data):
         rec = np.array(data, dtype=np.float64)
