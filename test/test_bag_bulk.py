@@ -204,9 +204,11 @@ def test_batch_bag_holds_the_bytes_the_batched_world_records(tmp_path, batch_bag
     from boxpush_ros.team import cdr
     alg = "cooperative"
     bag = tmp_path / "node"
-    run_team_in_process(SHORT, alg, trials=3, timeout=180, batch=True, world_extra={
-        "record": str(bag), "record_metadata": bag_metadata(SHORT, alg, 3, 0),
-        "record_tables": "last", "record_deltas": True})
+    # no team key: the synthetic bag's messages carry no MAC (team/integrity.py)
+    run_team_in_process(SHORT, alg, trials=3, timeout=180, batch=True, team_key=False,
+                        world_extra={"record": str(bag),
+                                     "record_metadata": bag_metadata(SHORT, alg, 3, 0),
+                                     "record_tables": "last", "record_deltas": True})
 
     def per_topic(path):
         out = {}
