@@ -49,10 +49,12 @@ from boxpush_ros.team import protocol as P  # noqa: E402
 from bench_ros import echo_rate  # noqa: E402
 
 
-def team_run(params, algorithm, trials, batch, cpu, record=None, team_key=True):
+def team_run(params, algorithm, trials, batch, cpu, record=None, team_key=True,
+             per_process=None):
     """(moves/s once running, moves, wall s, CPU us per move or nan); ``record``: the
     world records a bag with that record_tables; ``team_key``: the launcher's (a fresh
-    key, every message signed), False: none."""
+    key, every message signed), False: none; ``per_process``: a list that gets each
+    process's CPU us per move (with ``cpu``), lowest first."""
     kw = {"team_key": team_key}
     bag_dir = None
     if record:
@@ -77,6 +79,10 @@ def team_run(params, algorithm, trials, batch, cpu, record=None, team_key=True):
         for path in glob.glob(os.path.join(folder.name, "cpu.*")):
             total, at_spin = (float(v) for v in open(path).read().split())
             spent += total - at_spin
+            if per_process is not None:
+                per_process.append(1e6 * (total - at_spin) / max(moves, 1))
+        if per_process is not None:
+            per_process.sort()
         per_move = 1e6 * spent / max(moves, 1)
         folder.cleanup()
     return run.steady_rate, moves, wall, per_move

@@ -123,14 +123,18 @@ def team_pairs(n: int):
     params = ModelParams().with_overrides({"episodes": "10", "max_iterations": "500"})
     rate, cpu = [], []
     for rep in range(n):
-        got = {}
+        got, procs = {}, {}
         for keyed in ((True, False) if rep % 2 == 0 else (False, True)):
-            got[keyed] = team_run(params, "cooperative", 1, False, True, team_key=keyed)
+            procs[keyed] = []
+            got[keyed] = team_run(params, "cooperative", 1, False, True, team_key=keyed,
+                                  per_process=procs[keyed])
         rate.append(got[True][0] / got[False][0])
         cpu.append(got[True][3] / got[False][3])
         print(f"[{rep + 1}/{n}] K = 1 cooperative: key {got[True][0]:.0f} moves/s "
               f"{got[True][3]:.0f} CPU-us/move, no key {got[False][0]:.0f} moves/s "
-              f"{got[False][3]:.0f} CPU-us/move (load {os.getloadavg()[0]:.1f})", flush=True)
+              f"{got[False][3]:.0f} CPU-us/move (load {os.getloadavg()[0]:.1f}); per process "
+              f"(the world lowest) key {[round(c) for c in procs[True]]}, no key "
+              f"{[round(c) for c in procs[False]]}", flush=True)
     print(f"K = 1 keyed / unkeyed: rate median {statistics.median(rate):.3f} "
           f"({', '.join(f'{r:.3f}' for r in rate)}), CPU per move median "
           f"{statistics.median(cpu):.3f} ({', '.join(f'{c:.3f}' for c in cpu)})")
