@@ -49,7 +49,7 @@ from ..team import cdr
 from ..team import integrity
 from ..team import protocol as P
 from ..team.batch import (BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim,
-                          pack_progress, progress_layout, unpack_progress)
+                          pack_progress, progress_layout, trial_finished, unpack_progress)
 from ..team import batch_checkpoint
 from ..team.learner import Snapshot
 from . import qos
@@ -674,7 +674,7 @@ class BatchLearnerNode(Node):
             return
         identity = rows[0]["identity"]
         n_eps = self.core.cfg.n_episodes
-        if all(r["episode"] >= n_eps or r["trial"] > k for k, r in enumerate(rows)):
+        if all(trial_finished(r, k, n_eps) for k, r in enumerate(rows)):
             self.others_finished.add(robot)
         else:
             self.others_finished.discard(robot)

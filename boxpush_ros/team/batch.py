@@ -80,6 +80,13 @@ def unpack_progress(data, k: int) -> list:
     return rows
 
 
+def trial_finished(row: dict, trial: int, n_episodes: int) -> bool:
+    """Whether a progress row of a learner's row that runs ``trial`` says the trial is
+    over for it (it reports a later trial, or the episode one past the last: msg_docs/
+    recovery.md): the world's resume and a finished learner's wait for the others."""
+    return row["trial"] > trial or row["episode"] >= n_episodes
+
+
 class _WorldRow:
     """Row k of a :class:`BatchWorldSim`, read like a one-trial WorldSim (its tick,
     trial, episode, done, and the summaries of its finished episodes)."""
@@ -288,7 +295,7 @@ class BatchWorldSim:
             if wrong:
                 raise ValueError(f"a learner reports trial {wrong[0]:.0f} in row {k}, which "
                                  f"runs trial {trial}")
-            finished = [r["trial"] > trial or r["episode"] >= n_eps for r in rows]
+            finished = [trial_finished(r, trial, n_eps) for r in rows]
             if all(finished):
                 plan[k], fresh = None, False
                 continue
