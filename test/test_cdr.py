@@ -221,3 +221,8 @@ def test_encoder_view_reads_what_the_walk_reads(dims, count):
     assert enc.view(enc.encode(values)[:-1]) is None            # truncated
     assert enc.view(enc.encode(values) + b"\0" * 8) is None     # trailing bytes
     assert enc.view(b"") is None
+    # values (the single-trial learner's reader): float64_array_values' tuple
+    for buf in (enc.encode(values), serialize_message(_array(dims, values)), longer,
+                enc.encode(values)[:-1], b""):
+        assert enc.values(buf) == cdr.float64_array_values(buf)
+    assert type(enc.values(enc.encode(values))) is tuple

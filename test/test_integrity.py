@@ -47,6 +47,10 @@ def test_signed_array_round_trip_and_readers_see_the_same_record():
     # readers without the key: the same values, the same first dims (the MAC is a trailing dim)
     assert list(cdr.float64_array_values(data)) == step_values()
     assert list(enc.view(data)) == step_values()
+    plain_values = cdr.float64_array_values(data)
+    assert enc.values(data) == plain_values and type(enc.values(data)) is tuple
+    other_key = I.array_codec(b"o" * 32, STEP, P.step_layout(3), P.step_length(3))
+    assert other_key.values(data) == plain_values      # (the reader's check refuses it)
     plain = cdr.Float64ArrayEncoder(P.step_layout(3), P.step_length(3)).encode(step_values())
     assert cdr.float64_array_values(plain) == cdr.float64_array_values(data)
     assert I.sign_array(KEY, STEP, plain) == data       # the generic signer: the same bytes

@@ -187,12 +187,16 @@ class LearnerNode(Node):
         self.snapshot_encoder = integrity.array_codec(
             key, P.robot_topic(me, "q_table"), P.snapshot_layout(1),
             len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS, data_offset=len(P.SNAPSHOT_HEADER))
-        # the receivers' MAC tests (team key; none without one)
-        self.check_step = integrity.array_check(key, P.STEP_TOPIC, P.step_layout(
-            self.core.spec.n_robots), P.step_length(self.core.spec.n_robots))
-        self.check_delta = {j: integrity.array_check(key, P.robot_topic(j, "q_delta"),
-                                                     P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
-                            for j in self.peers}
+        # the readers of the lockstep records (a writer's own layout read without a
+        # layout walk) and their MAC tests (team key; none without one)
+        accept = integrity.array_check(None, "")
+        self.step_reader = integrity.array_codec(key, P.STEP_TOPIC, P.step_layout(n),
+                                                 P.step_length(n))
+        self.check_step = self.step_reader.check if key else accept
+        self.delta_readers = {j: integrity.array_codec(key, P.robot_topic(j, "q_delta"),
+                                                       P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
+                              for j in self.peers}
+        self.check_delta = {j: r.check if key else accept for j, r in self.delta_readers.items()}
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
         self.last_waiting_log = self.last_advance = time.monotonic()
@@ -290,9 +294,10 @@ class LearnerNode(Node):
             self.ready_sent = True
 
     # --- inputs -----------------------------------------------------------------------
-    def _values(self, data: bytes):
-        """A raw Float64MultiArray's data, or None (counted malformed) if it is not one."""
-        values = cdr.float64_array_values(data)
+    def _values(self, data: bytes, reader=None):
+        """A raw Float64MultiArray's data, or None (counted malformed) if it is not one
+        (``reader``: the topic's codec, fast for its writer's layout)."""
+        values = cdr.float64_array_values(data) if reader is None else reader.values(data)
         if values is None:
             self.core.dropped["malformed"] += 1
         return values
@@ -307,7 +312,7 @@ class LearnerNode(Node):
         self.last_step_time = time.monotonic()
         if self._forged(self.check_step(data)):
             return
-        values = self._values(data)
+        values = self._values(data, self.step_reader)
         if values is not None:
             self.core.on_step(values)   # a record again: poll sends my answers again
         self.pump()
@@ -377,7 +382,7 @@ class LearnerNode(Node):
     def on_delta(self, robot, data: bytes):
         if self._forged(self.check_delta[robot](data)):
             return
-        values = self._values(data)
+        values = self._values(data, self.delta_readers[robot])
         if values is not None:
             self.core.on_delta(robot, values)
         self.pump()

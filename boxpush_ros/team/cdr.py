@@ -167,6 +167,7 @@ class Float64ArrayEncoder:
         self.count = count
         self.prefix = float64_array_prefix(dims, count, data_offset)
         self._pack = struct.Struct(f"<{count}d").pack
+        self._unpack_from = struct.Struct(f"<{count}d").unpack_from
         self._size = len(self.prefix) + 8 * count
 
     def view(self, buf):
@@ -174,9 +175,21 @@ class Float64ArrayEncoder:
         it, found without walking the layout when ``buf`` is a record of this encoder
         (its prefix, its length: what a writer of the same layout sends); any other
         bytes take the walk.  A reader of a fixed-layout topic saves ~30 us a message."""
-        if type(buf) is bytes and len(buf) == self._size and buf.startswith(self.prefix):
+        if self._own(buf):
             return np.frombuffer(buf, dtype="<f8", count=self.count, offset=len(self.prefix))
         return float64_array_view(buf)
+
+    def values(self, buf):
+        """``data`` as :func:`float64_array_values` gives it (a tuple of floats, or
+        None), found without walking the layout when ``buf`` is a record of this
+        encoder; any other bytes take the walk (the single-trial learner's reader)."""
+        if self._own(buf):
+            return self._unpack_from(buf, len(self.prefix))
+        return float64_array_values(buf)
+
+    def _own(self, buf) -> bool:
+        """Whether ``buf`` is a record this encoder writes (its prefix, its length)."""
+        return type(buf) is bytes and len(buf) == self._size and buf.startswith(self.prefix)
 
     def encode(self, values) -> bytes:
         """The record of ``values``: a sequence of ``count`` floats, or a float64 numpy

@@ -221,17 +221,16 @@ class SignedArrayEncoder(Float64ArrayEncoder):
     def check(self, buf) -> str | None:
         """None (a valid MAC for this topic), ``forged`` or ``malformed``."""
         at, n = self._at, len(self.prefix)
-        if type(buf) is bytes and len(buf) == self._size and buf.startswith(self._before) \
-                and buf[at + TAG_HEX:n] == self._after:
+        if self._own(buf):
             return None if hmac.compare_digest(self._tag(memoryview(buf)[n:]),
                                                buf[at:at + TAG_HEX]) else FORGED
         return check_array(self.key, self.topic, buf)
 
-    def view(self, buf):
-        if type(buf) is bytes and len(buf) == self._size and buf.startswith(self._before) \
-                and buf[self._at + TAG_HEX:len(self.prefix)] == self._after:
-            return np.frombuffer(buf, dtype="<f8", count=self.count, offset=len(self.prefix))
-        return super().view(buf)
+    def _own(self, buf) -> bool:
+        """A record of this layout, whatever its MAC's digits (``view``, ``values`` and
+        ``check`` read it without a layout walk)."""
+        return type(buf) is bytes and len(buf) == self._size and buf.startswith(self._before) \
+            and buf[self._at + TAG_HEX:len(self.prefix)] == self._after
 
 
 def _accept(_buf) -> None:

@@ -120,7 +120,9 @@ def unpack(fields, data, what: str) -> dict:
     """Field dict of a flat record; MessageError on a wrong length or NaN."""
     if len(data) != len(fields):
         raise MessageError(f"{what}: expected {len(fields)} values, got {len(data)}")
-    out = dict(zip(fields, (float(v) for v in data)))
+    out = dict(zip(fields, map(float, data)))
+    if all(map(math.isfinite, out.values())):
+        return out
     # 'value' may be NaN (a shared replica's delta); nothing may be infinite.
     bad = [f for f, v in out.items() if not math.isfinite(v) and not (f == "value" and math.isnan(v))]
     if bad:
