@@ -160,6 +160,10 @@ class WorldSimNode(Node):
             listen_for_bag(self, self._bag_listen(), self._record)
         self._make_encoders()
         self.drop_report = DropReport(self, self.dropped)
+        # the tools' topics' readers, looked up by the timer, not each tick (a lookup
+        # per topic and tick cost ~15 us a tick; a new reader waits one timer period)
+        self.tool_readers = {}
+        self.count_tool_readers()
         self.timer = self.create_timer(min(0.05, cfg.step_timeout / 4), self.on_timer)
         self.publish_scene()
         self.get_logger().info(
@@ -364,7 +368,12 @@ class WorldSimNode(Node):
             f"completed; dropped: {self.drop_report.close()}")
         self.finished.set_result(1)
 
+    def count_tool_readers(self):
+        for pub in (self.clock_pub, self.pose_pub, *self.scan_pubs):
+            self.tool_readers[pub] = pub.get_subscription_count()
+
     def on_timer(self):
+        self.count_tool_readers()
         self.replay_for_restarted()
         stalled = time.monotonic() - self.last_progress
         if not self.started:
@@ -523,8 +532,9 @@ class WorldSimNode(Node):
 
     def _send_to_tools(self, pub, topic, encode, *fields):
         """A topic no learner needs: built, published and recorded only when somebody
-        listens or the world records (a publish costs ~30 us even without a reader)."""
-        listened = pub.get_subscription_count() > 0
+        listens (as of the last timer period) or the world records (a publish costs ~30
+        us even without a reader)."""
+        listened = self.tool_readers[pub] > 0
         if self.bag is None and not listened:
             return
         data = encode(*fields)

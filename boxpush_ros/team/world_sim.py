@@ -65,6 +65,7 @@ class WorldSim:
     def __post_init__(self):
         self.spec = get_spec(self.algorithm)
         self.turn_taking = schedule.takes_turns(self.spec, self.params)
+        self._acting = (-1, [])     # (step index, its acting robots): acting_robots
         self.c = constants(self.params)
         self.effects = world.action_effects(self.params)
         self.contacts = np.asarray(self.params.contacts(self.algorithm), dtype=np.float64) \
@@ -135,8 +136,12 @@ class WorldSim:
     def acting_robots(self) -> list:
         if self.done or self.over:
             return []
-        n = self.spec.n_robots
-        return [r for r in range(n) if schedule.acts(r, self.step_index, n, self.turn_taking)]
+        # (asked several times a tick: the observation, each submit, ready)
+        if self._acting[0] != self.step_index:
+            n = self.spec.n_robots
+            self._acting = (self.step_index, [r for r in range(n) if schedule.acts(
+                r, self.step_index, n, self.turn_taking)])
+        return self._acting[1]
 
     # --- outputs -----------------------------------------------------------------
     def observation(self) -> Observation:
