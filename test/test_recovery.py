@@ -531,6 +531,78 @@ def test_a_stall_longer_than_the_lease_rejoins_and_recovers_exactly(which, tmp_p
     assert log.count("rejoined the team with a new DDS participant") == 1
 
 
+# A node that holds its executor past rejoin_after (a stall, without a signal) rejoins;
+# it prints, at its first callback of each participant, the UDP ports its process has
+# bound in its domain's range (the participant's unicast ports; its shared-memory ports
+# have the same numbers) -- after the rejoin, once the old participant is gone.
+REJOIN_PROBE = r"""
+import os, sys, time
+from rclpy.node import Node
+from rclpy.task import Future
+from boxpush_ros.nodes.runner import spin_node
+
+def domain_ports():
+    base = 7400 + 250 * int(os.environ["ROS_DOMAIN_ID"])
+    inodes = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            link = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    ports = set()
+    with open("/proc/net/udp") as f:
+        for line in f.readlines()[1:]:
+            cols = line.split()
+            port = int(cols[1].split(":")[1], 16)
+            if cols[9] in inodes and base <= port < base + 250:
+                ports.add(port)
+    return sorted(ports)
+
+class Probe(Node):
+    def __init__(self, carry=None, **kw):
+        super().__init__("rejoin_probe", **kw)
+        self.finished = Future()
+        self.generation = 0 if carry is None else carry["generation"] + 1
+        self.timer = self.create_timer(0.2, self.tick)
+
+    def tick(self):
+        print(f"generation {self.generation} ports {domain_ports()}", flush=True)
+        if self.generation == 0:
+            time.sleep(3.0)     # > rejoin_after (0.75 x the 2 s lease): it rejoins
+        else:
+            self.finished.set_result(0)
+
+    def handover(self):
+        return {"generation": self.generation}
+
+sys.exit(spin_node(Probe, [], "rejoin_probe", "a rejoin probe"))
+"""
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(120)
+def test_a_rejoined_node_has_a_participant_on_ports_of_its_own(ros_env):
+    """A rejoin's new DDS participant binds none of the old participant's ports (nor
+    so its shared-memory port segments): the old participant leaves only after the new
+    one exists (nodes/runner.py).  Before, the new one took the old one's participant id
+    in the process and so its very ports, and in one run of the 15 s stall test the
+    rejoined world then heard nothing from any learner for 60 s (msg_docs/recovery.md,
+    "Stalls")."""
+    import re
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-c", REJOIN_PROBE],
+                       env=dict(ros_env, BOXPUSH_DDS_LEASE="2"), capture_output=True,
+                       text=True, timeout=90)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count("rejoined the team with a new DDS participant") == 1, r.stderr
+    ports = {int(g): set(map(int, re.findall(r"\d+", p)))
+             for g, p in re.findall(r"generation (\d) ports \[([\d, ]*)\]", r.stdout)}
+    assert set(ports) == {0, 1} and ports[0] and ports[1], r.stdout
+    assert not ports[0] & ports[1], f"the new participant took the old one's ports: {ports}"
+
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.timeout(300)

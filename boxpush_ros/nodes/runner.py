@@ -177,10 +177,11 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
     **Rejoin** (msg_docs/recovery.md, "Stalls"): a node with a ``handover()`` method
     that finds it was stopped for ``discovery.rejoin_after`` seconds (3/4 of the DDS
     participant lease) or more -- its peers may have dropped it from discovery, and Fast
-    DDS does not always repair that -- is destroyed with its context, and a new context
-    (a new DDS participant, the same arguments) and node are made:
-    ``node_factory(carry=node.handover())``, which keeps what ``handover`` returned (its
-    identity, memory, open files) and makes every endpoint afresh."""
+    DDS does not always repair that -- is destroyed, and a new context (a new DDS
+    participant, the same arguments) and node are made:
+    ``node_factory(carry=node.handover(), context=...)``, which keeps what ``handover``
+    returned (its identity, memory, open files) and makes every endpoint afresh; the old
+    context goes after that, so that the new participant binds ports of its own."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         executor_kind, argv = node_arguments(argv, prog, description, params, executor)
@@ -207,8 +208,9 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         # with callbacks remaining", exit -6; issue 9).  Here the order is fixed: stop
         # spinning, take the node off the executor and shut the executor down, destroy
         # the node, then shut rclpy down.
-        init = lambda: rclpy.init(args=[prog, *argv], signal_handler_options=(  # noqa: E731
-            SignalHandlerOptions.NO if signals else None))
+        init = lambda context=None: rclpy.init(  # noqa: E731
+            args=[prog, *argv], context=context,
+            signal_handler_options=SignalHandlerOptions.NO if signals else None)
         init()
     except KeyboardInterrupt:
         return signals.exit_code(finite) if signals else 130
@@ -216,6 +218,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
         print(f"{prog}: error: {rcl_error_line(e)}", file=sys.stderr)
         return 2
     node = spinner = None
+    context = None      # the node's rclpy context (None: the default one; a rejoin's own)
     stop = Future()     # done when the node finishes or a signal comes
     if signals:
         # from here a signal is recorded, not raised: raised inside the node's __init__
@@ -246,10 +249,10 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
             # EventsExecutor busy-waits without ever running callbacks when
             # spin_until_future_complete has no timeout: spin in bounded slices instead
             # (which also bound how long a signal waits for Python to run its handler).
-            while rclpy.ok() and not stop.done():
+            while rclpy.ok(context=context) and not stop.done():
                 spinner.spin_until_future_complete(stop, timeout_sec=SPIN_SLICE_S)
             if watch is None or watch.gap is None or node.finished.done() \
-                    or (signals and signals.received) or not rclpy.ok():
+                    or (signals and signals.received) or not rclpy.ok(context=context):
                 break
             carry = node.handover()
             stop = Future()     # the next spin's (a signal from here on completes it)
@@ -258,22 +261,38 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
             if carry is None:       # it is ending anyway: spin on, no rejoin
                 rejoinable = False
                 continue
-            # a new participant: the old node and context go first (their peers see it
-            # leave), the new node takes what the old one handed over
+            # a new participant: the old node goes first (its peers see its endpoints
+            # leave), the new node takes what the old one handed over.  The old
+            # participant (its context) goes only once the new one exists, so that the
+            # new one binds ports of its own: made after the old one had left, it took
+            # the same ones (the same participant id in this process, the same UDP and
+            # shared-memory ports), and once nothing a peer sent reached the rejoined
+            # world (it gave up after give_up_after; likely the peers' shared-memory
+            # transport writing into the old port segment, which the new participant
+            # had replaced: msg_docs/recovery.md, "Stalls")
             _stop_spinner(prog, node, spinner)
             spinner = None
+            # (rmw destroys a context's participant with its last node: a hidden node
+            # without endpoints of its own keeps the old one until the new one exists)
+            keeper = rclpy.create_node("_rejoining", context=context, enable_rosout=False,
+                                       start_parameter_services=False)
             node.destroy_node()
             node = None
-            rclpy.shutdown(uninstall_handlers=False)     # (ours: rclpy has none)
-            if signals and signals.received:
-                return signals.exit_code(finite)
-            init()
-            node = node_factory(carry=carry)
+            old, context = context, None
+            try:
+                if signals and signals.received:
+                    return signals.exit_code(finite)
+                context = rclpy.Context()
+                init(context)
+                node = node_factory(carry=carry, context=context)
+            finally:
+                keeper.destroy_node()
+                rclpy.shutdown(context=old, uninstall_handlers=False)  # (ours: rclpy has none)
             node.get_logger().warn(
                 f"this process was stopped for {watch.gap:.1f} s (rejoin after {rejoin_s:g} s: "
                 f"{REJOIN_FRACTION:g} of the DDS participant lease, {LEASE_VAR}): rejoined "
                 f"the team with a new DDS participant, its identity and memory kept")
-            spinner = make_executor(executor_kind)
+            spinner = make_executor(executor_kind, context)
             spinner.add_node(node)
         if node.finished.done():
             startup_mark(f"{prog}: finished")
@@ -292,7 +311,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
             spinner = None      # freed here, while the node and the context still exist
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        rclpy.try_shutdown(context=context)
         startup_mark(f"{prog}: rclpy shut down")
 
 

@@ -389,8 +389,15 @@ class WorldSimNode(Node):
             return
         waited = time.monotonic() - self.last_publish
         if self.rejoining and waited >= REJOIN_RESEND_S:
-            self.resend(self.world.missing())   # a replay's first record may precede
-            return                              # the match of a new reader here
+            missing = self.world.missing()
+            if stalled >= self.config.step_timeout:     # what it waits for, and its DDS
+                self.get_logger().warn(
+                    f"tick {self.world.tick}: still waiting for robot(s) {missing} "
+                    f"({stalled:.1f} s; re-sending the step records every "
+                    f"{REJOIN_RESEND_S:g} s; {self.graph_text()})",
+                    throttle_duration_sec=self.config.step_timeout)
+            self.resend(missing)    # a replay's first record may precede
+            return                  # the match of a new reader here
         if waited < self.config.step_timeout:
             return
         missing = self.world.missing()
