@@ -8,10 +8,11 @@ import random
 import numpy as np
 import pytest
 
-from boxpush_ros.core.params import ALGORITHMS
+from boxpush_ros.core.params import ALGORITHMS, ModelParams
 from boxpush_ros.team import batch_checkpoint as BC
 from boxpush_ros.team import batch_kernel as K
-from boxpush_ros.team.batch import BatchLearnerCore
+from boxpush_ros.team import protocol as P
+from boxpush_ros.team.batch import BatchLearnerCore, BatchWorldSim
 from boxpush_ros.team.learner import introduce
 from test_batch_recovery import (SHORT, TrialEndCrashingBatchLoopback, WorldCrashingBatchLoopback,
                                  _run_crashing)
@@ -236,3 +237,52 @@ def test_a_row_restored_with_the_snapshot_before_can_take_the_episode_before():
     assert resume_point([dict(ahead, tick=SNAPSHOT_AND_BEFORE)] + others, 100)[:2] == (1, 2)
     with pytest.raises(ValueError, match="no common episode start"):
         resume_point([dict(ahead, tick=-1)] + others, 100)
+
+
+# Episodes of fewer moves than robots (a small cap): a cooperative robot that does not act
+# in one took no command before its end; (cap, victim, the record at which the world and
+# the victim die).  Cap 1: robots 1 and 2 never act; cap 2: robot 2 never acts.
+SHORT_EPISODES = [(1, 1, 7), (1, 2, 11), (2, 2, 9), (2, 2, 15)]
+
+
+@pytest.mark.parametrize("cap, victim, at", SHORT_EPISODES)
+def test_a_robot_that_does_not_act_in_short_episodes_lost_with_the_world(cap, victim, at,
+                                                                         tmp_path):
+    """The world and a cooperative learner that acts in no move of the episodes die
+    together past the first episodes; its file is taken as the wait rule leaves it (at
+    its last command).  Every robot answers an episode's start (schedule.answers: an
+    acknowledgement where it does not act, after the node's wait for its journal), so
+    its file holds the end of the episode before, the new world resumes where all three
+    can return, and every trial equals the engine's.  (Before, such a robot sent no
+    command and waited for nothing: its file lagged the others' kept starts and the new
+    world refused: no common episode start.)"""
+    params = ModelParams().with_overrides(dict(episodes=6, max_iterations=cap))
+
+    class Crash(LostTogetherBatchLoopback):
+        pass
+    Crash.at, Crash.victim, Crash.lag, Crash.folder = at, victim, "gate", str(tmp_path)
+    world, learners, t = _run_crashing(Crash, "cooperative", at, params)
+    assert t.plan and t.restored, (t.plan, t.restored)
+    assert all(e is None or e >= 2 for e in t.plan.values()), t.plan   # past episode 1
+
+
+def test_the_batched_world_waits_for_every_robots_answer_at_an_episode_start():
+    """At an episode's first step a turn-taking batched world steps once the acting
+    robot's action and the others' acknowledgements (NO_ACTION at the record's stamp)
+    are in; one at another stamp does not count; later steps wait for the actor only."""
+    w = BatchWorldSim(ModelParams(), "cooperative", 1)
+    idle = [[0.0, 0.0, 0.0, P.NO_ACTION]]
+    assert w.submit(0, [[0.0, 0.0, 0.0, 2.0]]) == ["ok"] and not w.ready()
+    assert w.missing() == [1, 2]
+    assert w.submit(1, idle) == ["idle"] and w.missing() == [2]
+    assert w.submit(2, [[5.0, 0.0, 0.0, P.NO_ACTION]]) == ["idle"] and not w.ready()
+    assert w.submit(2, idle) == ["idle"] and w.ready()
+
+    class Sink:
+        def publish_record(self, data):
+            pass
+
+        def publish_episode(self, summary):
+            pass
+    w.step(Sink())
+    assert w.worlds[0].tick == 1 and w.missing() == [1]      # step 1: robot 1 acts alone

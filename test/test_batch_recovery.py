@@ -6,12 +6,14 @@ headless engine's.  In memory here; over ROS in test_recovery_batch_ros (same fi
 import os
 import random
 import re
+from collections import deque
 
 import numpy as np
 import pytest
 
 from boxpush_ros.core.params import ALGORITHMS, ModelParams
 from boxpush_ros.team import batch_kernel as K
+from boxpush_ros.team import protocol as P
 from boxpush_ros.team.batch import BatchLearnerCore, BatchLoopback
 from boxpush_ros.team.learner import introduce
 from test_batch import assert_batched_equals_engine
@@ -144,6 +146,125 @@ def test_restarted_batched_learner_that_first_gets_a_resent_record_rejoins(algor
     engine's (before that rule the team stalled in every algorithm)."""
     world, learners, t = _run_crashing(ResentFirstBatchLoopback, algorithm, 7)
     assert t.lost and all(t.targets[k] == 0 for k in t.lost), (t.lost, t.targets)
+
+
+class ResentWindowBatchLoopback(CrashingBatchLoopback):
+    """The learner-restart race with episodes shorter than the re-send window (msg_docs/
+    recovery.md, "A learner restarts", 3), batched: learner ``victim`` dies at record
+    ``at``; the new one first gets the world's last 2N + 2 records (re-sent before the
+    world saw its ``ready``: episode starts among them, a row may begin on one and go on
+    through the abandoned attempt), then the replay's; the world's hand-back comes on
+    ``restore`` as a message (so possibly after those records).  ``lost``: the world
+    never got the victim's last snapshot of each trial (it hands back the one before, or
+    none and replays the trial's first episode)."""
+
+    lost = False
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.recent = deque(maxlen=P.resend_window(len(self.learners)))
+        self.older = {}
+
+    def on_snapshot(self, robot, snapshot):
+        if robot == self.victim and int(snapshot.header["trial"]) in self.kept:
+            self.older[int(snapshot.header["trial"])] = self.kept[int(snapshot.header["trial"])]
+        super().on_snapshot(robot, snapshot)
+
+    def publish_record(self, data):
+        self.records += 1
+        # (at a tick that waits for commands: the world's step() returns after it)
+        if self.records >= self.at and self.targets is None and not self.world.done \
+                and self.world.waits_for_commands():
+            self.crash()
+        else:
+            self.recent.append(np.array(data, dtype=np.float64))
+            BatchLoopback.publish_record(self, data)
+
+    def crash(self):
+        v = self.victim
+        self.queue = [m for m in self.queue if m[0] != v]
+        old = self.learners[v]
+        self.learners[v] = BatchLearnerCore(old.params, old.algorithm, v, old.k, old.base_seed)
+        introduce(self.learners)
+        for data in self.recent:
+            self.queue.append((v, "step", None, data))
+        kept = dict(self.older if self.lost else self.kept)
+        self.targets, self.refused = self.world.replay_for_restarted(
+            {t: s.header for t, s in kept.items()})
+        if self.refused:
+            raise RuntimeError(self.refused)
+        for t, s in kept.items():
+            if t in self.targets and self.targets[t] > 0:
+                self.queue.append((v, "restore", None, s))
+        self.recent.clear()
+        BatchLoopback.publish_record(self, self.world.record())
+
+
+# (algorithm, max_iterations, the record of the crash, lost): episodes shorter than the
+# re-send window, so that the re-sent records hold episode starts; the first four
+# stalled before the hand-back rule (team/batch.py BatchLearnerCore._keep_handed_back)
+SHORT_EPISODE_RESTARTS = [("cooperative", 2, 7, False), ("cooperative", 3, 7, False),
+                          ("cooperative", 4, 7, False), ("cooperative", 4, 9, False),
+                          ("cooperative", 1, 3, True), ("shared", 3, 7, False),
+                          ("separate", 2, 5, True)]
+
+
+@pytest.mark.parametrize("algorithm, cap, at, lost", SHORT_EPISODE_RESTARTS)
+def test_restarted_batched_learner_that_began_on_resent_records_follows_the_replay(
+        algorithm, cap, at, lost):
+    """K > 1, as test_recovery.py's K = 1 test: the new learner's rows begin on episode
+    starts among the re-sent records (a fresh row can begin its trial's first episode)
+    and go on through the abandoned attempt; the world's hand-back comes after that, and
+    a row that has begun keeps it as its start of the episode after it, to which the
+    replay's first record takes it back (the kernel's rewind).  Before, the hand-back
+    was ignored: the row waited for a delta or a tick of the abandoned attempt in front
+    of the replay and the team stalled.  Every trial equals the engine's."""
+    params = ModelParams().with_overrides(dict(episodes=4, max_iterations=cap))
+    n = 3 if algorithm != "single" else 1
+
+    class Crash(ResentWindowBatchLoopback):
+        pass
+    Crash.at, Crash.victim, Crash.lost = at, at % n, lost
+    world, learners, t = _run_crashing(Crash, algorithm, at, params)
+    assert t.targets, "the crash came after every trial had finished"
+
+
+class LateHandBackBatchLoopback(CrashingBatchLoopback):
+    """As CrashingBatchLoopback (the new learner restored before the replay, as from its
+    own file), and the world's hand-back of the same snapshots arrives again on
+    ``restore`` three records into the replay, after the rows began there
+    (``unchanged``: the rows' kept starts are as before it)."""
+
+    after, unchanged = 0, None
+
+    def publish_record(self, data):
+        super().publish_record(data)
+        if self.targets is not None:
+            self.after += 1
+            if self.after == 3:
+                v = self.learners[self.victim]
+                starts = v.rows.ints[:, K.START0:K.START0 + 10].copy()
+                for t, snap in self.kept.items():
+                    if self.targets.get(t, 0) > 0:
+                        v.restore(snap.header, snap.tables[0], handed_back=True)
+                self.unchanged = np.array_equal(starts,
+                                                v.rows.ints[:, K.START0:K.START0 + 10])
+
+
+@pytest.mark.parametrize("algorithm", ["cooperative", "shared"])
+def test_a_late_hand_back_leaves_a_row_that_began_at_its_episode_alone(algorithm):
+    """A row that kept its own start of the episode the hand-back is for (it began
+    there) keeps it: replacing it dated the attempt anew, so the replay's deltas sent
+    before then that had not arrived yet were dropped as 'stale', and a cooperative row
+    waited for them for good (seen once over ROS during this change: a learner killed
+    by hand and restored from its journal; in memory the deltas are in by then, so the
+    run alone does not show it).  Every trial equals the engine's."""
+    class Crash(LateHandBackBatchLoopback):
+        pass
+    Crash.victim, Crash.at = 1, 130
+    world, learners, t = _run_crashing(Crash, algorithm, 130)
+    assert t.after >= 3 and any(e > 0 for e in t.targets.values()), t.targets
+    assert t.unchanged, "the late hand-back replaced a start the row kept"
 
 
 def test_a_row_the_others_cannot_return_to_is_refused():

@@ -32,22 +32,37 @@ class BurstEnd:
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_junk_burst_on_every_topic_changes_nothing(tmp_path):
+@pytest.mark.parametrize("keyed", [False, True], ids=["no_key", "team_key"])
+def test_junk_burst_on_every_topic_changes_nothing(keyed, tmp_path):
+    """Without a team key the checks behind it (identity, layout, stamps) drop the junk
+    as foreign and malformed; with one (experiment's and the launchers' default) what
+    the junk made carries no valid MAC and is dropped before those checks, as forged
+    (or malformed: bytes that are no message of the type), and its copies of genuine
+    step records (a valid MAC) as stale by their step ids.  Either way the episodes and
+    final tables equal train's."""
     end = BurstEnd()
     junk = [sys.executable, "-m", "boxpush_ros.testing.junk", "--robots", "3", "--rate", "1000",
             "--seconds", "10"]
-    # without a team key: the checks behind it (identity, layout, stamps) are what this
-    # tests; with one, the junk's well-formed messages are 'forged' (test_forgery.py)
     run = run_team_processes(RUN, "cooperative", trials=1, timeout=600, log_dir=str(tmp_path),
-                             extra_commands=[junk], fault=end, team_key=False)
+                             extra_commands=[junk], fault=end, team_key=keyed)
     assert_matches_engine(run, RUN, "cooperative", 1)
     (log,) = [p for p in glob.glob(str(tmp_path / "*_3.log")) if "junk:" in open(p).read()]
     line = [ln for ln in open(log).read().splitlines() if ln.startswith("junk:")][0]
     print(line)
+    print(run.dropped)
     n = int(re.match(r"junk: from tick \d+, (\d+) to", line).group(1))
     assert n == 10000 and "world was done" not in line, line
     assert end.episodes is not None and end.episodes < 30 + 1, "the burst outlasted the run"
     dropped = run.dropped
-    assert dropped["world_sim"].get("foreign", 0) > 1000
-    assert all(dropped[f"learner_{i}"].get("foreign", 0) > 1000 for i in range(3)), dropped
-    assert all(dropped[f"learner_{i}"].get("malformed", 0) > 1000 for i in range(3)), dropped
+    members = ["world_sim"] + [f"learner_{i}" for i in range(3)]
+    if not keyed:
+        assert dropped["world_sim"].get("foreign", 0) > 1000
+        assert all(dropped[f"learner_{i}"].get("foreign", 0) > 1000 for i in range(3)), dropped
+        assert all(dropped[f"learner_{i}"].get("malformed", 0) > 1000 for i in range(3)), dropped
+        assert not any(dropped[m].get("forged", 0) for m in members), dropped
+    else:
+        assert all(dropped[m].get("forged", 0) > 1000 for m in members), dropped
+        assert all(dropped[m].get("malformed", 0) > 100 for m in members), dropped
+        assert not any(dropped[m].get("foreign", 0) for m in members), dropped
+        # the copies of genuine step records: past the key, dropped by their step ids
+        assert all(dropped[f"learner_{i}"].get("stale", 0) > 100 for i in range(3)), dropped

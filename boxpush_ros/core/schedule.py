@@ -51,6 +51,15 @@ def acts(robot, move, n_robots, turn_taking):
 
 
 @njit
+def answers(robot, move, n_robots, turn_taking):
+    """Whether a trial-batched world waits for ``robot``'s command row at move ``move``:
+    it acts, or the move is an episode's first (every robot answers an episode's start,
+    an acknowledgement where it does not act: its checkpoint journal then holds the end
+    of the episode before, msg_docs/recovery.md, "The batched learner's checkpoint")."""
+    return move == 0 or acts(robot, move, n_robots, turn_taking)
+
+
+@njit
 def last_turn_before(robot, move, n_robots, turn_taking=True):
     """The latest move before ``move`` at which ``robot`` acted (negative when it has not
     acted yet in the episode).  ``move`` may be an episode's length: then it is the

@@ -740,7 +740,8 @@ class BatchLearnerNode(Node):
         except P.MessageError:
             self.core.dropped.add("malformed")
             return
-        if header["robot"] != self.robot_id or not self.core.restore(header, tables[0]):
+        if header["robot"] != self.robot_id \
+                or not self.core.restore(header, tables[0], handed_back=True):
             self.core.dropped.add("stale")
             return
         self.get_logger().info(f"restored trial {int(header['trial'])} after episode "

@@ -206,7 +206,7 @@ class BatchWorldSim:
         n, ints = self.spec.n_robots, self.w.ints
         return sorted({r for k in range(self.k) for r in range(n)
                        if not (ints[k, K.W_DONE] or ints[k, K.W_OVER])
-                       and schedule.acts(r, ints[k, K.W_STEP], n, self.turn_taking)
+                       and schedule.answers(r, ints[k, K.W_STEP], n, self.turn_taking)
                        and not self.w.submitted[k, r]})
 
     def step(self, sink) -> None:
@@ -480,15 +480,22 @@ class BatchLearnerCore:
         """(K, 8192, 6): each row's table, a view."""
         return self.rows.q[:, 0]
 
-    def restore(self, header: dict, table) -> bool:
+    def restore(self, header: dict, table, handed_back: bool = False) -> bool:
         """Row ``trial`` continues from the snapshot (a restarted learner; the world hands
         back its last snapshot of each trial, msg_docs/recovery.md): its table, decision
         counter, trial and episode, as LearnerCore.restore.  Only a row that has not
         observed anything yet takes it (a snapshot sent again changes nothing); False
-        when ignored."""
+        when ignored.  A hand-back (``handed_back``: the world's, on ``restore``) that
+        comes after the row began (on records of an attempt the world abandoned, re-sent
+        before it saw this learner's ``ready``) is kept as the row's start of the
+        episode after it (:meth:`_keep_handed_back`): the world replays that episode."""
         trial = int(header["trial"])
         ints = self.rows.ints
-        if not 0 <= trial < self.k or ints[trial, K.LAST_TICK] != K.NONE:
+        if not 0 <= trial < self.k:
+            return False
+        if ints[trial, K.LAST_TICK] != K.NONE:
+            if handed_back:
+                self._keep_handed_back(trial, header, table)
             return False
         k = trial
         ints[k, K.TRIAL], ints[k, K.EPISODE] = trial, int(header["episode"])
@@ -504,6 +511,47 @@ class BatchLearnerCore:
         self._progress_due = True
         self._update_progress()
         return True
+
+    def _keep_handed_back(self, k: int, header: dict, table) -> None:
+        """Row k's start of the episode after the handed-back snapshot, as the row would
+        have kept it had it taken the snapshot before it began (LearnerCore's
+        ``_beginning``, batched): the world's replay of that episode (its step-0 record
+        at a later stamp) then rewinds the row there (the kernel's ``_rewind``), instead
+        of the row waiting for a tick the replay skipped or taking the replay's first
+        record with the memory of the abandoned attempt.  A row that kept a start of that
+        episode itself (it began there, exactly) keeps it, as LearnerCore prefers its own
+        (replacing it would also make the replay's deltas before now 'stale': a kept
+        start's stamp dates the attempt); else the hand-back replaces its older start."""
+        trial, episode = int(header["trial"]), int(header["episode"]) + 1
+        if episode >= self.cfg.n_episodes or snapshot_gap(self.params, self.algorithm,
+                                                          episode):
+            return
+        ints, rows = self.rows.ints[k], self.rows
+        bases = [K.START0, K.START0 + 5]
+        keys = [(ints[b + K.ST_TRIAL], ints[b + K.ST_EPISODE]) if ints[b + K.ST_VALID]
+                else (-2, -2) for b in bases]
+        if (trial, episode) in keys:
+            return
+        slot = min((0, 1), key=lambda s: keys[s])
+        b = bases[slot]
+        ints[b + K.ST_VALID], ints[b + K.ST_TRIAL], ints[b + K.ST_EPISODE] = 1, trial, episode
+        ints[b + K.ST_EPOCH], ints[b + K.ST_TICK] = ints[K.LAST_STAMP], -1
+        memory = rows.sv_ints[k, slot]
+        memory[:] = 0
+        memory[K.TRIAL], memory[K.EPISODE] = trial, episode
+        memory[K.DECISIONS] = int(header["decisions"])
+        seed = trial_seeds(self.base_seed, trial)[1]
+        rows.sv_keys[k, slot] = rng.stream_key(np.uint64(seed), np.uint64(self.robot_id))
+        rows.sv_q[k, slot, 0] = table
+        rows.sv_lat_have[k, slot] = False
+        # a record of that start already taken (the replay's, or the abandoned attempt's
+        # re-sent one): the newest goes back there now, as it would on arrival
+        pending = ([self._current] if self._current is not None else []) + list(self._records)
+        for rec, present in reversed(pending):
+            if present[k] and K.rewind_kept(self._cfg_t, self._rows_t, k, rec):
+                break
+        self._progress_due = True
+        self._update_progress()
 
     def on_step(self, data) -> bool:
         """Take a batched step record; True when some row takes it as a new observation
@@ -720,6 +768,8 @@ class BatchLoopback:
             for dest, kind, src, data in deliveries:
                 if kind == "step":
                     self.learners[dest].on_step(data)
+                elif kind == "restore":         # the world's hand-back (a Snapshot)
+                    self.learners[dest].restore(data.header, data.tables[0], handed_back=True)
                 else:
                     self.learners[dest].on_delta(src, data)
             dest = item[0]

@@ -122,6 +122,7 @@ class Rows(NamedTuple):
     delta: np.ndarray        # (K, N_DELTA) deltas made by the last advance()
     has_delta: np.ndarray    # (K,) bool
     snapshot: np.ndarray     # (K,) bool: the row's episode ended in this record
+    ack: np.ndarray          # (K,) bool: the row answers an episode's start it does not act in
     row_done: np.ndarray     # (K,) bool: the row has finished the record in progress
     seen: np.ndarray         # (K, n) int64: relay, every robot's state at the last record
     seen_prev: np.ndarray    # (K, n) int64: ... at the record before it
@@ -146,7 +147,8 @@ def new_rows(k: int, n_robots: int, own_pair: bool, n_tables_shape) -> Rows:
         np.zeros((k, 2, n_robots)), np.zeros((k, 2, n_robots), dtype=np.bool_),
         np.zeros((k, len(DROP_REASONS)), dtype=np.int64),
         np.zeros((k, len(P.BATCH_COMMAND_FIELDS))), np.full((k, N_DELTA), np.nan),
-        np.zeros(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_), np.ones(k, dtype=np.bool_),
+        np.zeros(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_), np.zeros(k, dtype=np.bool_),
+        np.ones(k, dtype=np.bool_),
         np.zeros((k, n_robots), dtype=np.int64), np.zeros((k, n_robots), dtype=np.int64))
 
 
@@ -450,6 +452,7 @@ def _begin_record(rows):
         rows.cmd[k, 0], rows.cmd[k, 1], rows.cmd[k, 2] = 0.0, 0.0, 0.0
         rows.cmd[k, 3] = NO_ACTION
         rows.snapshot[k] = False
+        rows.ack[k] = False
 
 
 @njit
@@ -482,7 +485,7 @@ def _advance(cfg, c, rows, rec, present, begin):
             rows.delta[k, :] = np.nan
     acts = False
     for k in range(ints.shape[0]):
-        if rows.cmd[k, 3] != NO_ACTION:
+        if rows.cmd[k, 3] != NO_ACTION or rows.ack[k]:
             acts = True
     return waiting, made, acts
 
@@ -767,6 +770,13 @@ def _decide(cfg, c, rows, k, rec, stamp):
         ints[k, PEND_S], ints[k, PEND_A] = s_now, a
         rows.cmd[k, 0], rows.cmd[k, 1] = stamp // STAMP_NS, stamp % STAMP_NS
         rows.cmd[k, 2], rows.cmd[k, 3] = ints[k, TRIAL], a
+    elif schedule.answers(cfg.robot, step, cfg.n_robots, cfg.turn_taking):
+        # an episode's start I do not act in: acknowledged (NO_ACTION at this stamp), so
+        # that the world cannot go on before my journal holds the episode before's end
+        # (the node waits for it before any command, msg_docs/recovery.md)
+        rows.cmd[k, 0], rows.cmd[k, 1] = stamp // STAMP_NS, stamp % STAMP_NS
+        rows.cmd[k, 2] = ints[k, TRIAL]
+        rows.ack[k] = True
     return IDLE
 
 
@@ -862,6 +872,16 @@ def _acting(wc, w, k, robot):
     return schedule.acts(robot, ints[k, W_STEP], wc.n_robots, wc.turn_taking)
 
 
+@njit(inline="always")
+def _answers(wc, w, k, robot):
+    """The world waits for robot's command row in row k's current step: it acts, or the
+    step starts an episode (schedule.answers: an acknowledgement where it does not act)."""
+    ints = w.ints
+    if ints[k, W_DONE] or ints[k, W_OVER]:
+        return False
+    return schedule.answers(robot, ints[k, W_STEP], wc.n_robots, wc.turn_taking)
+
+
 @njit
 def _start_episode(wc, w, k):
     """World row k at its episode's start pose (WorldSim._start_episode)."""
@@ -917,6 +937,13 @@ def _world_submit(wc, w, robot, rows, status):
         a = rows[k, C_ACTION]
         if a == NO_ACTION:
             status[k] = SUB_IDLE
+            # at this tick's stamp, where the robot answers but does not act: its
+            # acknowledgement of the episode's start (schedule.answers)
+            if 0 <= robot < wc.n_robots and _is_int(rows[k, C_SEC]) \
+                    and _is_int(rows[k, C_NSEC]) \
+                    and _stamp(rows[k, C_SEC], rows[k, C_NSEC]) == ints[k, W_TICK] * wc.tick_ns \
+                    and _answers(wc, w, k, robot) and not _acting(wc, w, k, robot):
+                w.submitted[k, robot] = True
             continue
         if not 0 <= robot < wc.n_robots:
             status[k] = SUB_UNKNOWN
@@ -940,12 +967,13 @@ def _world_submit(wc, w, robot, rows, status):
 
 @njit
 def _world_ready(wc, w):
-    """(every world whose robots act this tick has all their actions, some world waits
-    for commands)."""
+    """(every world has the command rows it waits for this tick: its acting robots'
+    actions, every robot's answer at an episode's start; some world waits for
+    commands)."""
     ready, waits = True, False
     for k in range(w.ints.shape[0]):
         for r in range(wc.n_robots):
-            if _acting(wc, w, k, r):
+            if _answers(wc, w, k, r):
                 waits = True
                 if not w.submitted[k, r]:
                     ready = False
@@ -1013,6 +1041,19 @@ def accept_steps(cfg_t, rows_t, rec, present):
         n += present[k]
         rewinds += rows.ints[k, REWINDS]
     return n, rewinds
+
+@njit
+def rewind_kept(cfg_t, rows_t, k, rec):
+    """Row k of ``rec``, a record taken before the row kept the start it replays (a
+    hand-back that came after it, BatchLearnerCore._keep_handed_back): the row goes back
+    there (_rewind) when it does; whether it did."""
+    cfg, rows = Config(*cfg_t), Rows(*rows_t)
+    stamp = _stamp(rec[k, S_SEC], rec[k, S_NSEC])
+    if _restart_point(cfg, rows.ints, k, rec, stamp) != POINT_REWIND:
+        return False
+    _rewind(cfg, rows, k, rec, stamp)
+    return True
+
 
 @njit
 def accept_deltas(cfg_t, rows_t, topic_robot, rec, peer_identity):
