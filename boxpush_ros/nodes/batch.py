@@ -173,6 +173,7 @@ class BatchWorldSimNode(Node):
         self.step_encoder = integrity.array_codec(key, P.STEP_TOPIC, self.world.layout,
                                                   cfg.trials * self.world.row_length)
         self.n_cmd = len(P.BATCH_COMMAND_FIELDS)
+        self.cmd_topics = [P.robot_topic(i, CMD_LEAF) for i in range(self.n_robots)]
         # the learners' command records, read without a layout walk (cdr view)
         # (with a team key: a reader of signed records, and each robot's topic's test)
         cmd_layout = P.batched_layout(P.BATCH_COMMAND_LAYOUT, cfg.trials)
@@ -318,32 +319,36 @@ class BatchWorldSimNode(Node):
         self.dropped[what] = self.dropped.get(what, 0) + n
 
     def on_cmd(self, robot, data: bytes):
-        self._record(P.robot_topic(robot, CMD_LEAF), data)
+        # (the lockstep's hot path, once per command: no call it does not need)
+        world = self.world
+        if self.bag is not None:
+            self.bag.write(self.cmd_topics[robot], data, world.tick * world.tick_ns)
         bad = self.check_cmd[robot](data)
         if bad:
             self._count(bad)
             return
         values = self.cmd_reader.view(data)
-        if values is None or not self.started or self.world.done:
+        if values is None or not self.started or world.done:
             self._count("malformed" if values is None else "stale")
             return
-        if values.size != self.world.k * self.n_cmd:
+        if values.size != world.k * self.n_cmd:
             self._count("malformed")
             return
-        got = self.world.submit_ready(robot, values.reshape(self.world.k, self.n_cmd))
+        got = world.submit_ready(robot, values.reshape(world.k, self.n_cmd))
         if got is None:
             self._count("malformed")
             return
         counts, ready = got
-        if counts[K.SUB_OK]:
+        ok, idle = counts[:2].tolist()      # K.SUB_OK, K.SUB_IDLE
+        if ok:
             self.rejoining = False
             self.last_progress = time.monotonic()
-        if counts[K.SUB_OK] + counts[K.SUB_IDLE] < self.world.k:     # rows dropped
+        if ok + idle < world.k:     # rows dropped
             for code in np.flatnonzero(counts[K.SUB_IDLE + 1:]) + K.SUB_IDLE + 1:
                 self._count(K.SUBMIT_STATUS[code], int(counts[code]))
         if ready:
-            self.world.step(self)
-            if self.world.done:
+            world.step(self)
+            if world.done:
                 self.get_logger().info(f"done: {self.world.k} trials"
                                        f"; dropped: {self.drop_report.close()}")
                 if self.bag is None:
@@ -485,7 +490,7 @@ class BatchWorldSimNode(Node):
 
     def _record(self, topic, data):
         if self.bag is not None:
-            write_record(self.bag, topic, data, self.world.tick * self.world.worlds[0].tick_ns)
+            write_record(self.bag, topic, data, self.world.tick * self.world.tick_ns)
 
     def destroy_node(self):
         if self.bag is not None and not self.handed_over:
@@ -708,13 +713,17 @@ class BatchLearnerNode(Node):
         self.finished.set_result(1)
 
     def on_step(self, data: bytes):
+        # (the lockstep's hot path, once per tick: no call it does not need)
         self.last_step_time = time.monotonic()
-        if self._forged(self.check_step(data)):
+        bad = self.check_step(data)
+        if bad:
+            self.core.dropped.add(bad)
             return
+        core = self.core
         values = self.step_reader.view(data)
-        new = values is not None and self.core.on_step(values)
-        while self.core.took_before:
-            k, episode = self.core.took_before.pop(0)
+        new = values is not None and core.on_step(values)
+        while core.took_before:
+            k, episode = core.took_before.pop(0)
             self.get_logger().info(f"restored trial {k} after episode {episode} from the "
                                    "journal's snapshot before (handed the episode its newest "
                                    "one ended)")
@@ -757,25 +766,30 @@ class BatchLearnerNode(Node):
         self.pump()
 
     def pump(self):
-        for out in self.core.poll():
-            if isinstance(out, BatchCommand):
+        core = self.core
+        for out in core.poll():
+            kind = type(out)
+            if kind is BatchCommand:
                 # the snapshots of the records before this one are in the file first
                 # (msg_docs/recovery.md: a row's file never lags its newest episode end
                 # when it acts in the next episode); usually written long since
                 self.journal.wait()
-                self._send(self.cmd_pub, self.cmd_encoder.encode(out.rows))   # (K, 4) array
-            elif isinstance(out, BatchDelta):
+                data = self.cmd_encoder.encode(out.rows)    # (K, 4) array
+                self.cmd_pub.publish(data)
+                self.recent.append((self.cmd_pub, data))
+            elif kind is BatchDelta:
                 # only to readers: a robot without peers (single, separate, a K > 1
                 # shared replica) has none unless a world records them (record_deltas)
                 # or a tool listens
                 if self.peers or self.delta_pub.get_subscription_count():
                     self._send(self.delta_pub, self.delta_encoder.encode(out.rows))
-            elif isinstance(out, Snapshot):   # raw: rclpy's data setter checks each value
+            elif kind is Snapshot:   # raw: rclpy's data setter checks each value
                 self.table_pub.publish(self.snapshot_encoder.encode(
                     P.pack_snapshot(out.tables, out.header)))
                 self.journal.submit(out.header, out.tables[0])     # its own copy
-        self.publish_progress()
-        if self.core.done and not self.finished.done() and self.finish_when_all_are():
+        if core.progress_changed:
+            self.publish_progress()
+        if core.done and not self.finished.done() and self.finish_when_all_are():
             self.finish_checkpoint()
             self.table_pub.wait_for_all_acked(Duration(seconds=5))
             self.get_logger().info(f"robot {self.robot_id} done; "

@@ -571,7 +571,8 @@ class BatchLearnerCore:
             self._rewinds, self._progress_due = rewinds, True
         if n_present:
             self._records.append((rec, present))
-        return bool(present.any())
+            return True
+        return False
 
     def restore_from_file(self, header: dict, table, before=None) -> bool:
         """As :meth:`restore`, from this learner's own checkpoint (team/batch_checkpoint.py

@@ -196,6 +196,8 @@ class CheckpointJournal:
         """Until every snapshot submitted up to ``seq`` (default: all) is in the file;
         the seconds waited (counted in ``waits``/``wait_s`` when > 0).  Raises what the
         thread could not write."""
+        if seq is None and self._written >= self._submitted and self._error is None:
+            return 0.0      # the lockstep's usual case, without the lock (ints under the GIL)
         with self._cv:
             seq = self._submitted if seq is None else seq
             if self._written >= seq:
