@@ -112,7 +112,8 @@ def _assert_same(a, b):
 @pytest.fixture(scope="module")
 def batch_bags(tmp_path_factory):
     """K = 3 batched bags of two algorithms (testing.batch_bag) and the engine's runs:
-    cooperative's with the Q-deltas (record_deltas), single's as by default, without."""
+    cooperative's with the Q-deltas and the commands (record_deltas, record_commands),
+    single's as by default, without."""
     from boxpush_ros.cli.experiment import bag_metadata
     from boxpush_ros.core.trials import run_comparison
     from boxpush_ros.testing.batch_bag import record_batch_bag
@@ -120,7 +121,8 @@ def batch_bags(tmp_path_factory):
     out = {}
     for alg in ("single", "cooperative"):
         record_batch_bag(root / alg, SHORT, alg, 3, 0, metadata=bag_metadata(SHORT, alg, 3, 0),
-                         record_tables="last", record_deltas=alg == "cooperative")
+                         record_tables="last", record_deltas=alg == "cooperative",
+                         record_commands=alg == "cooperative")
         out[alg] = (root / alg, run_comparison(SHORT, [alg], 3, 0, record_paths=True))
     return out
 
@@ -208,7 +210,8 @@ def test_batch_bag_holds_the_bytes_the_batched_world_records(tmp_path, batch_bag
     run_team_in_process(SHORT, alg, trials=3, timeout=180, batch=True, team_key=False,
                         world_extra={"record": str(bag),
                                      "record_metadata": bag_metadata(SHORT, alg, 3, 0),
-                                     "record_tables": "last", "record_deltas": True})
+                                     "record_tables": "last", "record_deltas": True,
+                                     "record_commands": True})
 
     def per_topic(path):
         out = {}
@@ -283,3 +286,42 @@ def test_chunk_groups_keep_a_readers_topics_apart(tmp_path, monkeypatch):
         got = [(ch.topic, m.data, m.log_time) for _s, ch, m in
                mcap.reader.make_reader(f).iter_messages(log_time_order=True)]
     assert got == every
+
+
+def test_recorded_commands_repeat_the_step_records_actions(batch_bags, tmp_path):
+    """What makes a K > 1 world's commands optional (record_commands): each accepted
+    command row's action is the action of that robot in the next record of its trial's
+    row; by default (record_commands false) a K > 1 bag has no cmd_batch topic, a K = 1
+    batched bag (records without actions) always has it."""
+    from boxpush_ros.cli.experiment import bag_metadata
+    from boxpush_ros.team import cdr
+    from boxpush_ros.testing.batch_bag import record_batch_bag
+    path, _ref = batch_bags["cooperative"]
+    n, k = 3, 3
+    row = P.batched_step_row(n, k)
+    actions_at = P.step_length(n)
+    # (trial, stamp) -> that row's actions in the record after the one of that stamp
+    after, last = {}, {}
+    commands = []
+    with BagReader(path) as r:
+        for m in r.messages():
+            values = np.asarray(cdr.float64_array_values(m.data))
+            if m.topic == P.STEP_TOPIC:
+                for t, rec in enumerate(values.reshape(k, row)):
+                    stamp = (rec[0], rec[1])
+                    if last.get(t) is not None and last[t] != stamp:
+                        after.setdefault((t, last[t]), rec[actions_at:actions_at + n])
+                    last[t] = stamp
+            elif m.topic.endswith("/cmd_batch"):
+                robot = int(m.topic.split("robot_")[1].split("/")[0])
+                commands += [(robot, c) for c in values.reshape(k, 4)]
+    acted = [(robot, c) for robot, c in commands if c[3] != P.NO_ACTION]
+    assert acted and len({robot for robot, _c in acted}) == n
+    for robot, (sec, nsec, trial, action) in acted:
+        assert after[(int(trial), (sec, nsec))][robot] == action
+    for trials, flag, has in ((2, False, False), (2, True, True), (1, False, True)):
+        bag = tmp_path / f"k{trials}_{flag}"
+        record_batch_bag(bag, SHORT, "single", trials, 0, record_commands=flag,
+                         metadata=bag_metadata(SHORT, "single", trials, 0))
+        with BagReader(bag) as r:
+            assert (P.robot_topic(0, "cmd_batch") in {t.name for t in r.topics}) == has

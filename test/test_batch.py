@@ -277,8 +277,9 @@ def _recorded_batch(tmp_path, algorithm, k, **extra):
 def test_batched_world_records_one_bag_that_analysis_reads(tmp_path, algorithm):
     """record:= on the batched world: one bag whose table is train's episodes.csv byte for
     byte, with every (trial, episode)'s path, each trial's obstacles and final Q-tables;
-    the step records carry the "trials" dim, the commands are in it, and the deltas with
-    record_deltas (cooperative here; single's bag, as by default, has none)."""
+    the step records carry the "trials" dim, the commands and the deltas are in it with
+    record_commands and record_deltas (cooperative here; single's bag, as by default, has
+    neither)."""
     from boxpush_ros.analysis.bagdata import load_bag
     from boxpush_ros.bag import BagReader
     from boxpush_ros.core.algorithms import get_spec
@@ -288,7 +289,7 @@ def test_batched_world_records_one_bag_that_analysis_reads(tmp_path, algorithm):
     k = 3
     deltas = algorithm == "cooperative"
     run, bag, ref = _recorded_batch(tmp_path, algorithm, k, record_tables="all",
-                                    record_deltas=deltas)
+                                    record_deltas=deltas, record_commands=deltas)
     data = load_bag(bag)
     assert data.trials_per_tick == k and data.algorithm == algorithm and data.warnings == []
     write_episodes_csv(tmp_path / "bag.csv", data.table)
@@ -311,7 +312,7 @@ def test_batched_world_records_one_bag_that_analysis_reads(tmp_path, algorithm):
     assert counts[P.EPISODE_TOPIC] == k * (SHORT.episodes + 1)
     for i in range(spec.n_robots):
         assert counts[P.robot_topic(i, "q_table")] == k * (SHORT.episodes + 1)
-        assert counts[P.robot_topic(i, "cmd_batch")] > 0
+        assert (counts.get(P.robot_topic(i, "cmd_batch"), 0) > 0) == deltas
         assert (counts.get(P.robot_topic(i, "q_delta"), 0) > 0) == deltas
     assert not any(run.dropped.values())
 

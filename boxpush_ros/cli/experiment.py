@@ -66,6 +66,11 @@ def build_parser() -> Parser:
                         "(robot_<i>/q_delta; the world then receives every delta: ~15%% more "
                         "CPU a tick; the analysis does not read them; a single-trial team's "
                         "bag always keeps them)")
+    p.add_argument("--record-commands", action="store_true",
+                   help="a batched team's bag also keeps the learners' batched commands "
+                        "(robot_<i>/cmd_batch; each step record row carries every robot's "
+                        "action already, msg_docs/step.md; the analysis does not read them; "
+                        "a single-trial team's bag always keeps them)")
     p.add_argument("--batch", action=argparse.BooleanOptionalAction, default=None,
                    help="trial-batched lockstep (the default with --trials > 1): each "
                         "algorithm's trials run together in one team, K = --trials worlds "
@@ -120,6 +125,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    log=None, progress=None, domain: int | None = None,
                    batch: bool = False, respawn: int = DEFAULT_RESPAWN,
                    record_tables: str = "last", record_deltas: bool = False,
+                   record_commands: bool = False,
                    parallel: bool = True, team_key: bool = True) -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, its own team; the teams side by side
     (``parallel``, see :func:`teams_at_once`) or one after another; episodes.csv and
@@ -132,7 +138,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     domain of every team (default: a free one leased per team); each team's domain is
     printed on stderr in any case, so a user can watch the live run.  ``batch``: each
     team runs its ``trials`` together (K = trials per tick), its bag keeping
-    the snapshots ``record_tables`` says (and the Q-deltas with ``record_deltas``).
+    the snapshots ``record_tables`` says (and the Q-deltas with ``record_deltas``, the
+    learners' commands with ``record_commands``).
     ``team_key``: each team gets a fresh team key (nodes/launch.py ``team_key_file``).
 
     When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the
@@ -207,6 +214,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
         if extra and batch:
             extra["record_tables"] = record_tables
             extra["record_deltas"] = record_deltas
+            extra["record_commands"] = record_commands
         bar = progress(alg) if progress else Progress(alg, mode="off")
         with bar:
             if in_process:
@@ -345,6 +353,7 @@ def experiment(argv=None) -> int:
                             respawn=DEFAULT_RESPAWN if args.respawn is None else args.respawn,
                             record_tables=args.record_tables,
                             record_deltas=args.record_deltas,
+                            record_commands=args.record_commands,
                             command=[PROG, *(argv or sys.argv[1:])], log=log,
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),

@@ -86,13 +86,24 @@ def restore_qos(k: int) -> QoSProfile:
                       durability=qos.RESTORE_QOS.durability)
 
 
-def batch_topics(n_robots: int, deltas: bool = False) -> dict:
+def records_commands(record_commands: bool, trials: int) -> bool:
+    """Whether a recording batched world writes the learners' batched commands: with
+    ``record_commands``, and always at K = 1, whose step records carry no actions
+    (msg_docs/step.md); at K > 1 every step record row holds each robot's action in the
+    move that led to it, so the commands repeat what the bag has (the analysis and the
+    viewers read neither)."""
+    return bool(record_commands) or trials == 1
+
+
+def batch_topics(n_robots: int, deltas: bool = False, commands: bool = True) -> dict:
     """name -> (type, QoS name) of what a recording batched world writes (``deltas``:
-    with the learners' batched Q-deltas, its ``record_deltas``)."""
+    with the learners' batched Q-deltas, its ``record_deltas``; ``commands``: with their
+    batched commands, :func:`records_commands`)."""
     team = P.team_topics(n_robots)
     topics = {t: team[t] for t in (P.STEP_TOPIC, P.EPISODE_TOPIC)}
     for i in range(n_robots):
-        topics[P.robot_topic(i, CMD_LEAF)] = ("std_msgs/msg/Float64MultiArray", "STEP_QOS")
+        if commands:
+            topics[P.robot_topic(i, CMD_LEAF)] = ("std_msgs/msg/Float64MultiArray", "STEP_QOS")
         for leaf in ("q_delta", "q_table", "ready") if deltas else ("q_table", "ready"):
             topics[P.robot_topic(i, leaf)] = team[P.robot_topic(i, leaf)]
     return topics
@@ -109,6 +120,7 @@ class BatchWorldConfig:
     record_metadata: str
     record_tables: str
     record_deltas: bool
+    record_commands: bool
     algorithm: str
     seed: int
     params: ModelParams
@@ -127,6 +139,10 @@ WORLD_PARAMETERS = (
               "batched Q-deltas and writes them (robot_<i>/q_delta): one more delivery per "
               "delta and tick, ~15% of a K = 30 separate team's CPU (BENCHMARKS.md); the "
               "analysis does not read them"),
+    NodeParam("record_commands", False, "a recording world also writes the learners' "
+              "batched commands (robot_<i>/cmd_batch): at K > 1 every step record row "
+              "carries each robot's action already (msg_docs/step.md); the analysis does not "
+              "read them; at K = 1 they are always written (its records carry no actions)"),
 ) + team_parameters("base seed: trial k's layout and learning seeds derive from it")
 
 
@@ -209,6 +225,8 @@ class BatchWorldSimNode(Node):
             self._open_bag()
         elif cfg.record:       # the bag stays open: only its subscriptions are new
             listen_for_bag(self, self._bag_listen(), self._record)
+        # the bag that takes the learners' commands (record_commands), else None
+        self.cmd_bag = self.bag if records_commands(cfg.record_commands, cfg.trials) else None
         self.timer = self.create_timer(0.05, self.on_timer)
         self.drop_report = DropReport(self, self.dropped)
         self.get_logger().info(f"{cfg.algorithm}: {self.n_robots} robot(s), {cfg.trials} trials "
@@ -321,8 +339,8 @@ class BatchWorldSimNode(Node):
     def on_cmd(self, robot, data: bytes):
         # (the lockstep's hot path, once per command: no call it does not need)
         world = self.world
-        if self.bag is not None:
-            self.bag.write(self.cmd_topics[robot], data, world.tick * world.tick_ns)
+        if self.cmd_bag is not None:
+            self.cmd_bag.write(self.cmd_topics[robot], data, world.tick * world.tick_ns)
         bad = self.check_cmd[robot](data)
         if bad:
             self._count(bad)
@@ -434,7 +452,9 @@ class BatchWorldSimNode(Node):
         self.last_episode = n_episodes(cfg.params) - 1
         # chunks compressed off the lockstep's thread: ~0.1 ms a tick at K = 30
         self.bag = open_world_bag(self, cfg.record, cfg.record_metadata,
-                                  batch_topics(self.n_robots, cfg.record_deltas),
+                                  batch_topics(self.n_robots, cfg.record_deltas,
+                                               records_commands(cfg.record_commands,
+                                                                cfg.trials)),
                                   self._bag_listen(),
                                   self._record, background_chunks=True)
         self.finals_recorded = {i: set() for i in range(self.n_robots)}   # their trials

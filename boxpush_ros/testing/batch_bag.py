@@ -3,8 +3,8 @@
 ``record_batch_bag`` runs :class:`boxpush_ros.team.batch.BatchLoopback` (the in-memory
 batched team, messages in order) and writes what the batched world node records
 (``nodes/batch.py`` ``BatchWorldSimNode``, ``record:=``): the robots' ``ready``, the
-batched step records, the episode summaries, each robot's batched commands (and deltas,
-``record_deltas``) and the snapshots ``record_tables`` keeps, each topic's messages the same bytes in the
+batched step records, the episode summaries, each robot's batched commands
+(``record_commands``, or K = 1) and deltas (``record_deltas``) and the snapshots ``record_tables`` keeps, each topic's messages the same bytes in the
 same order with the same log time (the world's tick times ``tick_ns``).  The MCAP file
 itself may chunk differently (over DDS the topics interleave as they arrive).
 
@@ -27,19 +27,22 @@ __all__ = ["record_batch_bag"]
 
 
 def record_batch_bag(path, params, algorithm, trials, base_seed=0, *, metadata="{}",
-                     record_tables="last", record_deltas=False):
+                     record_tables="last", record_deltas=False, record_commands=False):
     """Run a K = ``trials`` batched team and record it to the bag directory ``path`` as
     the batched world does with ``record:=path record_metadata:=metadata
-    record_tables:=... record_deltas:=...``.  Returns (world, learners, {(robot, trial): final table})."""
+    record_tables:=... record_deltas:=... record_commands:=...``.  Returns (world,
+    learners, {(robot, trial): final table})."""
     from std_msgs.msg import Float64MultiArray  # noqa: F401 - rclpy's types for the bag
 
-    from ..nodes.batch import CMD_LEAF, batch_topics
+    from ..nodes.batch import CMD_LEAF, batch_topics, records_commands
     from ..nodes.recording import open_world_bag
 
     team = _RecordingBatchTeam(params, algorithm, trials, base_seed, record_tables,
                                record_deltas)
+    team.record_commands = records_commands(record_commands, trials)
     team.bag = open_world_bag(_NoNode(), str(path), metadata,
-                              batch_topics(team.n, record_deltas), {}, team.write)
+                              batch_topics(team.n, record_deltas, team.record_commands), {},
+                              team.write)
     try:
         team.cmd_leaf = CMD_LEAF
         team.announce()
@@ -111,8 +114,9 @@ class _RecordingBatchTeam(BatchLoopback):
 
     def _record_out(self, robot, msg):
         if isinstance(msg, BatchCommand):
-            self.write(P.robot_topic(robot, self.cmd_leaf),
-                       self.cmd_encoder.encode(np.ravel(msg.rows).tolist()))
+            if self.record_commands:
+                self.write(P.robot_topic(robot, self.cmd_leaf),
+                           self.cmd_encoder.encode(np.ravel(msg.rows).tolist()))
         elif isinstance(msg, BatchDelta) and self.record_deltas:
             self.write(P.robot_topic(robot, "q_delta"),
                        self.delta_encoder.encode(np.ravel(msg.rows).tolist()))
