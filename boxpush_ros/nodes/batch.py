@@ -14,7 +14,8 @@ team, so the monitor and ``experiment`` read them unchanged.
 
 Scope (msg_docs/step_protocol.md section 11): dropped-message counts on /boxpush/status
 and ``record:=`` (one bag: the batched records, the summaries, the per-trial snapshots,
-the batched deltas and commands) as the K = 1 nodes; a learner restarted with the same
+the batched deltas and commands with ``record_deltas`` / ``record_commands``) as the
+K = 1 nodes; a learner restarted with the same
 command gets its last snapshot of each trial back from the world and every world
 replays its own episode; a world restarted with the same command resumes each world at
 its own current episode from the learners' progress rows, its bag continued in a second
