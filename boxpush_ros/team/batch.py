@@ -448,6 +448,7 @@ class BatchLearnerCore:
         self.took_before = []        # (row, episode) restored from that one (the node logs)
         self._records = deque()      # (rows, present) of batched step records to process
         self._current = None         # the record in progress
+        self._advanced = None        # on_step's advance of it (accept_advance), for poll
         self._done = None
         self.dropped = DropCounts(self.rows.dropped)
         # progress (msg_docs/recovery.md): recomputed after a record in which it can have
@@ -566,9 +567,19 @@ class BatchLearnerCore:
         if self.from_file:
             self._first_episode_afresh(rec)
         present = np.zeros(self.k, dtype=np.bool_)
-        n_present, rewinds = K.accept_steps(self._cfg_t, self._rows_t, rec, present)
+        if not self.peers and self._current is None and not self._records:
+            # nothing in progress and no row can wait for a peer: accepted and advanced in
+            # one compiled call (poll emits what it made: _advanced)
+            n_present, rewinds, advanced, *result = K.accept_advance(
+                self._cfg_t, self._c_t, self._rows_t, rec, present, self._key_trial)
+        else:
+            n_present, rewinds = K.accept_steps(self._cfg_t, self._rows_t, rec, present)
+            advanced = False
         if rewinds != self._rewinds:        # a row went back to an episode start
             self._rewinds, self._progress_due = rewinds, True
+        if advanced:
+            self._current, self._advanced = (rec, present), result
+            return True
         if n_present:
             self._records.append((rec, present))
             return True
@@ -649,15 +660,19 @@ class BatchLearnerCore:
         out = []
         rows = self.rows
         while True:
-            begin = self._current is None
-            if begin:
-                if not self._records:
-                    return out
-                self._current = self._records.popleft()
-                self._stream_keys(*self._current)
-            rec, present = self._current
-            waiting, made, acts, snap, done = K.advance(self._cfg_t, self._c_t, self._rows_t,
-                                                        rec, present, begin)
+            if self._advanced is not None:      # on_step advanced it already
+                waiting, made, acts, snap, done = self._advanced
+                self._advanced = None
+            else:
+                begin = self._current is None
+                if begin:
+                    if not self._records:
+                        return out
+                    self._current = self._records.popleft()
+                    self._stream_keys(*self._current)
+                rec, present = self._current
+                waiting, made, acts, snap, done = K.advance(self._cfg_t, self._c_t,
+                                                            self._rows_t, rec, present, begin)
             if made:
                 out.append(BatchDelta(rows.delta.copy()))
             if waiting:

@@ -1073,6 +1073,33 @@ def advance(cfg_t, c_t, rows_t, rec, present, begin):
     return waiting, made, acts, snap, done
 
 @njit
+def accept_advance(cfg_t, c_t, rows_t, rec, present, key_trial):
+    """accept_steps, then (some row present, none with a trial whose stream key
+    ``key_trial`` does not hold: BatchLearnerCore._stream_keys has nothing to do) advance
+    with ``begin``, in one call: (rows present, rewinds, advanced, then advance's five
+    values, or zeros when not advanced).  A learner whose rows never wait for a peer's
+    delta takes its usual tick this way (one compiled call instead of two)."""
+    rows, cfg = Rows(*rows_t), Config(*cfg_t)
+    _accept_steps(cfg, rows, rec, present)
+    n, rewinds = 0, 0
+    for k in range(present.shape[0]):
+        n += present[k]
+        rewinds += rows.ints[k, REWINDS]
+    keys_due = False
+    for k in range(present.shape[0]):
+        if present[k] and rec[k, S_TRIAL] != key_trial[k]:
+            keys_due = True
+    if n == 0 or keys_due:
+        return n, rewinds, False, 0, False, False, False, False
+    waiting, made, acts = _advance(cfg, Constants(*c_t), rows, rec, present, True)
+    snap, done = False, True
+    for k in range(rows.ints.shape[0]):
+        snap = snap or rows.snapshot[k]
+        done = done and rows.ints[k, STAGE] == DONE
+    return n, rewinds, True, waiting, made, acts, snap, done
+
+
+@njit
 def world_record(wc_t, c_t, w_t, out):
     return _world_record(WorldConfig(*wc_t), Constants(*c_t), Worlds(*w_t), out)
 
