@@ -72,12 +72,13 @@ def _instrument():
                                  "_record", "on_timer"], "world")
     _patch(TB.BatchLearnerCore, ["on_step", "on_delta", "poll", "_update_progress",
                                  "take_progress"], "core")
-    _patch(TB.BatchWorldSim, ["submit_counts", "ready", "step", "record", "_summary",
-                              "waits_for_commands"], "wsim")
+    _patch(TB.BatchWorldSim, ["submit_counts", "submit_ready", "ready", "step", "record",
+                              "_summary", "waits_for_commands"], "wsim")
     _patch(cdr.Float64ArrayEncoder, ["encode", "view"], "cdr")
     # the kernels as the cores call them (module attributes looked up per call)
-    _patch(K, ["accept_steps", "accept_deltas", "advance", "world_record", "world_submit",
-               "world_ready", "world_tick"], "kernel")
+    _patch(K, ["accept_steps", "accept_deltas", "advance", "accept_advance", "world_record",
+               "world_submit", "world_submit_ready", "world_ready", "world_tick", "world_step"],
+           "kernel")
 
 
 def _mark(*args, **kwargs):

@@ -188,7 +188,8 @@ def test_batch_bag_is_the_engines_run(batch_bags, alg, tmp_path):
             assert np.array_equal(data.trial_q_tables[(i, t)],
                                   ref.q_tables[t, spec.table_of_robot[i]])
     with BagReader(path) as r:
-        assert set(r.topic_types) == set(batch_topics(spec.n_robots, alg == "cooperative"))
+        assert set(r.topic_types) == set(batch_topics(spec.n_robots, alg == "cooperative",
+                                                      alg == "cooperative"))
         counts = {t.name: t.count for t in r.topics}
     assert counts[P.EPISODE_TOPIC] == 3 * (SHORT.episodes + 1)
     assert all(counts[P.robot_topic(i, "q_table")] == 3 for i in range(spec.n_robots))

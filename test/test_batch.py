@@ -400,7 +400,10 @@ def test_batched_learners_drop_duplicates_and_strays(algorithm, k):
             total[reason] = total.get(reason, 0) + n
     assert total.get("duplicate", 0) > 0
     if algorithm == "shared" and k > 1:
-        assert total.get("malformed", 0) > 0 and set(total) <= {"duplicate", "malformed"}
+        # (its rows never wait: a record is taken at once, so a copy delivered after it is
+        # stale, one delivered before it is taken a duplicate)
+        assert total.get("malformed", 0) > 0 and set(total) <= {"duplicate", "stale",
+                                                                 "malformed"}
     else:
         assert total.get("foreign", 0) > 0 and set(total) <= {"duplicate", "stale", "foreign"}
 
