@@ -84,9 +84,21 @@ def test_sigterm_stops_experiment_with_143_and_keeps_episodes(tmp_path, ros_env)
         assert "Traceback" not in log.read_text(errors="replace"), log
 
 
+def _as_a_terminal_starts_it():
+    """In the child before exec: SIGINT and SIGTERM at their defaults and unblocked, as a
+    shell starts a foreground command.  An ignored SIGINT survives exec (and Python then
+    keeps it ignored), and so does a blocked one: a test worker whose SIGINT another test
+    left ignored or blocked would start a ``train`` that Ctrl-C cannot stop (once in CI:
+    train ran to its end and exited 0)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 def _stop_after(cmd, env, sig, wait_for=None, delay=0.0):
     """Start ``cmd``, wait for ``wait_for`` on stderr (or ``delay`` s), send ``sig``."""
-    p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=_as_a_terminal_starts_it)
     if wait_for:
         line, end = "", time.monotonic() + 120
         while wait_for not in line and time.monotonic() < end and p.poll() is None:
