@@ -333,6 +333,10 @@ class BatchWorldSimNode(Node):
                 f"there (tick {self.world.tick})")
             self.rejoining = True
         self.publish_record(self.world.record())
+        if self.world.done:
+            # killed after its learners had finished every trial: nothing is left to
+            # step, and no command will come (before, it waited for one forever)
+            self._all_done()
 
     def _count(self, what, n=1):
         self.dropped[what] = self.dropped.get(what, 0) + n
@@ -368,13 +372,18 @@ class BatchWorldSimNode(Node):
         if ready:
             world.step(self)
             if world.done:
-                self.get_logger().info(f"done: {self.world.k} trials"
-                                       f"; dropped: {self.drop_report.close()}")
-                if self.bag is None:
-                    self._finish()
-                else:       # the learners' last snapshots into the bag first
-                    self._finish_deadline = time.monotonic() + 5.0
-                    self.create_timer(0.05, self._finish_recording)
+                self._all_done()
+
+    def _all_done(self):
+        """Every trial is over (the last tick, or a restarted world whose learners had
+        finished them all): the run ends, once the bag has the final snapshots."""
+        self.get_logger().info(f"done: {self.world.k} trials"
+                               f"; dropped: {self.drop_report.close()}")
+        if self.bag is None:
+            self._finish()
+        else:       # the learners' last snapshots into the bag first
+            self._finish_deadline = time.monotonic() + 5.0
+            self.create_timer(0.05, self._finish_recording)
 
     def _finish(self):
         if not self.finished.done():
