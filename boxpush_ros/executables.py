@@ -15,6 +15,8 @@ EXECUTABLES = {
     # trial-batched teams: K trials per lockstep tick (msg_docs/step_protocol.md s11)
     "batch_world_sim": "boxpush_ros.nodes.batch:world_main",
     "batch_learner": "boxpush_ros.nodes.batch:learner_main",
+    # several of the nodes above in one process (composition: a team's nodes together)
+    "container": "boxpush_ros.nodes.container:main",
     "experiment": "boxpush_ros.cli.experiment:main",
     "analyze": "boxpush_ros.cli.analyze:main",
     "report": "boxpush_ros.cli.report:main",

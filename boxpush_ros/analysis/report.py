@@ -352,7 +352,10 @@ def ros_lines(ros: RosResult, walls: dict) -> list:
     moves = {a: int(t["iterations"][t["algorithm"] == a].sum()) for a in ALGS}
     k = ros.trials_per_tick
     total = sum(ros.bag_bytes.values())
-    L = [f"* ROS 2 run: {ros.run.get('mode')}, {ros.trials} trials x 4 algorithms, "
+    layout = ros.run.get("layout")     # (run.json of runs before team layouts: none)
+    L = [f"* ROS 2 run: {ros.run.get('mode')}"
+         + (f" (team layout: {layout}, nodes/launch.py LAYOUTS)" if layout else "")
+         + f", {ros.trials} trials x 4 algorithms, "
          + (f"one trial-batched team per algorithm (K = {k} trials per tick)" if k > 1 else
             "K = 1 teams (one trial after another)") + "; "
          + ", ".join(f"{a} {moves[a]} box moves in {per.get(a, math.nan):.0f} s" for a in ALGS)

@@ -4,8 +4,10 @@
     ros2 run boxpush_ros experiment --algorithm shared --in-process
 
 Every algorithm runs as its own team: world_sim and the learners as separate OS
-processes started as ``ros2 run`` starts them (or, with ``--in-process``, all nodes on
-one executor here), in a ROS domain of its own.  With ``--trials N`` > 1 a team runs
+processes started as ``ros2 run`` starts them (``--layout team``: each team's nodes
+composed in one container process, ``learners``: the learners in one and the world in
+another, nodes/container.py; ``--in-process``: all nodes on one executor here), in a ROS
+domain of its own.  With ``--trials N`` > 1 a team runs
 its N trials together, N worlds per lockstep tick (the trial-batched nodes,
 nodes/batch.py; msg_docs/step_protocol.md section 11); ``--no-batch`` keeps one world
 per tick, the trials in sequence.  Writes the same episodes.csv and run.json as ``train``; for
@@ -24,6 +26,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 
 from ..analysis.summary import format_summary, summarize
+from ..nodes.launch import LAYOUTS
 from ..team.protocol import RECORD_TABLES
 from ..results import prefetch_versions, table_from_summaries, write_episodes_csv, \
     write_run_json
@@ -42,6 +45,12 @@ def build_parser() -> Parser:
     add_model_arguments(p)
     p.add_argument("--in-process", action="store_true",
                    help="all nodes in this process on one executor (default: one process each)")
+    p.add_argument("--layout", choices=LAYOUTS, default="processes",
+                   help="how a team's nodes map to processes: processes (one per node, as "
+                        "ros2 run starts them; the default), learners (the robots' learners "
+                        "composed in one container process, the world in its own), team "
+                        "(the whole team in one container: about half the CPU per tick; "
+                        "every message still goes through the ROS 2 graph)")
     p.add_argument("--executor", choices=("events", "single"), default="events",
                    help="executor for --in-process (default: events)")
     p.add_argument("--timeout", type=float, default=3600.0,
@@ -126,7 +135,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                    batch: bool = False, respawn: int = DEFAULT_RESPAWN,
                    record_tables: str = "last", record_deltas: bool = False,
                    record_commands: bool = False,
-                   parallel: bool = True, team_key: bool = True) -> ExperimentResult:
+                   parallel: bool = True, team_key: bool = True,
+                   layout: str = "processes") -> ExperimentResult:
     """Each algorithm through the ROS 2 graph, its own team; the teams side by side
     (``parallel``, see :func:`teams_at_once`) or one after another; episodes.csv and
     run.json (and with ``record`` the bags, ``out/bags/<algorithm>``) in ``out``, the
@@ -141,6 +151,8 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     the snapshots ``record_tables`` says (and the Q-deltas with ``record_deltas``, the
     learners' commands with ``record_commands``).
     ``team_key``: each team gets a fresh team key (nodes/launch.py ``team_key_file``).
+    ``layout``: how each team's nodes map to processes (nodes/launch.py ``LAYOUTS``; not
+    with ``in_process``, which has every node here).
 
     When a team fails (CliError) or the run is interrupted (KeyboardInterrupt), the
     episodes completed so far still go to episodes.csv, and run.json says ``status``
@@ -157,6 +169,9 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
             raise CliError(f"bag '{os.path.join(out, 'bags', taken[0])}' exists; choose another --out")
         os.makedirs(os.path.join(out, "bags"), exist_ok=True)
     mode = "ros2-in-process" if in_process else "ros2-processes"
+    where = "one process" if in_process else {
+        "processes": "separate processes", "learners": "the learners in one container",
+        "team": "the team in one container"}[layout]
     runs, partial, partial_dropped = {}, {}, {}
     t0 = time.monotonic()
 
@@ -187,7 +202,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 trials_per_tick=trials if batch else 1,
                 status=status, reason=reason, episodes_completed=len(table["episode"]),
                 dropped=dropped, foreign_traffic=foreign, forged_traffic=forged,
-                team_key=bool(team_key),
+                team_key=bool(team_key), layout="in-process" if in_process else layout,
                 wall_time_s=result.wall_time_s,
                 wall_time_per_algorithm_s={a: runs[a].wall_time for a in algorithms
                                            if a in runs},
@@ -200,7 +215,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
     def run_one(alg, cancel=None):
         """One algorithm's team; its TeamRun (or the team's exception)."""
         say(f"{alg}: {trials} trial(s) through ROS 2 "
-            f"({'one process' if in_process else 'separate processes'}, "
+            f"({where}, "
             f"{trials if batch else 1} world(s) per tick)")
 
         def announce(domain_id, exclusive, alg=alg):
@@ -229,7 +244,7 @@ def run_experiment(params, algorithms, trials: int, seed: int, *, out: str | Non
                 params, alg, trials, seed, timeout, log_dir=log_dir,
                 step_timeout=step_timeout, world_extra=extra, progress=bar,
                 domain_id=domain, on_domain=announce, batch=batch, respawn=respawn,
-                cancel=cancel, team_key=team_key)
+                cancel=cancel, team_key=team_key, layout=layout)
 
     def keep_partial(alg, e):
         got = getattr(e, "team_run", None)
@@ -332,6 +347,8 @@ def experiment(argv=None) -> int:
         raise CliError("--timeout and --step-timeout must be > 0")
     if args.respawn is not None and args.respawn < 0:
         raise CliError("--respawn must be >= 0")
+    if args.in_process and args.layout != "processes":
+        raise CliError("--layout is for teams in processes of their own, not --in-process")
     batch = choose_batch(args)
     if args.record and not args.out:
         raise CliError("--record needs --out (the bags go to OUT/bags/<algorithm>)")
@@ -358,7 +375,7 @@ def experiment(argv=None) -> int:
                             progress=lambda alg: Progress(f"{PROG}: {alg}", unit="episodes",
                                                           mode="off" if args.quiet else "auto"),
                             domain=domain, batch=batch, parallel=args.parallel,
-                            team_key=args.team_key)
+                            team_key=args.team_key, layout=args.layout)
     if not args.quiet:
         print(format_summary(summarize(result.table, params.max_iterations)))
         if out:

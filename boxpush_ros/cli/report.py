@@ -41,12 +41,20 @@ import time
 from datetime import datetime, timezone
 
 from ..core.params import ALGORITHMS
+from ..nodes.launch import LAYOUTS
 from .common import CliError, Parser, add_trials_argument, positive_argument, run_cli, \
     say_line, seed_argument, writable_dir
 from .progress import Progress
 
 PROG = "report"
 ALGS = ALGORITHMS
+# the ROS 2 run's team layout (nodes/launch.py LAYOUTS): each team composed in one
+# container process, its nodes talking over their topics (BENCHMARKS.md, "Team layouts")
+ROS_LAYOUT = "team"
+LAYOUT_WORDS = {"team": "each team's nodes composed in one container process",
+                "learners": "each team's learners in one container process, its world in "
+                            "another",
+                "processes": "one process per node"}
 
 
 def build_parser() -> Parser:
@@ -64,6 +72,12 @@ def build_parser() -> Parser:
     p.add_argument("--ros-unbatched", action="store_true",
                    help="run the ROS 2 trials one after another in K = 1 teams instead of one "
                         "trial-batched team per algorithm (slow: for comparison)")
+    p.add_argument("--ros-layout", choices=LAYOUTS, default=ROS_LAYOUT,
+                   help=f"how each team's nodes map to processes in the ROS 2 run (default "
+                        f"{ROS_LAYOUT}: each team's world and learners composed in one "
+                        f"container process, every message through the ROS 2 graph, about "
+                        f"half the CPU per tick; processes: one process per node, as ros2 run "
+                        f"starts them; learners: the learners in one container)")
     p.add_argument("--ablation-trials", type=int, help="trials per ablation level (default 30; "
                    "quick 5)")
     p.add_argument("--ablation-levels", choices=("all", "first"),
@@ -94,7 +108,8 @@ def log(msg: str) -> None:
 
 # -- 1. the ROS 2 run -------------------------------------------------------------------
 
-def run_ros(out: str, params, trials: int, seed: int, timeout: float, batch: bool):
+def run_ros(out: str, params, trials: int, seed: int, timeout: float, batch: bool,
+            layout: str = ROS_LAYOUT):
     """The paper's protocol through ROS 2, recorded: an :class:`analysis.report.RosResult`
     (its bags not read yet: :func:`read_ros`)."""
     from ..analysis.report import RosResult
@@ -106,18 +121,19 @@ def run_ros(out: str, params, trials: int, seed: int, timeout: float, batch: boo
             str(params.max_iterations), "--trials", str(trials), "--seed", str(seed),
             "--batch" if batch else "--no-batch", "--record",
             *(["--record-tables", "last"] if batch else []), "--timeout", str(timeout),
-            "--out", out]
+            "--layout", layout, "--out", out]
     log(f"step 1/5: the paper's protocol through ROS 2 ({params.episodes} episodes, cap "
         f"{params.max_iterations}, {trials} trial(s) of seed {seed}, "
         + (f"one trial-batched team per algorithm, K = {trials}" if batch else
            "K = 1 teams, trial after trial") + ", the four algorithms' teams side by side, "
-        "each in its own ROS domain, recorded)")
+        f"each in its own ROS domain, {LAYOUT_WORDS[layout]}, recorded)")
     log("  $ " + " ".join(shlex.quote(c) for c in ["python", "-m", "boxpush_ros",
                                                     "experiment", *argv]))
     t0 = time.monotonic()
     result = run_experiment(params, list(ALGS), trials, seed, out=prepare_out_dir(out, False),
                             record=True, timeout=timeout, command=["experiment", *argv],
                             log=lambda line: log(f"ros2 {line}"), batch=batch,
+                            layout=layout,
                             # each trial's final snapshot (the states); not every episode's
                             record_tables="last",
                             progress=lambda alg: Progress(f"[reproduce] ros2 {alg}",
@@ -262,7 +278,7 @@ def report(argv=None) -> int:
     ros_dir = args.ros_dir or os.path.join(out, "ros")
     if not args.ros_dir and not args.skip_ros:
         ros = run_ros(ros_dir, params, ros_trials, args.seed, args.ros_timeout,
-                      batch=not args.ros_unbatched)
+                      batch=not args.ros_unbatched, layout=args.ros_layout)
         walls["ros"] = ros.wall_time_s
     elif ros is not None:
         log(f"step 1/5: reusing the ROS 2 run in {ros_dir}")

@@ -391,27 +391,62 @@ def _forkable(commands, names, spawn, wrap) -> list:
     return out
 
 
+# How a team's nodes map to processes: "processes", one per node as ``ros2 run`` starts
+# them (the default); "learners", the robots' learners in one container (nodes/container.py)
+# and the world in its own process; "team", all of a team's nodes in one container.
+LAYOUTS = ("processes", "learners", "team")
+# the executables that are a team's members (respawned when they die); the rest are extras
+TEAM_EXECUTABLES = ("world_sim", "learner", "batch_world_sim", "batch_learner", "container")
+
+
 def team_commands(params: ModelParams, algorithm: str, trials: int = 1, seed: int = 0,
                   step_timeout: float = 5.0, world_extra: dict | None = None,
                   learner_extra: dict | None = None, observers: int = 0,
                   extra_commands=(), batch: bool = False,
-                  checkpoint_dir: str | None = None) -> list:
+                  checkpoint_dir: str | None = None, layout: str = "processes",
+                  params_dir: str | None = None) -> list:
     """The command lines of a team: one learner per robot, the extras, world_sim last
     (``batch``: the trial-batched executables, batch_learner and batch_world_sim).
     ``checkpoint_dir``: learner i keeps its state in ``checkpoint_dir/robot_<i>.npz``
-    (None: the learners' default location)."""
+    (None: the learners' default location).  ``layout`` (:data:`LAYOUTS`): "learners"
+    makes the learners one ``container`` command (first), "team" the whole team one
+    (last); their parameters go to ``params_dir/<algorithm>.yaml``, a section per node."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"team layout must be one of {', '.join(LAYOUTS)}, got '{layout}'")
     world_p, learner_p = (batch_node_parameters if batch else node_parameters)(
         params, algorithm, trials, seed, step_timeout, world_extra)
     learner_p.update(learner_extra or {})
-    learner_exe, world_exe = (executable_path(f"{'batch_' if batch else ''}{name}")
-                              for name in ("learner", "world_sim"))
-    commands = [[learner_exe, *ros_args({**learner_p, "robot_id": i,
-                                         **_checkpoint(checkpoint_dir, i, batch)}),
-                 "-r", f"__node:=learner_{i}"] for i in range(get_spec(algorithm).n_robots)]
-    commands += [list(c) for c in extra_commands]
-    commands.append([world_exe,
-                     *ros_args({"observers": 1 + observers, **world_p})])   # 1: the monitor
-    return commands
+    kinds = [f"{'batch_' if batch else ''}{name}" for name in ("learner", "world_sim")]
+    n_robots = get_spec(algorithm).n_robots
+    learners = {f"learner_{i}": {**learner_p, "robot_id": i,
+                                 **_checkpoint(checkpoint_dir, i, batch)}
+                for i in range(n_robots)}
+    world = {"observers": 1 + observers, **world_p}     # 1: the monitor
+    extras = [list(c) for c in extra_commands]
+    if layout == "processes":
+        learner_exe, world_exe = (executable_path(kind) for kind in kinds)
+        return [[learner_exe, *ros_args(values), "-r", f"__node:={name}"]
+                for name, values in learners.items()] + extras + [[world_exe, *ros_args(world)]]
+    if not params_dir:
+        raise ValueError(f"team layout '{layout}' needs a folder for its parameter file")
+    sections = {**learners, **({"world_sim": world} if layout == "team" else {})}
+    nodes = [f"{kinds[0]}:{name}" for name in learners] + ([kinds[1]] if layout == "team" else [])
+    container = [executable_path("container"), "--nodes", ",".join(nodes), "--ros-args",
+                 "--params-file", params_file(os.path.join(params_dir, f"{algorithm}.yaml"),
+                                              sections)]
+    if layout == "team":
+        return extras + [container]
+    return [container] + extras + [[executable_path(kinds[1]), *ros_args(world)]]
+
+
+def params_file(path: str, sections: dict) -> str:
+    """Write a ROS 2 parameter file, ``node: {ros__parameters: values}`` per section, the
+    values of the types the nodes declare (as :func:`ros_args` gives them); returns path."""
+    import yaml
+    doc = {node: {"ros__parameters": dict(values)} for node, values in sections.items()}
+    with open(path, "w") as f:
+        yaml.safe_dump(doc, f, sort_keys=False)
+    return path
 
 
 def _checkpoint(folder: str | None, robot: int, batch: bool = False) -> dict:
@@ -436,7 +471,7 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                        batch: bool = False, learner_extra: dict | None = None,
                        respawn: int = 0, fault=None,
                        checkpoint_dir: str | None = None, cancel=None,
-                       team_key=True) -> TeamRun:
+                       team_key=True, layout: str = "processes") -> TeamRun:
     """world_sim and each learner as its own process; a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
@@ -467,7 +502,9 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
     finds it; '': the learners' default location (nodes/learner.py).
     ``team_key``: as :func:`team_key_file` (default: a fresh key for this team, its file
     named by every member's ``team_key_file`` parameter, so a respawn has it too; False:
-    no key).
+    no key).  ``layout`` (:data:`LAYOUTS`): one process per node (default), or the
+    learners / the whole team composed in one ``container`` process (nodes/container.py),
+    which a respawn starts again as a whole.
     """
     with team_key_file(team_key) as key_file:
         keyed = {"team_key_file": key_file} if key_file else {}
@@ -475,13 +512,13 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
             params, algorithm, trials, seed, timeout, log_dir, extra_commands, step_timeout,
             observers, extras_required, {**(world_extra or {}), **keyed}, progress,
             domain_id, on_domain, env, wrap, spawn, batch, {**(learner_extra or {}), **keyed},
-            respawn, fault, checkpoint_dir, cancel, key_file)
+            respawn, fault, checkpoint_dir, cancel, key_file, layout)
 
 
 def _run_team_processes(params, algorithm, trials, seed, timeout, log_dir, extra_commands,
                         step_timeout, observers, extras_required, world_extra, progress,
                         domain_id, on_domain, env, wrap, spawn, batch, learner_extra,
-                        respawn, fault, checkpoint_dir, cancel, key_file) -> TeamRun:
+                        respawn, fault, checkpoint_dir, cancel, key_file, layout) -> TeamRun:
     import rclpy
 
     from .monitor import TeamMonitor
@@ -491,10 +528,14 @@ def _run_team_processes(params, algorithm, trials, seed, timeout, log_dir, extra
     expected = trials * n_episodes(params)
     own = tempfile.TemporaryDirectory(prefix="boxpush_state_") \
         if checkpoint_dir is None else None
+    # a container's parameter file, there for its respawns too
+    composed = tempfile.TemporaryDirectory(prefix="boxpush_params_") \
+        if layout != "processes" else None
     commands = team_commands(params, algorithm, trials, seed, step_timeout, world_extra,
                              learner_extra, observers, extra_commands, batch,
-                             own.name if own else checkpoint_dir)
-    with own or contextlib.nullcontext(), \
+                             own.name if own else checkpoint_dir, layout,
+                             composed.name if composed else None)
+    with own or contextlib.nullcontext(), composed or contextlib.nullcontext(), \
             (DomainLease(exact=domain_id) if domain_id is not None else DomainLease()) as lease:
         env = dict(discovery_env(os.environ if env is None else env),
                    ROS_DOMAIN_ID=str(lease.domain_id), PYTHONUNBUFFERED="1")
@@ -533,9 +574,9 @@ def _run_team_processes(params, algorithm, trials, seed, timeout, log_dir, extra
             team = Team(commands, env, log_dir, names, forkable)
             phases["spawned"] = time.time()
             startup_mark("launcher: team spawned")
-            last = len(commands) - 1       # world_sim
+            last = len(commands) - 1       # world_sim (or the container that has it)
             # respawned when they die: a restarted world resumes, a learner rejoins
-            team_members = set(range(spec.n_robots)) | {last}
+            team_members = {k for k, name in enumerate(names) if name in TEAM_EXECUTABLES}
             while time.monotonic() - t0 < timeout:
                 # once every episode is in, the world's exit is near: look more often
                 ex.spin_once(timeout_sec=0.02 if len(monitor.episodes) >= expected else 0.1)

@@ -167,7 +167,9 @@ class StallWatch:
 
 def spin_node(node_factory, argv, prog: str, description: str, executor="events", *,
               params=(), finite: bool = True) -> int:
-    """Run one node until it reports finished (``node.finished`` future) or is stopped.
+    """Run one node until it reports finished (``node.finished`` future) or is stopped;
+    or several, when the factory makes a container's group (nodes/container.py: its
+    ``members`` on one executor, ``finished`` once they all are, or one failed).
 
     ``params`` (NodeParam entries) are what ``--help`` lists; ``executor`` is the default
     of the ``--executor`` option.  ``finite``: the node's run has an end (world_sim,
@@ -238,7 +240,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
             return signals.exit_code(finite)
         startup_mark(f"{prog}: node created")
         spinner = make_executor(executor_kind)
-        spinner.add_node(node)
+        _add_nodes(spinner, node)
         rejoinable = hasattr(node, "handover")
         while True:
             # until the node finishes, a signal comes (signals.stop) or it was stopped
@@ -293,7 +295,7 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
                 f"{REJOIN_FRACTION:g} of the DDS participant lease, {LEASE_VAR}): rejoined "
                 f"the team with a new DDS participant, its identity and memory kept")
             spinner = make_executor(executor_kind, context)
-            spinner.add_node(node)
+            _add_nodes(spinner, node)
         if node.finished.done():
             startup_mark(f"{prog}: finished")
             return int(node.finished.result() or 0)
@@ -301,9 +303,11 @@ def spin_node(node_factory, argv, prog: str, description: str, executor="events"
     except (KeyboardInterrupt, ExternalShutdownException):
         return signals.exit_code(finite) if signals else 0
     finally:
-        report = getattr(node, "drop_report", None)
-        if report is not None and not report.closed:   # stopped before its end
-            print(f"{prog}: stopped; dropped: {report.close()}", file=sys.stderr, flush=True)
+        for member in _members(node):
+            report = getattr(member, "drop_report", None)
+            if report is not None and not report.closed:   # stopped before its end
+                who = prog if member is node else f"{prog}: {member.get_name()}"
+                print(f"{who}: stopped; dropped: {report.close()}", file=sys.stderr, flush=True)
         if signals:
             signals.stop = None
         if spinner is not None:
@@ -319,13 +323,26 @@ def _stop_spinner(prog: str, node, spinner) -> None:
     """Take ``node`` (or None) off ``spinner`` and shut the spinner down: the events
     executor aborts the process (SIGABRT, "Destroying callback manager with callbacks
     remaining") if it is freed while a node's callbacks are still registered with it."""
-    steps = ([lambda: spinner.remove_node(node)] if node is not None else []) \
+    steps = [lambda n=n: spinner.remove_node(n) for n in _members(node)] \
         + [lambda: spinner.shutdown(timeout_sec=1.0)]
     for step in steps:
         try:
             step()
         except Exception as e:  # noqa: BLE001 - said, then the clean-up goes on
             print(f"{prog}: executor clean-up: {one_line(e)}", file=sys.stderr, flush=True)
+
+
+def _members(node) -> list:
+    """The rclpy nodes of what ``spin_node`` spins: a node, or a container's group
+    (nodes/container.py ``NodeGroup.members``); none for None."""
+    if node is None:
+        return []
+    return list(getattr(node, "members", (node,)))
+
+
+def _add_nodes(spinner, node) -> None:
+    for member in _members(node):
+        spinner.add_node(member)
 
 
 def _complete(future) -> None:

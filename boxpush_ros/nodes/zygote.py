@@ -33,7 +33,9 @@ import threading
 FORKABLE = {"world_sim": "world_sim:main", "learner": "learner:main",
             "recorder": "recorder:main",
             # trial-batched teams (nodes/batch.py)
-            "batch_world_sim": "batch:world_main", "batch_learner": "batch:learner_main"}
+            "batch_world_sim": "batch:world_main", "batch_learner": "batch:learner_main",
+            # several of the nodes above in one process (nodes/container.py)
+            "container": "container:main"}
 
 
 # experiment may start several teams at once, one thread each (cli/experiment.py)
