@@ -836,3 +836,23 @@ def test_restart_with_the_same_commands_finds_the_default_checkpoint(robot, tmp_
             assert len(lines) == 1 and f"state saved in {home}" in lines[0], lines
     left = [f for _, _, files in os.walk(home) for f in files]
     assert left == [], left
+
+
+@pytest.mark.parametrize("victim", [None, 1])
+def test_progress_key_changes_whenever_the_progress_does(victim, monkeypatch):
+    """The learner node publishes its progress only when ``progress_key`` changes, so
+    the key must change whenever the progress does: through a run with a crash, a
+    restore and a replay, no key is seen with two different progress records."""
+    seen = {}
+    poll = LearnerCore.poll
+
+    def watched(self):
+        out = poll(self)
+        key = (id(self), self.progress_key())
+        assert seen.setdefault(key, self.progress()) == self.progress(), key
+        return out
+    monkeypatch.setattr(LearnerCore, "poll", watched)
+    team = CrashingLoopback(SHORT, "cooperative", victim, 252, interleave=random.Random(3))
+    world, _learners, finals = team.run()
+    _assert_equals_engine(SHORT, "cooperative", world, finals)
+    assert len({k for _i, k in seen}) > 10      # the progress moved on many times

@@ -331,11 +331,10 @@ class LearnerNode(Node):
         self.core.set_peer_identity(robot, identity)
 
     def publish_progress(self):
-        progress = self.core.progress()
-        key = tuple(progress.values())
+        key = self.core.progress_key()
         if key != self.published_progress:
-            self.progress_pub.publish(self.progress_encoder.encode(P.pack(P.PROGRESS_FIELDS,
-                                                                          progress)))
+            self.progress_pub.publish(self.progress_encoder.encode(
+                P.pack(P.PROGRESS_FIELDS, self.core.progress())))
             self.published_progress = key
 
     def check_world(self):

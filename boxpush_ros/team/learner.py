@@ -348,6 +348,13 @@ class LearnerCore:
                            None if self.trial is None or self.episode is None
                            else (self.trial, self.episode), schedule.n_episodes(self.params))
 
+    def progress_key(self) -> tuple:
+        """What :meth:`progress` is computed from: while it is the same, so is the
+        progress (a node asks after every message, and publishes only a change)."""
+        key = max(self._starts) if self._starts else None
+        return (self.identity, key, None if key is None else self._starts[key][1],
+                self.trial, self.episode)
+
     def waiting_for(self) -> str:
         """What this learner waits for, in words (its waiting and give-up log lines)."""
         if self.done:
