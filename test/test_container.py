@@ -126,3 +126,25 @@ def test_container_killed_and_respawned_equals_train(layout, tmp_path):
     assert fault.killed_at is not None, "the run ended before the fault"
     assert run.restarts == {"container_0": 1}   # (the container is command 0 either way)
     assert_matches_engine(run, SHORT, "cooperative", 2)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_experiment_with_composed_teams_writes_trains_episodes_csv(tmp_path, ros_env):
+    """``experiment --layout team``: the teams side by side, each composed in one
+    container process; run.json says the layout; episodes.csv is train's byte for byte."""
+    import json
+    from test_parallel_teams import _leasing_env, assert_csv_equals_train
+    base = ["--algorithm", "separate,cooperative", "--trials", "2", "--episodes", "3",
+            "--max-iterations", "120"]
+    r = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", *base, "--layout",
+                        "team", "--quiet", "--out", str(tmp_path / "ros")],
+                       env=_leasing_env(ros_env), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    run = json.loads((tmp_path / "ros" / "run.json").read_text())
+    assert run["layout"] == "team" and run["status"] == "ok" and run["teams_at_once"] == 2
+    assert_csv_equals_train(base, tmp_path, ros_env)
+    bad = subprocess.run([sys.executable, "-m", "boxpush_ros", "experiment", *base,
+                          "--layout", "team", "--in-process", "--quiet"], env=ros_env,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--layout is for teams in processes" in bad.stderr
