@@ -1027,6 +1027,29 @@ def _world_tick(wc, c, w):
     return -1
 
 
+# --- what accept_steps, advance and accept_advance report back (one place) -------------
+@njit(inline="always")
+def _present_rewinds(rows, present):
+    """(rows present in the record just accepted, the rows' rewinds so far: REWINDS
+    summed)."""
+    n, rewinds = 0, 0
+    for k in range(present.shape[0]):
+        n += present[k]
+        rewinds += rows.ints[k, REWINDS]
+    return n, rewinds
+
+
+@njit(inline="always")
+def _snapshot_done(rows):
+    """(a row's episode ended in the record in progress: a snapshot is due, every row is
+    done)."""
+    snap, done = False, True
+    for k in range(rows.ints.shape[0]):
+        snap = snap or rows.snapshot[k]
+        done = done and rows.ints[k, STAGE] == DONE
+    return snap, done
+
+
 # --- entry points: the bundles come in as plain tuples (numba types a plain tuple of
 # arrays in C, a NamedTuple field by field in Python: ~100x slower per call) and are
 # rebuilt as NamedTuples here -------------------------------------------------------
@@ -1036,11 +1059,7 @@ def accept_steps(cfg_t, rows_t, rec, present):
     """_accept_steps; returns (rows present, the rows' rewinds so far: REWINDS summed)."""
     rows = Rows(*rows_t)
     _accept_steps(Config(*cfg_t), rows, rec, present)
-    n, rewinds = 0, 0
-    for k in range(present.shape[0]):
-        n += present[k]
-        rewinds += rows.ints[k, REWINDS]
-    return n, rewinds
+    return _present_rewinds(rows, present)
 
 @njit
 def rewind_kept(cfg_t, rows_t, k, rec):
@@ -1066,10 +1085,7 @@ def advance(cfg_t, c_t, rows_t, rec, present, begin):
     row is done)."""
     rows = Rows(*rows_t)
     waiting, made, acts = _advance(Config(*cfg_t), Constants(*c_t), rows, rec, present, begin)
-    snap, done = False, True
-    for k in range(rows.ints.shape[0]):
-        snap = snap or rows.snapshot[k]
-        done = done and rows.ints[k, STAGE] == DONE
+    snap, done = _snapshot_done(rows)
     return waiting, made, acts, snap, done
 
 @njit
@@ -1081,10 +1097,7 @@ def accept_advance(cfg_t, c_t, rows_t, rec, present, key_trial):
     delta takes its usual tick this way (one compiled call instead of two)."""
     rows, cfg = Rows(*rows_t), Config(*cfg_t)
     _accept_steps(cfg, rows, rec, present)
-    n, rewinds = 0, 0
-    for k in range(present.shape[0]):
-        n += present[k]
-        rewinds += rows.ints[k, REWINDS]
+    n, rewinds = _present_rewinds(rows, present)
     keys_due = False
     for k in range(present.shape[0]):
         if present[k] and rec[k, S_TRIAL] != key_trial[k]:
@@ -1092,10 +1105,7 @@ def accept_advance(cfg_t, c_t, rows_t, rec, present, key_trial):
     if n == 0 or keys_due:
         return n, rewinds, False, 0, False, False, False, False
     waiting, made, acts = _advance(cfg, Constants(*c_t), rows, rec, present, True)
-    snap, done = False, True
-    for k in range(rows.ints.shape[0]):
-        snap = snap or rows.snapshot[k]
-        done = done and rows.ints[k, STAGE] == DONE
+    snap, done = _snapshot_done(rows)
     return n, rewinds, True, waiting, made, acts, snap, done
 
 
