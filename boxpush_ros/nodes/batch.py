@@ -55,7 +55,8 @@ from ..team import batch_checkpoint
 from ..team.learner import Snapshot
 from . import qos
 from . import world_sim as single_world
-from .handshake import announce_ready, endpoints_matched, learners_matched, ready_identity
+from .handshake import (announce_ready, endpoints_matched, learner_graph_text, learners_matched,
+                        ready_identity, waiting_line, world_graph_text)
 from . import learner as single_learner
 from .recording import listen_for_bag, open_world_bag, write_record
 from .ros_params import NodeParam, output_file_parameter, read_config, read_team_key, \
@@ -404,13 +405,22 @@ class BatchWorldSimNode(Node):
         elif not self.started:
             self.try_start()
         elif self.rejoining and time.monotonic() - self.last_publish > REJOIN_RESEND_S:
+            if stalled >= self.cfg.step_timeout:    # what it waits for, and its DDS
+                self.get_logger().warn(
+                    waiting_line(self.world.tick, self.world.missing(), stalled,
+                                 REJOIN_RESEND_S, self.graph_text()),
+                    throttle_duration_sec=self.cfg.step_timeout)
             self.resend()
         elif time.monotonic() - self.last_publish > self.cfg.step_timeout:
             self._count("timeouts")
-            self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) "
-                                   f"{self.world.missing()} ({stalled:.1f} s; re-sending the "
-                                   "step records)", throttle_duration_sec=self.cfg.step_timeout)
+            self.get_logger().warn(waiting_line(self.world.tick, self.world.missing(),
+                                                stalled, None, self.graph_text()),
+                                   throttle_duration_sec=self.cfg.step_timeout)
             self.resend()
+
+    def graph_text(self) -> str:
+        """Which learners' lockstep endpoints this world's DDS sees now."""
+        return world_graph_text(self, self.step_pub, self.cmd_topics)
 
     # --- the sink of BatchWorldSim.step ----------------------------------------------
     def resend(self):
@@ -739,8 +749,14 @@ class BatchLearnerNode(Node):
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from batch_world_sim for {waited:.0f} s "
             f"(world_timeout), giving up with its trials at (trial:episode) {at}; state "
-            f"saved in {self.checkpoint}; dropped: {self.drop_report.close()}")
+            f"saved in {self.checkpoint}; {self.graph_text()}; dropped: "
+            f"{self.drop_report.close()}")
         self.finished.set_result(1)
+
+    def graph_text(self) -> str:
+        """Which of its lockstep peers' endpoints this learner's DDS sees now."""
+        return learner_graph_text(self.step_sub, self.cmd_pub, self.delta_pub, self.peers,
+                                  self.peer_subs)
 
     def on_step(self, data: bytes):
         # (the lockstep's hot path, once per tick: no call it does not need)

@@ -10,7 +10,9 @@ starts early (msg_docs/step_protocol.md section 1, msg_docs/ready.md):
   publishers see their readers: :func:`ready_identity`, :func:`learners_matched`.
 
 The single-trial nodes (world_sim.py, learner.py) and the trial-batched ones (batch.py)
-call these same functions with their own endpoints.
+call these same functions with their own endpoints, and describe what their DDS sees of
+those endpoints in their waiting and giving-up lines with :func:`world_graph_text`,
+:func:`waiting_line` and :func:`learner_graph_text`.
 """
 
 from __future__ import annotations
@@ -26,6 +28,33 @@ def endpoints_matched(readers=(), writers=()) -> bool:
     every ``(subscription, n)`` of ``writers`` at least n publishers."""
     return (all(pub.get_subscription_count() >= n for pub, n in readers)
             and all(sub.get_publisher_count() >= n for sub, n in writers))
+
+
+def world_graph_text(node, step_pub, cmd_topics) -> str:
+    """Which learners' lockstep endpoints a world's DDS sees now: its step record's
+    readers and each robot's command writers (``cmd_topics``, in robot order)."""
+    cmd = [node.count_publishers(topic) for topic in cmd_topics]
+    return f"{step_pub.get_subscription_count()} step reader(s), cmd writers per robot {cmd}"
+
+
+def waiting_line(tick: int, missing, stalled: float, every: float | None, graph: str) -> str:
+    """A world's line while it waits for commands and re-sends its step records (every
+    ``every`` seconds after a rejoin or a replay, None: every step_timeout), K = 1 and
+    batched: what it waits for, and what its DDS sees (``graph``, world_graph_text)."""
+    how = "" if every is None else f" every {every:g} s"
+    return (f"tick {tick}: still waiting for robot(s) {missing} ({stalled:.1f} s; "
+            f"re-sending the step records{how}; {graph})")
+
+
+def learner_graph_text(step_sub, cmd_pub, delta_pub, peers, peer_subs) -> str:
+    """Which of its lockstep peers' endpoints a learner's DDS sees now: the world's step
+    writer, its command and Q-delta readers, each peer's Q-delta writer (``peers``, their
+    subscriptions ``peer_subs``)."""
+    text = ", ".join(f"{j}: {sub.get_publisher_count()}" for j, sub in zip(peers, peer_subs))
+    return (f"sees {step_sub.get_publisher_count()} step writer(s), "
+            f"{cmd_pub.get_subscription_count()} cmd reader(s), "
+            f"{delta_pub.get_subscription_count()} q_delta reader(s)"
+            + (f", q_delta writers of robots {{{text}}}" if text else ""))
 
 
 def announce_ready(node, ready_pub, robot_id: int, identity: int, timer, what: str,

@@ -34,7 +34,7 @@ from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from ..util import atomic_path
 from . import qos
-from .handshake import announce_ready, endpoints_matched
+from .handshake import announce_ready, endpoints_matched, learner_graph_text
 from .ros_params import (NodeParam, output_file_parameter, read_config, read_team_key,
                          team_parameters)
 from .runner import spin_node
@@ -371,12 +371,8 @@ class LearnerNode(Node):
 
     def graph_text(self) -> str:
         """Which of its lockstep peers' endpoints this learner's DDS sees now."""
-        peers = ", ".join(f"{j}: {sub.get_publisher_count()}"
-                          for j, sub in zip(self.peers, self.peer_subs))
-        return (f"sees {self.world_subs[0].get_publisher_count()} step writer(s), "
-                f"{self.cmd_pub.get_subscription_count()} cmd reader(s), "
-                f"{self.delta_pub.get_subscription_count()} q_delta reader(s)"
-                + (f", q_delta writers of robots {{{peers}}}" if peers else ""))
+        return learner_graph_text(self.world_subs[0], self.cmd_pub, self.delta_pub,
+                                  self.peers, self.peer_subs)
 
     def on_delta(self, robot, data: bytes):
         if self._forged(self.check_delta[robot](data)):

@@ -36,7 +36,7 @@ from ..team.tool_topics import ToolEncoders
 from ..team.world_sim import WorldSim, resume_gap
 from . import qos, scene
 from .recording import listen_for_bag, open_world_bag, write_record
-from .handshake import learners_matched, ready_identity
+from .handshake import learners_matched, ready_identity, waiting_line, world_graph_text
 from .ros_params import NodeParam, read_config, read_team_key, team_parameters
 from .runner import spin_node
 from .status import DropReport, dropped_text
@@ -392,9 +392,8 @@ class WorldSimNode(Node):
             missing = self.world.missing()
             if stalled >= self.config.step_timeout:     # what it waits for, and its DDS
                 self.get_logger().warn(
-                    f"tick {self.world.tick}: still waiting for robot(s) {missing} "
-                    f"({stalled:.1f} s; re-sending the step records every "
-                    f"{REJOIN_RESEND_S:g} s; {self.graph_text()})",
+                    waiting_line(self.world.tick, missing, stalled, REJOIN_RESEND_S,
+                                 self.graph_text()),
                     throttle_duration_sec=self.config.step_timeout)
             self.resend(missing)    # a replay's first record may precede
             return                  # the match of a new reader here
@@ -402,18 +401,16 @@ class WorldSimNode(Node):
             return
         missing = self.world.missing()
         self.dropped["timeouts"] += 1
-        self.get_logger().warn(f"tick {self.world.tick}: still waiting for robot(s) {missing} "
-                               f"({stalled:.1f} s; re-sending the step records; "
-                               f"{self.graph_text()}); dropped so far: "
-                               f"{dropped_text(self.dropped)}",
+        self.get_logger().warn(waiting_line(self.world.tick, missing, stalled, None,
+                                            self.graph_text())
+                               + f"; dropped so far: {dropped_text(self.dropped)}",
                                throttle_duration_sec=self.config.step_timeout)
         self.resend(missing)
 
     def graph_text(self) -> str:
         """Which learners' lockstep endpoints this world's DDS sees now."""
-        cmd = [self.count_publishers(P.robot_topic(r, "cmd")) for r in range(self.n_robots)]
-        return (f"{self.step_pub.get_subscription_count()} step reader(s), cmd writers "
-                f"per robot {cmd}")
+        return world_graph_text(self, self.step_pub,
+                                [P.robot_topic(r, "cmd") for r in range(self.n_robots)])
 
     def resend(self, missing):
         """Lost messages never deadlock: the last step records again, in order (a learner
