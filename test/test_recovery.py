@@ -462,21 +462,29 @@ def assert_one_bag_of_two_files(bag):
 
 
 class StopFor:
-    """SIGSTOP process ``which`` once ``after`` episodes are done; SIGCONT ``seconds`` later."""
+    """SIGSTOP process ``which`` once ``after`` episodes are done; SIGCONT ``seconds`` later.
+    ``after`` a tuple of episode counts: one such stop at each, in turn (``stops``: their
+    (SIGSTOP, SIGCONT) times; ``resumed_at``: the last one's SIGCONT)."""
 
     def __init__(self, which, seconds, after=1):
-        self.which, self.seconds, self.after = which, seconds, after
+        self.which, self.seconds = which, seconds
+        self.afters = tuple(after) if isinstance(after, (tuple, list)) else (after,)
+        self.stops = []
         self.stopped_at = self.resumed_at = None
 
     def __call__(self, team, monitor):
         p = team.procs[self.which % len(team.procs)]
-        if self.stopped_at is None and len(monitor.episodes) >= self.after:
-            p.send_signal(signal.SIGSTOP)
-            self.stopped_at = time.monotonic()
-        elif self.resumed_at is None and self.stopped_at is not None \
-                and time.monotonic() - self.stopped_at >= self.seconds:
+        if self.stopped_at is None:
+            if len(self.stops) < len(self.afters) \
+                    and len(monitor.episodes) >= self.afters[len(self.stops)]:
+                p.send_signal(signal.SIGSTOP)
+                self.stopped_at = time.monotonic()
+        elif time.monotonic() - self.stopped_at >= self.seconds:
             p.send_signal(signal.SIGCONT)
-            self.resumed_at = time.monotonic()
+            self.stops.append((self.stopped_at, time.monotonic()))
+            self.stopped_at = None
+            if len(self.stops) == len(self.afters):
+                self.resumed_at = self.stops[-1][1]
 
 
 @pytest.mark.ros
@@ -500,19 +508,21 @@ def test_participant_stopped_for_60_s_recovers_exactly(which, tmp_path):
 SHORT_LEASE_S = 5.0
 
 
-def stall_past_the_lease(which, tmp_path, batch=False, seconds=3 * SHORT_LEASE_S):
+def stall_past_the_lease(which, tmp_path, batch=False, seconds=3 * SHORT_LEASE_S,
+                         params=SHORT, after=None):
     """SIGSTOP of process ``which`` for ``seconds`` (3 x the lease) after the first
-    episode, on a team with a 5 s participant lease; the run (bounded: the team gives up
-    after 60 s without progress) and the stopped process's log."""
-    stall = StopFor(which, seconds, after=2 if batch else 1)
+    episode (``after``: StopFor's, by default the first episode of every trial), on a team
+    with a 5 s participant lease; the run (bounded: the team gives up after 60 s without
+    progress) and the stopped process's log."""
     trials = 2 if batch else 1
-    run = run_team_processes(SHORT, "cooperative", trials=trials, timeout=240, batch=batch,
+    stall = StopFor(which, seconds, after=trials if after is None else after)
+    run = run_team_processes(params, "cooperative", trials=trials, timeout=240, batch=batch,
                              log_dir=str(tmp_path), fault=stall,
                              env=dict(os.environ, BOXPUSH_DDS_LEASE=str(SHORT_LEASE_S)),
                              world_extra={"give_up_after": 60.0},
                              learner_extra={"world_timeout": 60.0})
     assert stall.resumed_at is not None, "the run ended before the stall was over"
-    assert_matches_engine(run, SHORT, "cooperative", trials)
+    assert_matches_engine(run, params, "cooperative", trials)
     kind = ("batch_" if batch else "") + ("world_sim" if which == -1 else "learner")
     (path,) = glob.glob(str(tmp_path / f"{kind}_{which % 4}.log"))
     return open(path).read()
@@ -529,6 +539,19 @@ def test_a_stall_longer_than_the_lease_rejoins_and_recovers_exactly(which, tmp_p
     takes it back, and the run equals the engine's (msg_docs/recovery.md, "Stalls")."""
     log = stall_past_the_lease(which, tmp_path)
     assert log.count("rejoined the team with a new DDS participant") == 1
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_learner_stalled_past_the_lease_twice_rejoins_twice_and_recovers_exactly(tmp_path):
+    """One learner process stopped for 3 x the lease twice in one run (after the first
+    and after the second of four episodes): it rejoins twice, the second time with a third
+    DDS participant (which takes the first one's participant id, and so its ports, again:
+    msg_docs/recovery.md, "Stalls"), and the run still equals the engine's."""
+    log = stall_past_the_lease(1, tmp_path, params=SHORT.with_overrides(dict(episodes=4)),
+                               after=(1, 2))
+    assert log.count("rejoined the team with a new DDS participant") == 2
 
 
 # A node that holds its executor past rejoin_after (a stall, without a signal) rejoins;
