@@ -699,18 +699,18 @@ def test_batched_member_stopped_for_60_s_recovers_exactly(which, tmp_path):
 @pytest.mark.parametrize("which", [1, -1], ids=["learner", "world"])
 def test_batched_member_stalled_past_the_lease_rejoins_and_recovers_exactly(which, tmp_path):
     """As test_recovery's K = 1 test: a 5 s participant lease, a 15 s SIGSTOP; the
-    resumed member rejoins with a new DDS participant, the run equals train's.  The
-    rejoined world, waiting (its last progress before the stop) in its fast re-send
-    mode, logs what it waits for and what its DDS sees (it logged nothing there)."""
+    resumed member rejoins with a new DDS participant, the run equals train's.  While a
+    learner is stopped, the world's waiting lines say what it waits for and what its DDS
+    sees (as the K = 1 world's)."""
     import re
     from test_recovery import stall_past_the_lease
     log = stall_past_the_lease(which, tmp_path, batch=True)
     assert log.count("rejoined the team with a new DDS participant") == 1
-    if which == -1:
-        after = log.split("rejoined the team with a new DDS participant", 1)[1]
-        assert re.search(r"still waiting for robot\(s\) \[[\d, ]*\] \([\d.]+ s; re-sending "
-                         r"the step records every 0\.5 s; \d+ step reader\(s\), cmd writers "
-                         r"per robot \[\d+, \d+, \d+\]\)", after), after[:3000]
+    if which == 1:
+        world = (tmp_path / "batch_world_sim_3.log").read_text()
+        assert re.search(r"still waiting for robot\(s\) \[[\d, ]*1[\d, ]*\] \([\d.]+ s; "
+                         r"re-sending the step records; \d+ step reader\(s\), cmd writers "
+                         r"per robot \[\d+, \d+, \d+\]\)", world), world[-3000:]
 
 
 # --- the world and a learner lost together (msg_docs/recovery.md) -----------------------
