@@ -148,3 +148,29 @@ def test_experiment_with_composed_teams_writes_trains_episodes_csv(tmp_path, ros
                           "--layout", "team", "--in-process", "--quiet"], env=ros_env,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--layout is for teams in processes" in bad.stderr
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_container_stalled_past_the_lease_rejoins_every_node_and_recovers_exactly(tmp_path):
+    """The learners' container (K = 2, cooperative) SIGSTOPped for 3 x a 5 s DDS
+    participant lease: on SIGCONT it finds the gap, and every one of its nodes rejoins
+    with one new DDS participant (nodes/runner.py "rejoin", for the container's group);
+    the run equals train's."""
+    import os
+    from boxpush_ros.nodes.launch import run_team_processes
+    from test_recovery import SHORT_LEASE_S, StopFor
+    from test_ros_team import assert_matches_engine
+    stall = StopFor(0, 3 * SHORT_LEASE_S, after=2)
+    run = run_team_processes(SHORT, "cooperative", trials=2, timeout=240, batch=True,
+                             layout="learners", log_dir=str(tmp_path), fault=stall,
+                             env=dict(os.environ, BOXPUSH_DDS_LEASE=str(SHORT_LEASE_S)),
+                             world_extra={"give_up_after": 60.0},
+                             learner_extra={"world_timeout": 60.0})
+    assert stall.resumed_at is not None, "the run ended before the stall was over"
+    assert_matches_engine(run, SHORT, "cooperative", 2)
+    log = (tmp_path / "container_0.log").read_text()
+    assert log.count("rejoined the team with a new DDS participant") == 1, log[-3000:]
+    for i in range(3):      # every node of the container came back as itself
+        assert f"[learner_{i}]" in log.split("rejoined the team")[1], log[-3000:]
