@@ -472,7 +472,8 @@ def run_team_processes(params: ModelParams, algorithm: str, trials: int = 1, see
                        respawn: int = 0, fault=None,
                        checkpoint_dir: str | None = None, cancel=None,
                        team_key=True, layout: str = "processes") -> TeamRun:
-    """world_sim and each learner as its own process; a monitor node here.
+    """world_sim and each learner as its own process (or composed in containers:
+    ``layout``); a monitor node here.
 
     ``extra_commands`` (e.g. a recorder) start with them; ``observers`` counts the
     extra episode-topic subscribers among them that the world waits for.  With
