@@ -701,11 +701,17 @@ def test_batched_member_stalled_past_the_lease_rejoins_and_recovers_exactly(whic
     """As test_recovery's K = 1 test: a 5 s participant lease, a 15 s SIGSTOP; the
     resumed member rejoins with a new DDS participant, the run equals train's.  While a
     learner is stopped, the world's waiting lines say what it waits for and what its DDS
-    sees (as the K = 1 world's)."""
+    sees (as the K = 1 world's); while the world is, the learners' do."""
     import re
     from test_recovery import stall_past_the_lease
     log = stall_past_the_lease(which, tmp_path, batch=True)
     assert log.count("rejoined the team with a new DDS participant") == 1
+    if which == -1:     # the learners waited 15 s: what for, and what their DDS saw
+        learner = (tmp_path / "batch_learner_0.log").read_text()
+        assert re.search(r"robot 0: no new step record taken for \d+ s \(last step record "
+                         r"\d+ s ago\); its trials at \(trial:episode\) [\d:, -]+, last "
+                         r"tick/stage [\d/, -]+; sees \d+ step writer\(s\), \d+ cmd reader",
+                         learner), learner[-3000:]
     if which == 1:
         world = (tmp_path / "batch_world_sim_3.log").read_text()
         assert re.search(r"still waiting for robot\(s\) \[[\d, ]*1[\d, ]*\] \([\d.]+ s; "

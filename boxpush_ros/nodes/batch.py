@@ -652,7 +652,7 @@ class BatchLearnerNode(Node):
             cfg.trials * self.core.row_length)
         self.check_step = self.step_reader.check if key else integrity.array_check(None, "")
         self.ready_timer = self.create_timer(0.02, self.check_ready)
-        self.last_step_time = time.monotonic()
+        self.last_step_time = self.last_new_time = self.last_waiting_log = time.monotonic()
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
         self.drop_report = DropReport(self, self.core.dropped)
         self.get_logger().info(f"robot {me} ({cfg.algorithm}, {cfg.trials} trials per tick) "
@@ -740,12 +740,27 @@ class BatchLearnerNode(Node):
     def check_world(self):
         """Liveness: a learner whose world is gone gives up (its rows' snapshots are in
         its checkpoint journal, where the same command finds them)."""
-        waited = time.monotonic() - self.last_step_time
-        if waited < self.cfg.world_timeout or self.finished.done():
+        now = time.monotonic()
+        waited = now - self.last_step_time
+        if self.finished.done():
             return
-        self.journal.wait()
         rows = self.core.rows.ints
         at = ", ".join(f"{int(t)}:{int(e)}" for t, e in rows[:, [K.TRIAL, K.EPISODE]])
+        if waited < self.cfg.world_timeout:
+            stuck = now - self.last_new_time
+            if stuck >= single_learner.WAITING_LOG_S and self.ready_sent \
+                    and now - self.last_waiting_log >= single_learner.WAITING_LOG_S:
+                # (as the K = 1 learner's line) its rows, the ticks they processed last
+                # and the stages they are at (batch_kernel: 0 idle ... 7 done), and what
+                # its DDS sees, while it waits (re-sent records may keep coming)
+                ticks = ", ".join(f"{int(t)}/{int(g)}" for t, g in rows[:, [K.LAST_TICK, K.STAGE]])
+                self.get_logger().warn(
+                    f"robot {self.robot_id}: no new step record taken for {stuck:.0f} s (last "
+                    f"step record {waited:.0f} s ago); its trials at (trial:episode) {at}, "
+                    f"last tick/stage {ticks}; {self.graph_text()}")
+                self.last_waiting_log = now
+            return
+        self.journal.wait()
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from batch_world_sim for {waited:.0f} s "
             f"(world_timeout), giving up with its trials at (trial:episode) {at}; state "
@@ -780,7 +795,7 @@ class BatchLearnerNode(Node):
             for pub, msg in self.recent:
                 pub.publish(msg)
         if new:     # (the world re-sends its last records in order: the older ones not)
-            self.last_step = data
+            self.last_step, self.last_new_time = data, self.last_step_time
         self.pump()
 
     def on_restore(self, data: bytes):
