@@ -21,6 +21,17 @@ from test_batch import assert_batched_equals_engine
 SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=60))
 
 
+def stale_answers_dropped(world, rows):
+    """A batched command's rows with the answers to records other than each row's current
+    one (an attempt the world abandoned) made NO_ACTION (-1): in memory nothing else tells
+    the world they are stale."""
+    stamps = rows[:, 0] * 1e9 + rows[:, 1]
+    now = world.w.ints[:, K.W_TICK] * world.tick_ns
+    rows = rows.copy()
+    rows[(stamps != now), 3] = -1
+    return rows
+
+
 class CrashingBatchLoopback(BatchLoopback):
     """A batched team in memory with one crash: at step record ``at`` learner ``victim``
     is replaced by a new BatchLearnerCore (a new identity, nothing kept); messages in
@@ -43,10 +54,7 @@ class CrashingBatchLoopback(BatchLoopback):
 
     def on_command(self, robot, rows):
         if self.targets is not None:     # answers to an abandoned attempt: stale
-            stamps = rows[:, 0] * 1e9 + rows[:, 1]
-            now = self.world.w.ints[:, K.W_TICK] * self.world.tick_ns
-            rows = rows.copy()
-            rows[(stamps != now), 3] = -1
+            rows = stale_answers_dropped(self.world, rows)
         super().on_command(robot, rows)
 
     def publish_record(self, data):
@@ -788,3 +796,73 @@ def test_experiment_respawns_a_batched_world_and_learner_lost_together(tmp_path,
     assert "resuming there" in (logs / "batch_world_sim_3.log").read_text()
     learner = (logs / "batch_learner_1.log").read_text()
     assert "restored " in learner and ".journal" in learner, learner[-2000:]
+
+
+class TwoLostBatchLoopback(BatchLoopback):
+    """Two learners of a batched team lost one record apart, the world alive (as a
+    container of learners killed at once: msg_docs/recovery.md, "The world and learners
+    lost together", Open).  When trial 0 starts its episode 2, learner 2 is replaced and
+    the world replays with its newest snapshots (trial 0 from episode 2); at the next
+    record learner 0 is replaced, and the world holds only its snapshot before its newest
+    of trial 0 (the newest had not reached it), so trial 0 goes back to episode 1, which
+    learner 2's row, begun at episode 2, kept no start of."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.kept = {}          # (robot, trial) -> every snapshot, in order
+        self.stage = 0          # 0: before the faults, 1: learner 2 replaced, 2: both
+        self.targets = []
+
+    def on_snapshot(self, robot, snapshot):
+        super().on_snapshot(robot, snapshot)
+        self.kept.setdefault((robot, int(snapshot.header["trial"])), []).append(snapshot)
+
+    def on_command(self, robot, rows):
+        if self.stage == 1 and robot == 2:
+            # learner 2 answered the replay's first record (so its row began episode 2);
+            # learner 0 is lost before the world steps on: its replay is the next tick
+            self.replace(0, newest_of_trial_0=False)
+            BatchLoopback.publish_record(self, self.world.record())
+        if self.stage:          # answers to an abandoned attempt: stale
+            rows = stale_answers_dropped(self.world, rows)
+        super().on_command(robot, rows)
+
+    def publish_record(self, data):
+        w0 = self.world.worlds[0]
+        if self.stage == 0 and w0.episode == 2 and w0.tick > w0.episode_start_tick + 1 \
+                and not self.world.done:
+            self.replace(2, newest_of_trial_0=True)
+            data = self.world.record()
+        super().publish_record(data)
+
+    def replace(self, robot, newest_of_trial_0):
+        self.stage += 1
+        self.queue = [m for m in self.queue if m[0] != robot]
+        old = self.learners[robot]
+        fresh = BatchLearnerCore(old.params, old.algorithm, robot, old.k, old.base_seed)
+        self.learners[robot] = fresh
+        introduce(self.learners)
+        kept = {t: snaps[-1 if newest_of_trial_0 or t != 0 else -2]
+                for (r, t), snaps in self.kept.items() if r == robot}
+        targets, refused = self.world.replay_for_restarted(
+            {t: s.header for t, s in kept.items()})
+        assert not refused, refused
+        self.targets.append(targets)
+        for t, s in kept.items():
+            if targets.get(t, 0) > 0:
+                fresh.restore(s.header, s.tables[0])
+
+
+def test_a_replay_of_an_earlier_episode_a_row_kept_no_start_of_is_not_followed():
+    """The two-lost case above: learner 2's row of trial 0 began episode 2 from the
+    world's hand-back, then the world replays episode 1.  The row does not follow it
+    (LearnerCore's 'lost': a replay of an earlier episode it cannot return to), so the
+    team stops there (over ROS the world then gives up: give_up_after) instead of playing
+    episode 1 with the table that ends it, which made the returns differ from train's."""
+    team = TwoLostBatchLoopback(SHORT, "cooperative", 1)
+    world, learners, _finals = team.run()
+    assert team.stage == 2 and team.targets[0][0] == 2 and team.targets[1][0] == 1, team.targets
+    assert not world.done                   # stopped: nothing wrong was played
+    row = learners[2].rows.ints[0]
+    assert (row[K.TRIAL], row[K.EPISODE]) == (0, 2)     # still at the episode it began
+    assert not any(w.episodes_done and len(w.episodes_done) > 2 for w in world.worlds[:1])

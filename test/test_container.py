@@ -110,9 +110,9 @@ def test_composed_team_equals_train(layout, algorithm, batch, tmp_path):
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.parametrize("layout", ["team", pytest.param("learners", marks=pytest.mark.xfail(
-    strict=False, reason="open: batched learners lost at once, the world alive, can end with "
-    "wrong returns (2 of ~16 runs under load): msg_docs/recovery.md, 'The world and learners "
-    "lost together', Open"))])
+    strict=False, reason="open: batched learners lost at once, the world alive, may not "
+    "recover (before the kernel's 'lost' rule: wrong returns in 2 of ~16 runs under load; "
+    "now the world gives up): msg_docs/recovery.md, 'The world and learners lost together'"))])
 def test_container_killed_and_respawned_equals_train(layout, tmp_path):
     """SIGKILL of a cooperative team's container mid-run (K = 2): with "team" the world
     and every learner are lost at once, with "learners" every learner.  The launcher's

@@ -74,7 +74,7 @@ N_INTS = START0 + 2 * 5
 NONE = -1            # trial / episode / tick not known yet
 
 # restart points (LearnerCore._restart_point)
-POINT_NONE, POINT_SKIP, POINT_WAIT, POINT_REWIND = range(4)
+POINT_NONE, POINT_SKIP, POINT_WAIT, POINT_REWIND, POINT_LOST = range(5)
 
 RING = 8             # peers' deltas kept per row and robot (a few ticks' worth)
 
@@ -363,6 +363,12 @@ def _restart_point(cfg, ints, k, rec, stamp):
     slot = _start_slot(ints, k, trial, episode)
     if slot >= 0 and ints[k, START0 + 5 * slot + ST_EPOCH] < stamp:
         return POINT_REWIND
+    if slot < 0 and ints[k, LAST_TICK] != NONE \
+            and _lt(trial, episode, 0, ints[k, TRIAL], ints[k, EPISODE], 0):
+        # an earlier episode than the row's, at a later stamp, whose start it did not
+        # keep: the world went back further than the row can (two learners lost at once,
+        # msg_docs/recovery.md), LearnerCore's 'lost': not followed (the world gives up)
+        return POINT_LOST
     if ints[k, LAST_TICK] == NONE:
         # a fresh row starts a trial; a restored one the episode after its snapshot
         if ints[k, TRIAL] == NONE or ints[k, EPISODE] == NONE:
@@ -517,7 +523,7 @@ def _run_row(cfg, c, rows, k, rec, values, have):
             if point == POINT_SKIP:
                 rows.dropped[k, BEFORE_START] += 1
                 return True
-            if point == POINT_WAIT:
+            if point == POINT_WAIT or point == POINT_LOST:
                 return False     # a restarted row waits for its episode-start snapshot
             if ints[k, LAST_TICK] != NONE and np.int64(rec[k, S_TICK]) != ints[k, LAST_TICK] + 1:
                 return False     # an earlier tick is still on its way
