@@ -744,8 +744,6 @@ class BatchLearnerNode(Node):
         waited = now - self.last_step_time
         if self.finished.done():
             return
-        rows = self.core.rows.ints
-        at = ", ".join(f"{int(t)}:{int(e)}" for t, e in rows[:, [K.TRIAL, K.EPISODE]])
         if waited < self.cfg.world_timeout:
             stuck = now - self.last_new_time
             if stuck >= single_learner.WAITING_LOG_S and self.ready_sent \
@@ -753,20 +751,27 @@ class BatchLearnerNode(Node):
                 # (as the K = 1 learner's line) its rows, the ticks they processed last
                 # and the stages they are at (batch_kernel: 0 idle ... 7 done), and what
                 # its DDS sees, while it waits (re-sent records may keep coming)
-                ticks = ", ".join(f"{int(t)}/{int(g)}" for t, g in rows[:, [K.LAST_TICK, K.STAGE]])
+                rows = self.core.rows.ints
+                ticks = ", ".join(f"{int(t)}/{int(g)}"
+                                  for t, g in rows[:, [K.LAST_TICK, K.STAGE]])
                 self.get_logger().warn(
                     f"robot {self.robot_id}: no new step record taken for {stuck:.0f} s (last "
-                    f"step record {waited:.0f} s ago); its trials at (trial:episode) {at}, "
-                    f"last tick/stage {ticks}; {self.graph_text()}")
+                    f"step record {waited:.0f} s ago); its trials at (trial:episode) "
+                    f"{self._rows_at()}, last tick/stage {ticks}; {self.graph_text()}")
                 self.last_waiting_log = now
             return
         self.journal.wait()
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from batch_world_sim for {waited:.0f} s "
-            f"(world_timeout), giving up with its trials at (trial:episode) {at}; state "
-            f"saved in {self.checkpoint}; {self.graph_text()}; dropped: "
+            f"(world_timeout), giving up with its trials at (trial:episode) "
+            f"{self._rows_at()}; state saved in {self.checkpoint}; {self.graph_text()}; dropped: "
             f"{self.drop_report.close()}")
         self.finished.set_result(1)
+
+    def _rows_at(self) -> str:
+        """Its rows' (trial:episode), for its waiting and giving-up lines."""
+        rows = self.core.rows.ints
+        return ", ".join(f"{int(t)}:{int(e)}" for t, e in rows[:, [K.TRIAL, K.EPISODE]])
 
     def graph_text(self) -> str:
         """Which of its lockstep peers' endpoints this learner's DDS sees now."""

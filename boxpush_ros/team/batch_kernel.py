@@ -524,7 +524,9 @@ def _run_row(cfg, c, rows, k, rec, values, have):
                 rows.dropped[k, BEFORE_START] += 1
                 return True
             if point == POINT_WAIT or point == POINT_LOST:
-                return False     # a restarted row waits for its episode-start snapshot
+                # a restarted row waits for its episode-start snapshot; a replay it
+                # cannot return to is not followed (the world gives up on it)
+                return False
             if ints[k, LAST_TICK] != NONE and np.int64(rec[k, S_TICK]) != ints[k, LAST_TICK] + 1:
                 return False     # an earlier tick is still on its way
             ints[k, STAGE] = OBSERVE

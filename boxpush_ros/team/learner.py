@@ -343,16 +343,16 @@ class LearnerCore:
 
     def progress(self) -> dict:
         """PROGRESS_FIELDS: the newest episode whose start I can return to (-1: none)."""
-        key = max(self._starts) if self._starts else None
-        return progress_of(self.identity, None if key is None else (*key, self._starts[key][1]),
-                           None if self.trial is None or self.episode is None
-                           else (self.trial, self.episode), schedule.n_episodes(self.params))
+        identity, start, tick, trial, episode = self.progress_key()
+        return progress_of(identity, None if start is None else (*start, tick),
+                           None if trial is None or episode is None else (trial, episode),
+                           schedule.n_episodes(self.params))
 
     def progress_key(self) -> tuple:
         """What :meth:`progress` is computed from: while it is the same, so is the
         progress (a node asks after every message, and publishes only a change)."""
-        key = max(self._starts) if self._starts else None
-        return (self.identity, key, None if key is None else self._starts[key][1],
+        start = max(self._starts) if self._starts else None
+        return (self.identity, start, None if start is None else self._starts[start][1],
                 self.trial, self.episode)
 
     def waiting_for(self) -> str:
