@@ -69,6 +69,22 @@ def test_twist_stamped_fields(frame):
     assert cdr.twist_stamped_fields(serialize_message(_array([], [1.0] * 3))) is None
 
 
+@pytest.mark.parametrize("frame", ["robot_0", "robot_12;mac=" + "0a" * 16, "abc", "", "abcd"])
+def test_twist_stamped_bytes_are_rclpys_message(frame):
+    msg = TwistStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = -3, 123456789
+    msg.header.frame_id = frame
+    msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z = -10.0, 2.5, 1234.5
+    msg.twist.angular.x, msg.twist.angular.y, msg.twist.angular.z = 0.25, -0.5, 0.1745
+    mine = cdr.twist_stamped_bytes(-3, 123456789, frame, (-10.0, 2.5, 1234.5), (0.25, -0.5, 0.1745))
+    theirs = serialize_message(msg)
+    assert len(mine) == len(theirs) and mine[-48:] == theirs[-48:]   # the 6 doubles
+    head = 16 + len(frame) + 1          # up to the frame's NUL (rclpy leaves the padding as is)
+    assert mine[:head] == theirs[:head] and set(mine[head:-48]) <= {0}
+    assert deserialize_message(mine, TwistStamped) == msg
+    assert cdr.twist_stamped_fields(mine) == (-3, 123456789, frame, -10.0, 2.5, 0.1745, 1234.5)
+
+
 @pytest.mark.parametrize("frame", ["world", "robot_0", "abc", ""])
 def test_pose_stamped_encoder(frame):
     from geometry_msgs.msg import PoseStamped

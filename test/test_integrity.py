@@ -40,6 +40,25 @@ def test_the_mac_is_hmac_sha256_of_topic_and_payload_truncated():
                 key, STEP.encode() + b"\0" + payload, "sha256")[:16]
 
 
+def test_read_is_check_and_values_in_one_pass():
+    enc = I.array_codec(KEY, STEP, P.step_layout(3), P.step_length(3))
+    data = signed_step()
+    assert enc.read(data) == (None, enc.values(data))
+    flipped = bytearray(data)
+    flipped[-1] ^= 1                                    # a bit of the data: the MAC is wrong
+    assert enc.read(bytes(flipped)) == (I.FORGED, None) and enc.check(bytes(flipped)) == I.FORGED
+    assert enc.read(signed_step(key=OTHER_KEY)) == (I.FORGED, None)
+    assert enc.read(signed_step(topic=DELTA_0)) == (I.FORGED, None)
+    assert enc.read(b"\x00\x01\x00\x00junk") == (I.MALFORMED, None)
+    # another layout of the same topic, validly signed: the slow path takes it
+    other = I.array_codec(KEY, STEP, P.step_layout(2), P.step_length(2)).encode(
+        step_values(n_robots=2))
+    assert enc.read(other) == (None, tuple(step_values(n_robots=2)))
+    plain = I.array_codec(None, STEP, P.step_layout(3), P.step_length(3))
+    assert plain.read(data) == (None, enc.values(data))     # no key: nothing checked
+    assert plain.read(b"junk") == (I.MALFORMED, None)
+
+
 def test_signed_array_round_trip_and_readers_see_the_same_record():
     data = signed_step()
     enc = I.array_codec(KEY, STEP, P.step_layout(3), P.step_length(3))

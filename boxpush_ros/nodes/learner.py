@@ -173,10 +173,7 @@ class LearnerNode(Node):
             if (self.core.shared or self.core.spec.cooperative) else []
         self._create_publishers()
         self._create_subscriptions()
-        # Reused for every send: building rclpy messages costs more than sending them.
-        self.cmd_msg = TwistStamped()
-        self.cmd_msg.header.frame_id = P.robot_frame(self.robot_id)
-        self.cmd_msg.twist.linear.z = float(self.core.identity)    # cmd.md: the identity
+        self.cmd_frame = P.robot_frame(self.robot_id)
         me, key = self.robot_id, self.key
         self.delta_encoder = integrity.array_codec(key, P.robot_topic(me, "q_delta"),
                                                    P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
@@ -187,16 +184,13 @@ class LearnerNode(Node):
         self.snapshot_encoder = integrity.array_codec(
             key, P.robot_topic(me, "q_table"), P.snapshot_layout(1),
             len(P.SNAPSHOT_HEADER) + N_STATES * N_ACTIONS, data_offset=len(P.SNAPSHOT_HEADER))
-        # the readers of the lockstep records (a writer's own layout read without a
-        # layout walk) and their MAC tests (team key; none without one)
-        accept = integrity.array_check(None, "")
+        # the readers of the lockstep records: ``read`` checks the team key's MAC (none
+        # without a key) and takes the values, a writer's own layout without a layout walk
         self.step_reader = integrity.array_codec(key, P.STEP_TOPIC, P.step_layout(n),
                                                  P.step_length(n))
-        self.check_step = self.step_reader.check if key else accept
         self.delta_readers = {j: integrity.array_codec(key, P.robot_topic(j, "q_delta"),
                                                        P.DELTA_LAYOUT, len(P.DELTA_FIELDS))
                               for j in self.peers}
-        self.check_delta = {j: r.check if key else accept for j, r in self.delta_readers.items()}
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
         self.last_waiting_log = self.last_advance = time.monotonic()
@@ -294,10 +288,9 @@ class LearnerNode(Node):
             self.ready_sent = True
 
     # --- inputs -----------------------------------------------------------------------
-    def _values(self, data: bytes, reader=None):
-        """A raw Float64MultiArray's data, or None (counted malformed) if it is not one
-        (``reader``: the topic's codec, fast for its writer's layout)."""
-        values = cdr.float64_array_values(data) if reader is None else reader.values(data)
+    def _values(self, data: bytes):
+        """A raw Float64MultiArray's data, or None (counted malformed) if it is not one."""
+        values = cdr.float64_array_values(data)
         if values is None:
             self.core.dropped["malformed"] += 1
         return values
@@ -310,11 +303,10 @@ class LearnerNode(Node):
 
     def on_step(self, data: bytes):
         self.last_step_time = time.monotonic()
-        if self._forged(self.check_step(data)):
+        bad, values = self.step_reader.read(data)
+        if self._forged(bad):
             return
-        values = self._values(data, self.step_reader)
-        if values is not None:
-            self.core.on_step(values)   # a record again: poll sends my answers again
+        self.core.on_step(values)   # a record again: poll sends my answers again
         self.pump()
 
     def on_progress(self, robot, data: bytes):
@@ -375,11 +367,10 @@ class LearnerNode(Node):
                                   self.peers, self.peer_subs)
 
     def on_delta(self, robot, data: bytes):
-        if self._forged(self.check_delta[robot](data)):
+        bad, values = self.delta_readers[robot].read(data)
+        if self._forged(bad):
             return
-        values = self._values(data, self.delta_readers[robot])
-        if values is not None:
-            self.core.on_delta(robot, values)
+        self.core.on_delta(robot, values)
         self.pump()
 
     def on_table(self, robot, data: bytes, topic: str | None = None):
@@ -415,20 +406,23 @@ class LearnerNode(Node):
     # --- outputs ----------------------------------------------------------------------
     def send(self, out):
         if isinstance(out, Command):
-            msg = self.cmd_msg
-            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec = P.split_stamp(out.stamp_ns)
-            msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z = out.effect
+            sec, nsec = P.split_stamp(out.stamp_ns)
+            (tx, ty, rot), identity = out.effect, float(self.core.identity)   # cmd.md
+            frame = self.cmd_frame
             if self.key is not None:    # the team key's MAC in the frame (cmd.md)
-                msg.header.frame_id = integrity.signed_frame(
-                    self.key, self.cmd_topic, P.robot_frame(self.robot_id),
-                    integrity.twist_payload(sec, nsec, *out.effect, msg.twist.linear.z))
-            self.cmd_pub.publish(msg)
+                frame = integrity.signed_frame(self.key, self.cmd_topic, frame,
+                                               integrity.twist_payload(sec, nsec, tx, ty, rot,
+                                                                       identity))
+            # serialized here: a TwistStamped object costs twice the raw publish
+            self.cmd_pub.publish(cdr.twist_stamped_bytes(sec, nsec, frame, (tx, ty, identity),
+                                                         (0.0, 0.0, rot)))
         else:
             self.delta_pub.publish(self.delta_encoder.encode(P.pack(P.DELTA_FIELDS, out.fields)))
 
     def pump(self):
         # Commands first: the world waits for them, nobody waits for a delta as long.
-        for out in sorted(self.core.poll(), key=lambda m: not isinstance(m, Command)):
+        outs = self.core.poll()
+        for out in sorted(outs, key=lambda m: not isinstance(m, Command)) if outs else ():
             if isinstance(out, (Command, Delta)):
                 self.send(out)
             elif isinstance(out, Snapshot):
@@ -444,17 +438,21 @@ class LearnerNode(Node):
         self.publish_progress()
         if self.core.last_tick != self.advanced_to:     # (the waiting log's clock)
             self.advanced_to, self.last_advance = self.core.last_tick, time.monotonic()
-        if self.core.done and not self.config.checkpoint and os.path.exists(self.checkpoint):
+        if self.core.done:
+            self._finish()
+
+    def _finish(self):
+        """What a learner does once its core is done (each step once)."""
+        if not self.config.checkpoint and os.path.exists(self.checkpoint):
             self.saved()
             remove_default_checkpoint(self.checkpoint)
-        if self.core.done and not self.drop_report.closed:
+        if not self.drop_report.closed:
             self.get_logger().info(f"robot {self.robot_id} done; dropped: "
                                    f"{self.drop_report.close()}")
-        if self.core.done and not self.finished.done():
+        if not self.finished.done():
             if self.config.exit_when_done:
                 self.table_pub.wait_for_all_acked(Duration(seconds=5))
                 self.finished.set_result(0)
-
 
     def saved(self):
         """Wait until the last checkpoint is on disk (an error saving it is raised)."""

@@ -187,6 +187,12 @@ class Float64ArrayEncoder:
             return self._unpack_from(buf, len(self.prefix))
         return float64_array_values(buf)
 
+    def read(self, buf):
+        """(None, :meth:`values`) or ("malformed", None): the signed encoder's
+        ``read`` without a key (nothing to check)."""
+        values = self.values(buf)
+        return (None, values) if values is not None else ("malformed", None)
+
     def _own(self, buf) -> bool:
         """Whether ``buf`` is a record this encoder writes (its prefix, its length)."""
         return type(buf) is bytes and len(buf) == self._size and buf.startswith(self.prefix)
@@ -225,6 +231,18 @@ def twist_stamped_fields(buf: bytes) -> Optional[tuple]:
         return sec, nanosec, frame, lx, ly, az, lz
     except (struct.error, UnicodeDecodeError, IndexError):
         return None
+
+
+_TWIST = struct.Struct("<6d")
+
+
+def twist_stamped_bytes(sec: int, nanosec: int, frame_id: str, linear, angular) -> bytes:
+    """A serialized ``geometry_msgs/TwistStamped`` (``linear``, ``angular``: 3 floats
+    each): a command, on the critical path of every tick, packed in two calls (rclpy's
+    publish of a message object converts it field by field, about twice a raw publish)."""
+    frame, end = _header_prefix(frame_id)
+    return (_HEADER + _STAMP.pack(sec, nanosec) + frame + b"\x00" * (_align(end, 8) - end)
+            + _TWIST.pack(*linear, *angular))
 
 
 def _header_prefix(frame_id: str) -> Tuple[bytes, int]:

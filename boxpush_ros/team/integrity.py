@@ -210,6 +210,7 @@ class SignedArrayEncoder(Float64ArrayEncoder):
         self._at = self.prefix.index(label) + len(MAC_LABEL_BYTES)   # the hex digits
         self._before, self._after = self.prefix[:self._at], self.prefix[self._at + TAG_HEX:]
         self._mac = _Hmac(key, topic.encode() + b"\0" + _array_head(dims, data_offset, count))
+        self._n = len(self.prefix)
 
     def _tag(self, data: bytes) -> bytes:
         return self._mac.digest(data).hex().encode()
@@ -225,6 +226,21 @@ class SignedArrayEncoder(Float64ArrayEncoder):
             return None if hmac.compare_digest(self._tag(memoryview(buf)[n:]),
                                                buf[at:at + TAG_HEX]) else FORGED
         return check_array(self.key, self.topic, buf)
+
+    def read(self, buf):
+        """(None, ``data`` as :meth:`values` gives it) for a record with a valid MAC,
+        else (``forged`` or ``malformed``, None): :meth:`check` and :meth:`values` in
+        one pass (a record of this layout is recognised once)."""
+        if self._own(buf):
+            at, n = self._at, self._n
+            if not hmac.compare_digest(self._tag(memoryview(buf)[n:]), buf[at:at + TAG_HEX]):
+                return FORGED, None
+            return None, self._unpack_from(buf, n)
+        bad = check_array(self.key, self.topic, buf)
+        if bad:
+            return bad, None
+        values = super().values(buf)
+        return (MALFORMED, None) if values is None else (None, values)
 
     def _own(self, buf) -> bool:
         """A record of this layout, whatever its MAC's digits (``view``, ``values`` and

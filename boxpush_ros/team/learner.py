@@ -500,7 +500,8 @@ class LearnerCore:
             out.extend(self._recent)
         first = len(out)
         self._process(out)
-        self._recent.extend(m for m in out[first:] if isinstance(m, (Command, Delta)))
+        if len(out) > first:
+            self._recent.extend(m for m in out[first:] if isinstance(m, (Command, Delta)))
         return out
 
     def _process(self, out):
