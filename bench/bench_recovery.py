@@ -1,7 +1,7 @@
 """Benchmark (not a test): what a recovery costs, and what recovery costs when nothing fails.
 
-    .venv/bin/python bench/bench_recovery.py [--repeat 3] [--baseline COMMIT [--rate-only]]
-        [--batch K]
+    .venv/bin/python bench/bench_recovery.py [--repeat 3] [--baseline COMMIT [--rate-only
+        [--in-process]]] [--batch K]
 
 * Recovery time: a cooperative team (separate processes, as ``experiment`` runs it) in
   which one learner, then (another run) world_sim, is SIGKILLed after the first episode
@@ -12,7 +12,11 @@
 * Fault-free rate: with ``--baseline COMMIT``, the same fault-free team (bench_ros's
   workload: cooperative, 20 episodes of at most 500 moves) alternately from a checkout
   of COMMIT (``git archive`` into a temporary directory, first on PYTHONPATH) and from
-  this tree; the median of the per-pair ratios (this / baseline).
+  this tree; the median of the per-pair ratios (this / baseline).  Each pair's order
+  alternates (baseline first, then this tree first).  ``--in-process``: instead, the
+  team's nodes on one executor in one process (``run_team_in_process``), and the
+  figure is its CPU per box move (process time, every thread: what the machine's load
+  moves least); the ratio is this / baseline, so below 1 is cheaper.
 * ``--batch K``: the same on a trial-batched team (K trials per tick; the respawned world
   resumes each of its K worlds at its own episode), and the fault-free rate of a batched
   team.
@@ -48,19 +52,33 @@ run = run_team_processes(p, "cooperative", timeout=1800, trials={trials}, batch=
 print("RATE", run.steady_rate)
 """
 
+CPU_SNIPPET = """
+import time
+from boxpush_ros.core.params import ModelParams
+from boxpush_ros.nodes.launch import run_team_in_process
+run_team_in_process(ModelParams(episodes=1, max_iterations=5), "cooperative", trials=1)
+p = ModelParams().with_overrides({{"episodes": "{episodes}", "max_iterations": "{iters}"}})
+c0 = time.process_time()
+run = run_team_in_process(p, "cooperative", trials=1, timeout=1800)
+print("CPU_PER_MOVE", (time.process_time() - c0) / sum(e["iterations"] for e in run.episodes))
+"""
+
 LOG_TIME = re.compile(r"\[(\d+\.\d+)\] \[world_sim\]: (.*)")
 ANY_LOG_TIME = re.compile(r"\[(\d+\.\d+)\] \[[\w.]+\]: (.*)")
 
 
-def team_rate(pythonpath, episodes, iters, batch=0) -> float:
+def team_rate(pythonpath, episodes, iters, batch=0, in_process=False) -> float:
+    """moves/s of a fault-free cooperative team, or (``in_process``) its CPU seconds per
+    box move in one process."""
     env = dict(os.environ)
     if pythonpath:
         env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run([sys.executable, "-c", RATE_SNIPPET.format(episodes=episodes,
-                                                                    iters=iters, trials=max(batch, 1),
-                                                                    batch=bool(batch))],
+    snippet = CPU_SNIPPET if in_process else RATE_SNIPPET
+    out = subprocess.run([sys.executable, "-c", snippet.format(episodes=episodes, iters=iters,
+                                                               trials=max(batch, 1),
+                                                               batch=bool(batch))],
                          env=env, capture_output=True, text=True, timeout=3600, cwd="/")
-    m = re.search(r"RATE ([\d.]+)", out.stdout)
+    m = re.search(r"(?:RATE|CPU_PER_MOVE) ([\d.e-]+)", out.stdout)
     if not m:
         raise RuntimeError(f"team run failed: {out.stderr[-500:]}")
     return float(m.group(1))
@@ -154,6 +172,9 @@ def main():
     ap.add_argument("--baseline", help="commit to compare the fault-free rate with")
     ap.add_argument("--rate-only", action="store_true",
                     help="only the fault-free rate against --baseline (no recovery runs)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="with --rate-only: CPU per move of the team in one process instead "
+                         "of the rate across processes")
     ap.add_argument("--stall", type=float, metavar="SECONDS",
                     help="SIGSTOP instead of SIGKILL, for this long (no respawn)")
     ap.add_argument("--lease", type=float, metavar="SECONDS",
@@ -161,6 +182,8 @@ def main():
     a = ap.parse_args()
     if a.rate_only and not a.baseline:
         ap.error("--rate-only needs --baseline")
+    if a.in_process and (not a.rate_only or a.batch):
+        ap.error("--in-process needs --rate-only and no --batch")
     if a.stall is not None:
         print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; "
               f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC")
@@ -171,7 +194,7 @@ def main():
     if not a.rate_only:
         recovery_costs(a.repeat, a.batch)
     if a.baseline:
-        rate_against(a.baseline, a.repeat, a.episodes, a.max_iterations, a.batch)
+        rate_against(a.baseline, a.repeat, a.episodes, a.max_iterations, a.batch, a.in_process)
 
 
 def recovery_costs(repeat, batch=0):
@@ -191,19 +214,30 @@ def recovery_costs(repeat, batch=0):
               f"against the fault-free run")
 
 
-def rate_against(baseline, repeat, episodes, iters, batch=0):
+def rate_against(baseline, repeat, episodes, iters, batch=0, in_process=False):
     with tempfile.TemporaryDirectory() as base:
         subprocess.run(f"git -C {ROOT} archive {baseline} boxpush_ros | tar -x -C {base}",
                        shell=True, check=True)
         ratios = []
         for k in range(repeat):
-            old = team_rate(base, episodes, iters, batch)
-            new = team_rate(None, episodes, iters, batch)
+            if k % 2 == 0:
+                old = team_rate(base, episodes, iters, batch, in_process)
+                new = team_rate(None, episodes, iters, batch, in_process)
+            else:
+                new = team_rate(None, episodes, iters, batch, in_process)
+                old = team_rate(base, episodes, iters, batch, in_process)
             ratios.append(new / old)
-            print(f"[{k + 1}/{repeat}] fault-free cooperative team{f' (K = {batch})' if batch else ''}: baseline "
-                  f"{baseline[:10]} {old:.0f} moves/s, this tree {new:.0f} moves/s, "
-                  f"ratio {new / old:.3f} (load {os.getloadavg()[0]:.1f})", flush=True)
-        print(f"fault-free rate this/baseline: median {statistics.median(ratios):.3f} "
+            team = f"cooperative team{f' (K = {batch})' if batch else ''}"
+            if in_process:
+                figures = (f" in one process: baseline {baseline[:10]} {old * 1e6:.0f} CPU-us/move, "
+                           f"this tree {new * 1e6:.0f}")
+            else:
+                figures = (f": baseline {baseline[:10]} {old:.0f} moves/s, this tree {new:.0f} "
+                           f"moves/s")
+            print(f"[{k + 1}/{repeat}] fault-free {team}{figures}, ratio {new / old:.3f} "
+                  f"(load {os.getloadavg()[0]:.1f})", flush=True)
+        what = "CPU per move in one process" if in_process else "rate"
+        print(f"fault-free {what} this/baseline: median {statistics.median(ratios):.3f} "
               f"(min {min(ratios):.3f}, max {max(ratios):.3f})")
 
 
