@@ -8,8 +8,17 @@ in-process rclpy. Add further fixtures below.
 Markers (pytest.ini): ``ros`` for a test that starts a ROS 2 graph (a test using
 ``ros_env`` gets it automatically), ``slow`` for one that takes more than a few
 seconds. ``scripts/test --fast`` runs the rest: ``-m "not ros and not slow"``.
+
+A failed test that kept node logs (``*.log`` anywhere under its ``tmp_path``, as the
+team tests' ``log_dir``) shows each log's last lines in its report, and with
+``BOXPUSH_KEEP_LOGS=DIR`` its whole log folder is copied to ``DIR`` (pytest keeps only
+the last three runs' ``tmp_path``: a loop of runs would lose a failure's logs).
 """
 import os
+import re
+import shutil
+import time
+from pathlib import Path
 
 import pytest
 
@@ -47,3 +56,35 @@ def pytest_collection_modifyitems(items):
     for item in items:
         if "ros_env" in getattr(item, "fixturenames", ()) and item.get_closest_marker("ros") is None:
             item.add_marker(pytest.mark.ros)
+
+
+LOG_TAIL_LINES = 25     # lines of each node log a failed test's report shows
+LOG_LINE_CHARS = 500
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A failed test's node logs: their tails in its report, all of them kept in
+    ``$BOXPUSH_KEEP_LOGS`` if set (the module docstring)."""
+    outcome = yield
+    report = outcome.get_result()
+    tmp = getattr(item, "funcargs", {}).get("tmp_path")
+    if report.when != "call" or not report.failed or tmp is None:
+        return
+    logs = sorted(Path(tmp).rglob("*.log"))
+    if not logs:
+        return
+    keep = os.environ.get("BOXPUSH_KEEP_LOGS")
+    if keep:
+        name = re.sub(r"[^\w.\[\]-]+", "_", item.nodeid)[-150:]
+        dest = Path(keep) / f"{time.strftime('%H%M%S')}_{os.getpid()}_{name}"
+        for log in logs:
+            (dest / log.relative_to(tmp)).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(log, dest / log.relative_to(tmp))
+        report.sections.append(("node logs kept", str(dest)))
+    tails = []
+    for log in logs:
+        lines = log.read_text(errors="replace").splitlines()[-LOG_TAIL_LINES:]
+        tails.append(f"--- {log.relative_to(tmp)} (last {len(lines)} lines)\n"
+                     + "\n".join(line[:LOG_LINE_CHARS] for line in lines))
+    report.sections.append(("node logs", "\n".join(tails)))

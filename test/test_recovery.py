@@ -450,6 +450,48 @@ def test_learner_without_world_gives_up(ros_env, tmp_path):
     assert len(lines) == 1 and "world_timeout" in lines[0]
 
 
+@pytest.mark.ros
+@pytest.mark.slow
+def test_batched_learner_without_world_says_what_it_waits_for_and_gives_up(ros_env, tmp_path):
+    """A batched learner that is not ready (here: no world, no peers) says every few
+    seconds which endpoints it still waits for and what its DDS sees
+    (handshake.not_ready_line; before, it said nothing until it gave up), then exits 1
+    after world_timeout with one line that says it too, its checkpoint kept."""
+    import re
+    import subprocess
+
+    from boxpush_ros.nodes.batch import NOT_READY_LOG_S
+    from boxpush_ros.nodes.launch import executable_path
+    from boxpush_ros.nodes.zygote import warm_kernels
+    warm_kernels(batch=True)
+    timeout = 2 * NOT_READY_LOG_S + 2.0
+    r = subprocess.run([executable_path("batch_learner"), "--ros-args",
+                        "-p", "algorithm:=cooperative", "-p", "robot_id:=1", "-p", "trials:=2",
+                        "-p", f"world_timeout:={timeout}",
+                        "-p", f"checkpoint:={tmp_path / 'robot_1.journal'}"],
+                       env=ros_env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r.stderr[-2000:]
+    lines = r.stderr.splitlines()
+    gave_up = [k for k, ln in enumerate(lines) if "giving up" in ln]
+    waiting = [k for k, ln in enumerate(lines) if "not ready after" in ln]
+    assert len(gave_up) == 1 and "world_timeout" in lines[gave_up[0]], r.stderr[-2000:]
+    assert waiting and waiting[0] < gave_up[0], r.stderr[-2000:]
+    # every endpoint it lacks, by topic, and the peers' identities; then its graph
+    for k in (waiting[0], gave_up[0]):
+        line = lines[k]
+        for needed in ("/boxpush/step 0/1 writer(s)", "/boxpush/robot_1/restore 0/1 writer(s)",
+                       "/boxpush/robot_1/cmd_batch 0/1 reader(s)",
+                       "/boxpush/robot_1/q_delta 0/2 reader(s)",
+                       "/boxpush/robot_0/q_delta 0/1 writer(s)",
+                       "/boxpush/robot_2/q_delta 0/1 writer(s)",
+                       "the progress (identity) of robot(s) [0, 2]; sees 0 step writer(s)"):
+            assert needed in line, line
+    # within the bound: before world_timeout, which it counts from its start too
+    assert re.search(r"robot 1 \(2 trials\) not ready after \d+ s: waiting for /boxpush/",
+                     lines[waiting[0]]), lines[waiting[0]]
+    assert os.path.exists(tmp_path / "robot_1.journal")
+
+
 def assert_one_bag_of_two_files(bag):
     """A restarted world's bag: one rosbag2 bag of two storage files, both listed in
     metadata.yaml, which rosbags reads whole (every message)."""

@@ -56,7 +56,8 @@ from ..team.learner import Snapshot
 from . import qos
 from . import world_sim as single_world
 from .handshake import (announce_ready, endpoints_matched, learner_graph_text, learners_matched,
-                        ready_identity, waiting_line, world_graph_text)
+                        not_ready_line, ready_identity, unmatched_text, waiting_line,
+                        world_graph_text)
 from . import learner as single_learner
 from .recording import listen_for_bag, open_world_bag, write_record
 from .ros_params import NodeParam, output_file_parameter, read_config, read_team_key, \
@@ -67,6 +68,7 @@ from .world_sim import labelled_array
 
 CMD_LEAF = "cmd_batch"
 REJOIN_RESEND_S = 0.5      # a replay's first record again, until a command comes
+NOT_READY_LOG_S = 5.0      # a learner not ready yet says what it waits for this often
 _SINGLE = {p.name: p for p in single_world.PARAMETERS}
 _TRIALS = NodeParam("trials", 2, "trials stepped together (K): world k runs trial k", 1, 100000)
 
@@ -652,7 +654,8 @@ class BatchLearnerNode(Node):
             cfg.trials * self.core.row_length)
         self.check_step = self.step_reader.check if key else integrity.array_check(None, "")
         self.ready_timer = self.create_timer(0.02, self.check_ready)
-        self.last_step_time = self.last_new_time = self.last_waiting_log = time.monotonic()
+        self.started_at = self.last_step_time = self.last_new_time = self.last_waiting_log = \
+            time.monotonic()
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
         self.drop_report = DropReport(self, self.core.dropped)
         self.get_logger().info(f"robot {me} ({cfg.algorithm}, {cfg.trials} trials per tick) "
@@ -686,15 +689,18 @@ class BatchLearnerNode(Node):
         self.handed_over = True
         return {name: getattr(self, name) for name in (*self.CARRIED, "cmd_pub", "delta_pub")}
 
+    def ready_endpoints(self) -> dict:
+        """The endpoints readiness waits for (handshake.endpoints_matched's arguments)."""
+        return dict(readers=[(self.cmd_pub, 1),
+                             (self.delta_pub, len(self.peers) + self.cfg.delta_observers),
+                             (self.table_pub, self.cfg.observers)],
+                    writers=[(s, 1) for s in (self.step_sub, self.restore_sub,
+                                              *self.peer_subs)])
+
     def check_ready(self):
         if self.ready_sent:
             return
-        if endpoints_matched(
-                readers=[(self.cmd_pub, 1),
-                         (self.delta_pub, len(self.peers) + self.cfg.delta_observers),
-                         (self.table_pub, self.cfg.observers)],
-                writers=[(s, 1) for s in (self.step_sub, self.restore_sub, *self.peer_subs)]) \
-                and self.known_peers >= set(self.peers):
+        if endpoints_matched(**self.ready_endpoints()) and self.known_peers >= set(self.peers):
             announce_ready(self, self.ready_pub, self.robot_id, self.core.identity,
                            self.ready_timer, f"robot {self.robot_id} ({self.cfg.trials} trials)",
                            self.key)
@@ -746,7 +752,12 @@ class BatchLearnerNode(Node):
             return
         if waited < self.cfg.world_timeout:
             stuck = now - self.last_new_time
-            if stuck >= single_learner.WAITING_LOG_S and self.ready_sent \
+            if not self.ready_sent:
+                if now - self.last_waiting_log >= NOT_READY_LOG_S:
+                    self.get_logger().warn(self.not_ready_text(now - self.started_at))
+                    self.last_waiting_log = now
+                return
+            if stuck >= single_learner.WAITING_LOG_S \
                     and now - self.last_waiting_log >= single_learner.WAITING_LOG_S:
                 # (as the K = 1 learner's line) its rows, the ticks they processed last
                 # and the stages they are at (batch_kernel: 0 idle ... 7 done), and what
@@ -761,12 +772,24 @@ class BatchLearnerNode(Node):
                 self.last_waiting_log = now
             return
         self.journal.wait()
+        # (not ready: what it still waited for, too)
+        graph = self.graph_text() if self.ready_sent else self.not_ready_text(now - self.started_at)
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from batch_world_sim for {waited:.0f} s "
             f"(world_timeout), giving up with its trials at (trial:episode) "
-            f"{self._rows_at()}; state saved in {self.checkpoint}; {self.graph_text()}; dropped: "
+            f"{self._rows_at()}; state saved in {self.checkpoint}; {graph}; dropped: "
             f"{self.drop_report.close()}")
         self.finished.set_result(1)
+
+    def not_ready_text(self, waited: float) -> str:
+        """Its line while it is not ready: the endpoints it still waits for, the peers
+        whose identity (progress) it has not had, and what its DDS sees."""
+        missing = unmatched_text(**self.ready_endpoints())
+        peers = sorted(set(self.peers) - self.known_peers)
+        if peers:
+            missing.append(f"the progress (identity) of robot(s) {peers}")
+        return not_ready_line(f"robot {self.robot_id} ({self.cfg.trials} trials)", waited,
+                              missing, self.graph_text())
 
     def _rows_at(self) -> str:
         """Its rows' (trial:episode), for its waiting and giving-up lines."""

@@ -12,7 +12,8 @@ starts early (msg_docs/step_protocol.md section 1, msg_docs/ready.md):
 The single-trial nodes (world_sim.py, learner.py) and the trial-batched ones (batch.py)
 call these same functions with their own endpoints, and describe what their DDS sees of
 those endpoints in their waiting and giving-up lines with :func:`world_graph_text`,
-:func:`waiting_line` and :func:`learner_graph_text`.
+:func:`waiting_line` and :func:`learner_graph_text`; a learner not ready yet says what it
+still waits for with :func:`unmatched_text` and :func:`not_ready_line`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,25 @@ def endpoints_matched(readers=(), writers=()) -> bool:
     every ``(subscription, n)`` of ``writers`` at least n publishers."""
     return (all(pub.get_subscription_count() >= n for pub, n in readers)
             and all(sub.get_publisher_count() >= n for sub, n in writers))
+
+
+def unmatched_text(readers=(), writers=()) -> list[str]:
+    """What :func:`endpoints_matched` of the same ``readers`` and ``writers`` still
+    misses, one text per endpoint: its topic and the readers / writers its DDS sees of
+    those it needs (``/boxpush/step 0/1 writer(s)``)."""
+    return ([f"{pub.topic_name} {pub.get_subscription_count()}/{n} reader(s)"
+             for pub, n in readers if pub.get_subscription_count() < n]
+            + [f"{sub.topic_name} {sub.get_publisher_count()}/{n} writer(s)"
+               for sub, n in writers if sub.get_publisher_count() < n])
+
+
+def not_ready_line(what: str, waited: float, missing, graph: str) -> str:
+    """A learner's line while it is not ready yet, K = 1 and batched (``what``: the robot
+    as the node names it): what it still waits for (``missing``: texts such as
+    :func:`unmatched_text`'s and the peers whose identity it lacks) and what its DDS sees
+    (``graph``, :func:`learner_graph_text`)."""
+    return (f"{what} not ready after {waited:.0f} s: waiting for "
+            f"{'; '.join(missing) or 'nothing (ready at the next check)'}; {graph}")
 
 
 def world_graph_text(node, step_pub, cmd_topics) -> str:
