@@ -460,7 +460,7 @@ def test_batched_learner_without_world_says_what_it_waits_for_and_gives_up(ros_e
     import re
     import subprocess
 
-    from boxpush_ros.nodes.batch import NOT_READY_LOG_S
+    from boxpush_ros.nodes.handshake import NOT_READY_LOG_S
     from boxpush_ros.nodes.launch import executable_path
     from boxpush_ros.nodes.zygote import warm_kernels
     warm_kernels(batch=True)

@@ -55,8 +55,8 @@ from ..team import batch_checkpoint
 from ..team.learner import Snapshot
 from . import qos
 from . import world_sim as single_world
-from .handshake import (announce_ready, endpoints_matched, learner_graph_text, learners_matched,
-                        not_ready_line, ready_identity, unmatched_text, waiting_line,
+from .handshake import (NOT_READY_LOG_S, announce_ready, endpoints_matched, learner_graph_text,
+                        learners_matched, not_ready_line, ready_identity, waiting_line,
                         world_graph_text)
 from . import learner as single_learner
 from .recording import listen_for_bag, open_world_bag, write_record
@@ -68,7 +68,6 @@ from .world_sim import labelled_array
 
 CMD_LEAF = "cmd_batch"
 REJOIN_RESEND_S = 0.5      # a replay's first record again, until a command comes
-NOT_READY_LOG_S = 5.0      # a learner not ready yet says what it waits for this often
 _SINGLE = {p.name: p for p in single_world.PARAMETERS}
 _TRIALS = NodeParam("trials", 2, "trials stepped together (K): world k runs trial k", 1, 100000)
 
@@ -782,14 +781,10 @@ class BatchLearnerNode(Node):
         self.finished.set_result(1)
 
     def not_ready_text(self, waited: float) -> str:
-        """Its line while it is not ready: the endpoints it still waits for, the peers
-        whose identity (progress) it has not had, and what its DDS sees."""
-        missing = unmatched_text(**self.ready_endpoints())
-        peers = sorted(set(self.peers) - self.known_peers)
-        if peers:
-            missing.append(f"the progress (identity) of robot(s) {peers}")
+        """Its line while it is not ready (handshake.not_ready_line)."""
         return not_ready_line(f"robot {self.robot_id} ({self.cfg.trials} trials)", waited,
-                              missing, self.graph_text())
+                              self.ready_endpoints(), set(self.peers) - self.known_peers,
+                              self.graph_text())
 
     def _rows_at(self) -> str:
         """Its rows' (trial:episode), for its waiting and giving-up lines."""

@@ -23,6 +23,8 @@ from std_msgs.msg import Header
 from ..team import protocol as P
 from ..team.integrity import header_payload, open_frame, signed_frame
 
+NOT_READY_LOG_S = 5.0      # a learner not ready yet says what it waits for this often
+
 
 def endpoints_matched(readers=(), writers=()) -> bool:
     """Every ``(publisher, n)`` of ``readers`` has at least n subscriptions matched and
@@ -41,11 +43,16 @@ def unmatched_text(readers=(), writers=()) -> list[str]:
                for sub, n in writers if sub.get_publisher_count() < n])
 
 
-def not_ready_line(what: str, waited: float, missing, graph: str) -> str:
+def not_ready_line(what: str, waited: float, endpoints: dict, peers_unknown, graph: str) -> str:
     """A learner's line while it is not ready yet, K = 1 and batched (``what``: the robot
-    as the node names it): what it still waits for (``missing``: texts such as
-    :func:`unmatched_text`'s and the peers whose identity it lacks) and what its DDS sees
-    (``graph``, :func:`learner_graph_text`)."""
+    as the node names it; every :data:`NOT_READY_LOG_S`, and in its giving-up line): what
+    it still waits for -- each endpoint of ``endpoints`` (:func:`endpoints_matched`'s
+    arguments) not matched yet (:func:`unmatched_text`) and the peers whose identity it
+    has not had (``peers_unknown``) -- and what its DDS sees (``graph``,
+    :func:`learner_graph_text`)."""
+    missing = unmatched_text(**endpoints)
+    if peers_unknown:
+        missing.append(f"the progress (identity) of robot(s) {sorted(peers_unknown)}")
     return (f"{what} not ready after {waited:.0f} s: waiting for "
             f"{'; '.join(missing) or 'nothing (ready at the next check)'}; {graph}")
 
