@@ -435,19 +435,31 @@ def test_world_gives_up_on_a_lost_learner_and_keeps_what_is_complete(tmp_path, r
 @pytest.mark.ros
 @pytest.mark.slow
 def test_learner_without_world_gives_up(ros_env, tmp_path):
-    """A learner whose world is gone (here: never there) exits 1 after world_timeout with
-    one line, its checkpoint where a restart finds it."""
+    """A learner whose world is gone (here: never there) says every few seconds while it
+    is not ready which endpoints it still waits for and what its DDS sees (as the batched
+    learner, handshake.not_ready_line), then exits 1 after world_timeout with one line that
+    says it too, its checkpoint where a restart finds it."""
     import subprocess
 
+    from boxpush_ros.nodes.handshake import NOT_READY_LOG_S
     from boxpush_ros.nodes.launch import executable_path
     t0 = time.monotonic()
-    r = subprocess.run([executable_path("learner"), "--ros-args", "-p", "algorithm:=single",
-                        "-p", "world_timeout:=2.0", "-p",
-                        f"checkpoint:={tmp_path / 'robot0.npz'}"],
+    r = subprocess.run([executable_path("learner"), "--ros-args", "-p", "algorithm:=cooperative",
+                        "-p", "robot_id:=1", "-p", f"world_timeout:={NOT_READY_LOG_S + 2.0}",
+                        "-p", f"checkpoint:={tmp_path / 'robot1.npz'}"],
                        env=ros_env, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1 and time.monotonic() - t0 < 30
-    lines = [ln for ln in r.stderr.splitlines() if "giving up" in ln]
-    assert len(lines) == 1 and "world_timeout" in lines[0]
+    assert r.returncode == 1 and time.monotonic() - t0 < 40, r.stderr[-2000:]
+    lines = r.stderr.splitlines()
+    gave_up = [k for k, ln in enumerate(lines) if "giving up" in ln]
+    waiting = [k for k, ln in enumerate(lines) if "robot 1 (cooperative) not ready after" in ln]
+    assert len(gave_up) == 1 and "world_timeout" in lines[gave_up[0]], r.stderr[-2000:]
+    assert waiting and waiting[0] < gave_up[0], r.stderr[-2000:]
+    for k in (waiting[0], gave_up[0]):
+        for needed in ("/boxpush/step 0/1 writer(s)", "/boxpush/robot_1/restore 0/1 writer(s)",
+                       "/boxpush/robot_1/cmd 0/1 reader(s)", "/boxpush/robot_1/q_delta 0/2 reader(s)",
+                       "/boxpush/robot_0/q_delta 0/1 writer(s)",
+                       "the progress (identity) of robot(s) [0, 2]; sees 0 step writer(s)"):
+            assert needed in lines[k], lines[k]
 
 
 @pytest.mark.ros

@@ -34,7 +34,8 @@ from ..team import protocol as P
 from ..team.learner import Command, Delta, LearnerCore, Snapshot
 from ..util import atomic_path
 from . import qos
-from .handshake import announce_ready, endpoints_matched, learner_graph_text
+from .handshake import NOT_READY_LOG_S, announce_ready, endpoints_matched, learner_graph_text, \
+    not_ready_line
 from .ros_params import (NodeParam, output_file_parameter, read_config, read_team_key,
                          team_parameters)
 from .runner import spin_node
@@ -193,7 +194,7 @@ class LearnerNode(Node):
                               for j in self.peers}
         self.ready_timer = self.create_timer(0.02, self.check_ready)
         self.drop_report = DropReport(self, self.core.dropped)
-        self.last_waiting_log = self.last_advance = time.monotonic()
+        self.last_waiting_log = self.last_advance = self.started_at = time.monotonic()
         self.advanced_to = None     # the last tick processed, as last seen
         self.watchdog = self.create_timer(min(1.0, cfg.world_timeout / 4), self.check_world)
         self.publish_progress()
@@ -269,18 +270,30 @@ class LearnerNode(Node):
                                      qos.LATCHED_READER_QOS, raw=True)
 
     # --- readiness: every endpoint matched, so no lockstep message is lost ----------
-    def check_ready(self):
-        if self.ready_sent:
-            return
+    def ready_endpoints(self) -> dict:
+        """The endpoints that must be matched before ``ready`` (endpoints_matched's
+        arguments)."""
         # q_table readers: this learner itself, the world (it keeps the snapshot for a
         # restart), shared peers, and the observers.
         table_readers = 2 + (len(self.peers) if self.core.shared else 0) \
             + self.config.observers
-        matched = endpoints_matched(
-            readers=[(self.cmd_pub, 1),
-                     (self.delta_pub, len(self.peers) + self.config.delta_observers),
-                     (self.table_pub, table_readers)],
-            writers=[(s, 1) for s in (*self.world_subs, *self.peer_subs, self.restore_sub)])
+        return {"readers": [(self.cmd_pub, 1),
+                            (self.delta_pub, len(self.peers) + self.config.delta_observers),
+                            (self.table_pub, table_readers)],
+                "writers": [(s, 1) for s in (*self.world_subs, *self.peer_subs,
+                                             self.restore_sub)]}
+
+    def not_ready_text(self, waited: float) -> str:
+        """Its line while it is not ready (handshake.not_ready_line, as the batched
+        learner's)."""
+        return not_ready_line(f"robot {self.robot_id} ({self.core.algorithm})", waited,
+                              self.ready_endpoints(),
+                              set(self.peers) - set(self.core.peer_identity), self.graph_text())
+
+    def check_ready(self):
+        if self.ready_sent:
+            return
+        matched = endpoints_matched(**self.ready_endpoints())
         if matched and all(j in self.core.peer_identity for j in self.peers):
             announce_ready(self, self.ready_pub, self.robot_id, self.core.identity,
                            self.ready_timer, f"robot {self.robot_id} ({self.core.algorithm})",
@@ -336,6 +349,11 @@ class LearnerNode(Node):
             return
         if waited < self.config.world_timeout:
             now = time.monotonic()
+            if not self.ready_sent:
+                if now - self.last_waiting_log >= NOT_READY_LOG_S:
+                    self.get_logger().warn(self.not_ready_text(now - self.started_at))
+                    self.last_waiting_log = now
+                return
             stuck = now - self.last_advance
             if stuck >= WAITING_LOG_S and self.ready_sent \
                     and now - self.last_waiting_log >= WAITING_LOG_S:
@@ -357,7 +375,8 @@ class LearnerNode(Node):
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from world_sim for {waited:.0f} s "
             f"(world_timeout), giving up at trial {self.core.trial} episode {self.core.episode}"
-            f"{where}; it waited for {self.core.waiting_for()}; {self.graph_text()}; dropped: "
+            f"{where}; it waited for {self.core.waiting_for()}; "
+            f"{self.graph_text() if self.ready_sent else self.not_ready_text(time.monotonic() - self.started_at)}; dropped: "
             f"{self.drop_report.close()}")
         self.finished.set_result(1)
 
