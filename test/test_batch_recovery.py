@@ -14,11 +14,21 @@ import pytest
 from boxpush_ros.core.params import ALGORITHMS, ModelParams
 from boxpush_ros.team import batch_kernel as K
 from boxpush_ros.team import protocol as P
-from boxpush_ros.team.batch import BatchLearnerCore, BatchLoopback
+from boxpush_ros.team.batch import BatchLearnerCore, BatchLoopback, HeldSnapshots
 from boxpush_ros.team.learner import introduce
 from test_batch import assert_batched_equals_engine
 
 SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=60))
+
+
+def held_of(history, missing=()):
+    """The world's HeldSnapshots after it got the snapshots of ``history`` [(robot,
+    Snapshot)] in order, except those in ``missing`` (ids: lost in flight)."""
+    held = HeldSnapshots()
+    for robot, snap in history:
+        if id(snap) not in missing:
+            held.add(robot, snap.header, snap)
+    return held
 
 
 def stale_answers_dropped(world, rows):
@@ -43,14 +53,27 @@ class CrashingBatchLoopback(BatchLoopback):
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
         self.records = 0
-        self.kept = {}          # the world's copy of the victim's last snapshot per trial
+        self.kept = {}          # the victim's last snapshot per trial
+        self.history = []       # every (robot, snapshot) published, in order
+        self.missing = set()    # ids of those that never reached the world
         self.targets = None
         self.refused = None
 
     def on_snapshot(self, robot, snapshot):
         super().on_snapshot(robot, snapshot)
+        self.history.append((robot, snapshot))
         if robot == self.victim:
             self.kept[int(snapshot.header["trial"])] = snapshot
+
+    def replay(self, held):
+        """The world's replay for the victim (BatchWorldSim.replay_for_restarted): its
+        targets; the hand-backs, [(robot, trial, Snapshot)]."""
+        self.targets, hand, self.refused = self.world.replay_for_restarted([self.victim],
+                                                                           held)
+        if self.refused:
+            raise RuntimeError(self.refused)
+        assert all(r == self.victim for r, _t, _s in hand), hand    # one learner lost
+        return hand
 
     def on_command(self, robot, rows):
         if self.targets is not None:     # answers to an abandoned attempt: stale
@@ -71,13 +94,8 @@ class CrashingBatchLoopback(BatchLoopback):
         fresh = BatchLearnerCore(old.params, old.algorithm, v, old.k, old.base_seed)
         self.learners[v] = fresh
         introduce(self.learners)
-        self.targets, self.refused = self.world.replay_for_restarted(
-            {t: s.header for t, s in self.kept.items()})
-        if self.refused:
-            raise RuntimeError(self.refused)
-        for t, s in self.kept.items():
-            if t in self.targets and self.targets[t] > 0:
-                fresh.restore(s.header, s.tables[0])
+        for _r, _t, s in self.replay(held_of(self.history, self.missing)):
+            fresh.restore(s.header, s.tables[0])
 
 
 def _run_crashing(team_class, algorithm, at, params=SHORT):
@@ -139,7 +157,8 @@ class ResentFirstBatchLoopback(CrashingBatchLoopback):
         BatchLoopback.publish_record(self, old)     # the victim's copy is lost below
         self.lost = later
         for k in later:
-            self.kept.pop(k, None)
+            if k in self.kept:
+                self.missing.add(id(self.kept[k]))
         self.crash()
         self.queue.append((self.victim, "step", None, old))    # re-sent, first
         BatchLoopback.publish_record(self, self.world.record())
@@ -171,12 +190,6 @@ class ResentWindowBatchLoopback(CrashingBatchLoopback):
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
         self.recent = deque(maxlen=P.resend_window(len(self.learners)))
-        self.older = {}
-
-    def on_snapshot(self, robot, snapshot):
-        if robot == self.victim and int(snapshot.header["trial"]) in self.kept:
-            self.older[int(snapshot.header["trial"])] = self.kept[int(snapshot.header["trial"])]
-        super().on_snapshot(robot, snapshot)
 
     def publish_record(self, data):
         self.records += 1
@@ -196,14 +209,10 @@ class ResentWindowBatchLoopback(CrashingBatchLoopback):
         introduce(self.learners)
         for data in self.recent:
             self.queue.append((v, "step", None, data))
-        kept = dict(self.older if self.lost else self.kept)
-        self.targets, self.refused = self.world.replay_for_restarted(
-            {t: s.header for t, s in kept.items()})
-        if self.refused:
-            raise RuntimeError(self.refused)
-        for t, s in kept.items():
-            if t in self.targets and self.targets[t] > 0:
-                self.queue.append((v, "restore", None, s))
+        if self.lost:
+            self.missing.update(id(s) for s in self.kept.values())
+        for _r, _t, s in self.replay(held_of(self.history, self.missing)):
+            self.queue.append((v, "restore", None, s))
         self.recent.clear()
         BatchLoopback.publish_record(self, self.world.record())
 
@@ -275,16 +284,43 @@ def test_a_late_hand_back_leaves_a_row_that_began_at_its_episode_alone(algorithm
     assert t.unchanged, "the late hand-back replaced a start the row kept"
 
 
-def test_a_row_the_others_cannot_return_to_is_refused():
-    """A snapshot older than the previous episode (the other learners keep only two
-    starts): the world refuses with the reason and changes nothing."""
+def test_a_replay_some_robot_cannot_return_to_is_refused():
+    """The world would go back to an episode that a robot can return to neither by
+    itself (a living row keeps its current and previous episode's start) nor from a
+    snapshot the world holds (each robot's last two of each trial): it refuses with the
+    reason and changes nothing.  Holding that snapshot, it hands it to every robot that
+    needs it; a trial's first episode needs none (every row can begin it afresh)."""
     from boxpush_ros.team.batch import BatchWorldSim
-    w = BatchWorldSim(SHORT, "cooperative", 2)
-    w.w.ints[:, K.W_EPISODE] = 2
+    params = ModelParams().with_overrides(dict(episodes=5, max_iterations=60))
+
+    def head(robot, trial, episode):
+        return {"trial": trial, "episode": episode, "robot": robot, "decisions": 9,
+                "n_tables": 1}
+    w = BatchWorldSim(params, "cooperative", 2)
+    w.w.ints[:, K.W_EPISODE] = 3
+    held = HeldSnapshots()
+    for k in range(2):
+        for e in (0, 1, 2):         # robot 0: the last two are kept
+            held.add(0, head(0, k, e), f"0:{k}:{e}")
+        held.add(1, head(1, k, 0), f"1:{k}:0")      # the restarted one's newest ends 0
+    assert held.ending(0, 0, 0) is None and held.newest(0, 1)[1] == "0:1:2"
     before = w.w.ints.copy()
-    targets, reason = w.replay_for_restarted({})
-    assert targets == {} and "keep only the current and the previous" in reason
+    targets, hand, reason = w.replay_for_restarted([1], held)
+    assert (targets, hand) == ({}, []), (targets, hand)
+    assert "holds no snapshot of robot 0's episode 0 (it can return to episode 2" in reason
     np.testing.assert_array_equal(w.w.ints, before)
+    # the world in episode 2: robots 0 and 2 go back to episode 1 by themselves
+    for k in range(2):
+        held.add(2, head(2, k, 0), f"2:{k}:0")
+    w.w.ints[:, K.W_EPISODE] = 2
+    targets, hand, reason = w.replay_for_restarted([1], held)
+    assert reason is None and targets == {0: 1, 1: 1}
+    assert hand == [(1, 0, "1:0:0"), (1, 1, "1:1:0")]   # robots 0 and 2 keep episode 1
+    # robot 2 restarted now, nothing of it held: the trials' first episodes, afresh
+    held = HeldSnapshots()
+    targets, hand, reason = w.replay_for_restarted([2], held)
+    assert reason is None and targets == {0: 0, 1: 0} and hand == []
+    assert w.reach[(1, 0)] == 0 and w.reach[(0, 0)] == 0
 
 
 class WorldCrashingBatchLoopback(BatchLoopback):
@@ -798,71 +834,106 @@ def test_experiment_respawns_a_batched_world_and_learner_lost_together(tmp_path,
     assert "restored " in learner and ".journal" in learner, learner[-2000:]
 
 
-class TwoLostBatchLoopback(BatchLoopback):
-    """Two learners of a batched team lost one record apart, the world alive (as a
-    container of learners killed at once: msg_docs/recovery.md, "The world and learners
-    lost together", Open).  When trial 0 starts its episode 2, learner 2 is replaced and
-    the world replays with its newest snapshots (trial 0 from episode 2); at the next
-    record learner 0 is replaced, and the world holds only its snapshot before its newest
-    of trial 0 (the newest had not reached it), so trial 0 goes back to episode 1, which
-    learner 2's row, begun at episode 2, kept no start of."""
+class SeveralLostBatchLoopback(BatchLoopback):
+    """Batched learners lost while the world lives (a container of learners killed:
+    msg_docs/recovery.md, "Several batched learners lost at once").  Once trial 0 is a
+    tick into its episode ``at``, learner ``robots[0]`` is replaced (a new identity,
+    nothing kept); with ``apart``, ``robots[1]`` is replaced after the first one answered
+    the world's replay (its rows began there) and before the world steps on, else both
+    at once (one replay for both).  ``lost[robot]``: how many of its newest snapshots of
+    trial 0 never reached the world (it holds an older one, or none).  The world's
+    hand-backs (BatchWorldSim.replay_for_restarted) go out on ``restore`` as messages,
+    in any order with the records."""
+
+    robots, apart, at, lost = (2, 0), True, 2, {0: 1}
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
-        self.kept = {}          # (robot, trial) -> every snapshot, in order
-        self.stage = 0          # 0: before the faults, 1: learner 2 replaced, 2: both
-        self.targets = []
+        self.history = []       # every (robot, snapshot) published, in order
+        self.missing = set()    # ids of those that never reached the world
+        self.stage = 0          # learners replaced so far
+        self.targets, self.handed = [], []
 
     def on_snapshot(self, robot, snapshot):
         super().on_snapshot(robot, snapshot)
-        self.kept.setdefault((robot, int(snapshot.header["trial"])), []).append(snapshot)
+        self.history.append((robot, snapshot))
 
     def on_command(self, robot, rows):
-        if self.stage == 1 and robot == 2:
-            # learner 2 answered the replay's first record (so its row began episode 2);
-            # learner 0 is lost before the world steps on: its replay is the next tick
-            self.replace(0, newest_of_trial_0=False)
-            BatchLoopback.publish_record(self, self.world.record())
+        if self.apart and self.stage == 1 and robot == self.robots[0]:
+            # the first one answered the replay's first record: the second one is lost
+            # before the world steps on, its replay the next tick
+            self.replace([self.robots[1]])
         if self.stage:          # answers to an abandoned attempt: stale
             rows = stale_answers_dropped(self.world, rows)
         super().on_command(robot, rows)
 
     def publish_record(self, data):
         w0 = self.world.worlds[0]
-        if self.stage == 0 and w0.episode == 2 and w0.tick > w0.episode_start_tick + 1 \
+        if self.stage == 0 and w0.episode == self.at and w0.tick > w0.episode_start_tick + 1 \
                 and not self.world.done:
-            self.replace(2, newest_of_trial_0=True)
-            data = self.world.record()
+            self.replace(self.robots[:1] if self.apart else self.robots)
+            return
         super().publish_record(data)
 
-    def replace(self, robot, newest_of_trial_0):
-        self.stage += 1
-        self.queue = [m for m in self.queue if m[0] != robot]
-        old = self.learners[robot]
-        fresh = BatchLearnerCore(old.params, old.algorithm, robot, old.k, old.base_seed)
-        self.learners[robot] = fresh
+    def replace(self, robots):
+        for robot in robots:
+            self.stage += 1
+            self.queue = [m for m in self.queue if m[0] != robot]
+            old = self.learners[robot]
+            self.learners[robot] = BatchLearnerCore(old.params, old.algorithm, robot, old.k,
+                                                    old.base_seed)
+            mine = [s for r, s in self.history if r == robot and int(s.header["trial"]) == 0]
+            self.missing.update(id(s) for s in mine[len(mine) - self.lost.get(robot, 0):])
         introduce(self.learners)
-        kept = {t: snaps[-1 if newest_of_trial_0 or t != 0 else -2]
-                for (r, t), snaps in self.kept.items() if r == robot}
-        targets, refused = self.world.replay_for_restarted(
-            {t: s.header for t, s in kept.items()})
+        targets, hand, refused = self.world.replay_for_restarted(
+            robots, held_of(self.history, self.missing))
         assert not refused, refused
         self.targets.append(targets)
-        for t, s in kept.items():
-            if targets.get(t, 0) > 0:
-                fresh.restore(s.header, s.tables[0])
+        self.handed.append(sorted({(r, t, int(s.header["episode"])) for r, t, s in hand}))
+        for robot, _trial, snap in hand:
+            self.queue.append((robot, "restore", None, snap))
+        BatchLoopback.publish_record(self, self.world.record())
 
 
-def test_a_replay_of_an_earlier_episode_a_row_kept_no_start_of_is_not_followed():
-    """The two-lost case above: learner 2's row of trial 0 began episode 2 from the
-    world's hand-back, then the world replays episode 1.  The row does not follow it
-    (LearnerCore's 'lost': a replay of an earlier episode it cannot return to), so the
-    team stops there (over ROS the world then gives up: give_up_after) instead of playing
-    episode 1 with the table that ends it, which made the returns differ from train's."""
-    team = TwoLostBatchLoopback(SHORT, "cooperative", 1)
-    world, learners, _finals = team.run()
-    assert team.stage == 2 and team.targets[0][0] == 2 and team.targets[1][0] == 1, team.targets
-    assert not world.done                   # stopped: nothing wrong was played
-    row = learners[2].rows.ints[0]
-    assert (row[K.TRIAL], row[K.EPISODE]) == (0, 2)     # still at the episode it began
-    assert not any(w.episodes_done and len(w.episodes_done) > 2 for w in world.worlds[:1])
+# (robots, apart, at, lost, trial 0's replays, what the second replay hands back: (robot,
+# trial 0, the episode its snapshot ends)); before the planned replay each of these ended
+# with wrong returns (before the kernel's 'lost' rule) or stopped (after it)
+SEVERAL_LOST = [
+    # the container test's case: learner 2's row began episode 2 from its hand-back, then
+    # the world goes back to episode 1 for learner 0 and hands learner 2 its snapshot
+    # before (the one that ends episode 0)
+    ((2, 0), True, 2, {0: 1}, [2, 1], [(0, 0, 0), (2, 0, 0)]),
+    # the same two at once: one replay, learner 2 handed its older snapshot at once
+    ((2, 0), False, 2, {0: 1}, [1], [(0, 0, 0), (2, 0, 0)]),
+    # the world holds no snapshot of learner 0's trial 0: its first episode, which
+    # learner 2's row (begun at episode 1) begins afresh
+    ((2, 0), True, 1, {0: 1}, [1, 0], []),
+    # learner 1 first, its newest lost (the living rows go back to episode 1, keeping no
+    # start before it), then learner 0 with nothing held: every row afresh
+    ((1, 0), True, 2, {1: 1, 0: 2}, [1, 0], []),
+]
+
+
+@pytest.mark.parametrize("algorithm", ["cooperative", "shared", "separate"])
+@pytest.mark.parametrize("robots, apart, at, lost, replays, handed", SEVERAL_LOST)
+def test_several_batched_learners_lost_at_once_recover_exactly(algorithm, robots, apart, at,
+                                                                lost, replays, handed):
+    """Two learners of a batched team lost, one record apart or at once, the world
+    alive, the world missing the newest snapshots of one of them: each replay goes back
+    to the earliest episode a restarted robot can return to, and every robot that cannot
+    return to its start is handed the snapshot before it (or begins a trial's first
+    episode afresh).  Every trial equals the engine's.  Before (the world took each
+    restarted robot alone, with its newest snapshot) learner 2's row was replayed an
+    episode it kept no start of: wrong returns, then (the kernel's 'lost' rule) a team
+    that stopped there."""
+    def make(*a, **kw):
+        class Lost(SeveralLostBatchLoopback):
+            pass
+        Lost.robots, Lost.apart, Lost.at, Lost.lost = robots, apart, at, lost
+        team["t"] = Lost(*a, interleave=random.Random(at + 7 * apart), **kw)
+        return team["t"]
+    team = {}
+    assert_batched_equals_engine(SHORT, algorithm, 2, loopback=make)
+    t = team["t"]
+    assert t.stage == 2 and [tg[0] for tg in t.targets] == replays, t.targets
+    assert [h for h in t.handed[-1] if h[1] == 0] == handed, t.handed

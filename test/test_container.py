@@ -109,16 +109,14 @@ def test_composed_team_equals_train(layout, algorithm, batch, tmp_path):
 
 @pytest.mark.ros
 @pytest.mark.slow
-@pytest.mark.parametrize("layout", ["team", pytest.param("learners", marks=pytest.mark.xfail(
-    strict=False, reason="open: batched learners lost at once, the world alive, may not "
-    "recover (before the kernel's 'lost' rule: wrong returns in 2 of ~16 runs under load; "
-    "now the world gives up): msg_docs/recovery.md, 'The world and learners lost together'"))])
+@pytest.mark.parametrize("layout", ["team", "learners"])
 def test_container_killed_and_respawned_equals_train(layout, tmp_path):
     """SIGKILL of a cooperative team's container mid-run (K = 2): with "team" the world
     and every learner are lost at once, with "learners" every learner.  The launcher's
     respawn starts the same command again; the learners take up their checkpoint
-    journals, the world resumes (or hands the snapshots back), and every trial equals
-    train's."""
+    journals, the world resumes (or, alive, replays for the restarted learners together
+    and hands back the snapshots each needs: msg_docs/recovery.md, "Several batched
+    learners lost at once"), and every trial equals train's."""
     from boxpush_ros.nodes.launch import run_team_processes
     from test_recovery import KillOnce
     from test_ros_team import assert_matches_engine

@@ -50,7 +50,8 @@ from ..team import cdr
 from ..team import integrity
 from ..team import protocol as P
 from ..team.batch import (BatchCommand, BatchDelta, BatchLearnerCore, BatchWorldSim,
-                          pack_progress, progress_layout, trial_finished, unpack_progress)
+                          HeldSnapshots, pack_progress, progress_layout, trial_finished,
+                          unpack_progress)
 from ..team import batch_checkpoint
 from ..team.learner import Snapshot
 from . import qos
@@ -171,9 +172,9 @@ class BatchWorldSimNode(Node):
             # identity (its ready stamp) and its last snapshot of each trial (bytes)
             self.identity = {}
             self.progress = {}      # robot -> its K progress rows (a restarted world resumes)
-            self.snapshots = {}     # (robot, trial) -> (header, bytes)
+            self.snapshots = HeldSnapshots()    # each robot's last two per trial (bytes)
             self.restarted = set()
-            self.handed_back = {}   # robot -> snapshot bytes sent on its restore topic
+            self.handed_back = {}   # robot -> {trial: snapshot bytes sent on its restore}
             # the last step records, re-sent in order while the world waits (as world_sim:
             # a learner that lost the record of a tick in which it did not act, e.g. an
             # episode's end, waits for it, and the world would not know)
@@ -270,30 +271,31 @@ class BatchWorldSimNode(Node):
         self.try_start()
 
     def replay_for_restarted(self):
-        """A learner came back (new identity): once its readers are matched here, hand
-        it its last snapshot of each trial and replay every active world's episode
-        from its start (BatchWorldSim.replay_for_restarted)."""
+        """Learners came back (new identities): once their readers are matched here,
+        replay every active world's episode from its start for all of them together,
+        handing back the snapshots BatchWorldSim.replay_for_restarted names (to those
+        robots, and to any other robot that cannot return to that start by itself)."""
         if not self.restarted or self.step_pub.get_subscription_count() < self.n_robots \
                 or any(self.restore_pubs[r].get_subscription_count() < 1
                        for r in self.restarted):
             return
-        robot = min(self.restarted)
-        self.restarted.discard(robot)
-        kept = {t: v for (r, t), v in self.snapshots.items() if r == robot}
-        targets, reason = self.world.replay_for_restarted({t: h for t, (h, _) in kept.items()})
+        robots = sorted(self.restarted)
+        self.restarted.clear()
+        targets, hand, reason = self.world.replay_for_restarted(robots, self.snapshots)
+        who = f"robot{'s' if len(robots) > 1 else ''} {', '.join(map(str, robots))} " \
+              "restarted (new identity)"
         if reason:
-            self.stop(f"robot {robot} restarted (new identity): {reason}")
+            self.stop(f"{who}: {reason}")
             return
-        restore = P.robot_topic(robot, "restore")     # signed for it (team key)
-        sent = [integrity.sign_array(self.key, restore, kept[self.world.worlds[k].trial][1])
-                for k, e in targets.items() if e > 0]
-        for data in sent:
+        for robot, trial, data in hand:
+            data = integrity.sign_array(self.key, P.robot_topic(robot, "restore"), data)
             self.restore_pubs[robot].publish(data)
-        self.handed_back[robot] = sent
+            self.handed_back.setdefault(robot, {})[trial] = data
+        others = sorted({r for r, _t, _d in hand} - set(robots))
         self.get_logger().warn(
-            f"robot {robot} restarted (new identity): replaying {len(targets)} trial(s) from "
-            f"the start of their episodes ({len(sent)} snapshot(s) handed back), tick "
-            f"{self.world.tick}")
+            f"{who}: replaying {len(targets)} trial(s) from the start of their episodes "
+            f"({len(hand)} snapshot(s) handed back"
+            f"{f', to robot(s) {others} too' if others else ''}), tick {self.world.tick}")
         self.rejoining = True
         self.recent_records.clear()         # the abandoned attempt's records
         self.publish_record(self.world.record())
@@ -433,7 +435,7 @@ class BatchWorldSimNode(Node):
         for data in self.recent_records:
             self.step_pub.publish(data)
         for robot, sent in self.handed_back.items():
-            for data in sent:
+            for data in sent.values():
                 self.restore_pubs[robot].publish(data)
         self.last_publish = time.monotonic()
 
@@ -508,11 +510,10 @@ class BatchWorldSimNode(Node):
         if header["robot"] != robot or not math.isfinite(header["trial"] + header["episode"]):
             self._count("bad_table")
             return
-        old = self.snapshots.get((robot, int(header["trial"])))
+        old = self.snapshots.newest(robot, int(header["trial"]))
         if old is not None and old[1] == data:
             return      # the same one again (latched: re-delivered after a rejoin)
-        if old is None or old[0]["episode"] <= header["episode"]:
-            self.snapshots[(robot, int(header["trial"]))] = (header, bytes(data))
+        self.snapshots.add(robot, header, bytes(data))
         if self.bag is None:
             return
         final = header["episode"] == self.last_episode

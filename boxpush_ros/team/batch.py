@@ -155,6 +155,10 @@ class BatchWorldSim:
         self._status = np.zeros(trials, dtype=np.int64)
         self._counts = np.zeros(len(K.SUBMIT_STATUS), dtype=np.int64)
         self._done = None           # cached: set by step(), cleared where a row changes
+        # (robot, trial) -> the earliest episode of the trial that robot's row can still
+        # return to, as a replay left it (replay_for_restarted; a living row also keeps
+        # its current and previous episode's start)
+        self.reach = {}
 
     @property
     def done(self) -> bool:
@@ -245,34 +249,61 @@ class BatchWorldSim:
         done = self.worlds[k].episodes_done
         done[:] = [e for e in done if e["episode"] < episode]
 
-    def replay_for_restarted(self, kept: dict) -> tuple[dict, str | None]:
-        """A learner came back with a new identity (msg_docs/recovery.md, "A batched
-        learner restarts"): ``kept`` maps a trial to the header of the restarted robot's
-        last snapshot of it that the world holds.  Every active row k goes back to the
-        episode after that snapshot (a trial's first episode without one), all at one
-        fresh tick.  Returns ({row: episode}, None), or ({}, reason) when a row cannot
-        be replayed exactly: its episode is not the current or previous one (the other
-        learners keep only those two starts), or a snapshot does not hold all it carries
-        (``snapshot_gap``).  Nothing changes in that case."""
-        targets = {}
+    def replay_for_restarted(self, restarted, held: "HeldSnapshots"):
+        """Learners came back with new identities (msg_docs/recovery.md, "A batched
+        learner restarts", "Several batched learners lost at once"): ``restarted`` the
+        robots, planned together; ``held`` the snapshots the world keeps.  Every active
+        row goes back to the **earliest** episode any restarted robot can return to: the
+        episode after the newest snapshot of its trial the world holds of it (the trial's
+        first episode without one), all at one fresh tick.  Each robot that cannot
+        return to that episode's start is handed the snapshot that ends the episode
+        before it (not always its newest): every restarted robot, and a robot whose row
+        began later than that episode in an earlier replay or lost the older start in
+        one (``self.reach``; a living row keeps its current and previous episode's
+        start).  The trial's first episode needs no snapshot: every row can begin it
+        afresh (the kernel's ``POINT_AFRESH``).  Returns ({row: episode},
+        [(robot, trial, payload handed back)], None), or ({}, [], reason) when that is
+        not exact: the world holds no such snapshot, or a snapshot does not hold all it
+        carries (``snapshot_gap``).  Nothing changes in that case."""
+        restarted = sorted(set(restarted))
+        targets, hand, reach = {}, [], {}
         for k, row in enumerate(self.worlds):
             if row.done:
                 continue
-            head = kept.get(row.trial)
-            episode = 0 if head is None else int(head["episode"]) + 1
-            if not row.episode - 1 <= episode <= row.episode:
-                return {}, (f"trial {row.trial} is in episode {row.episode}, and the world "
-                            f"holds its snapshot of episode {episode - 1}: the other learners "
-                            "keep only the current and the previous episode's start")
-            gap = snapshot_gap(self.params, self.algorithm, episode) if head else None
+            trial = row.trial
+            newest = [held.newest(r, trial) for r in restarted]
+            episode = min((0 if h is None else int(h[0]["episode"]) + 1 for h in newest),
+                          default=row.episode)
+            if episode > row.episode:
+                return {}, [], (f"trial {row.trial} is in episode {row.episode}, and the "
+                                f"world holds a snapshot of its episode {episode - 1}")
+            for r in range(self.spec.n_robots):
+                can = max(self.reach.get((r, trial), -1), row.episode - 1)
+                if r not in restarted and can <= episode:
+                    reach[(r, trial)] = can         # it goes back there by itself
+                    continue
+                reach[(r, trial)] = episode
+                if episode == 0:
+                    continue                        # a trial's first episode: afresh
+                got = held.ending(r, trial, episode - 1)
+                if got is None:
+                    return {}, [], (
+                        f"trial {trial} goes back to episode {episode}, and the world "
+                        f"holds no snapshot of robot {r}'s episode {episode - 1} (it "
+                        f"{'restarted' if r in restarted else f'can return to episode {can}'}"
+                        f" only)")
+                hand.append((r, trial, got[1]))
+            gap = snapshot_gap(self.params, self.algorithm, episode)
             if gap:
-                return {}, f"cannot rejoin trial {row.trial} episode {episode} exactly: {gap}"
+                return {}, [], (f"cannot rejoin trial {row.trial} episode {episode} "
+                                f"exactly: {gap}")
             targets[k] = episode
         tick = max([self.tick] + [self.worlds[k].tick for k in targets]) + 1  # a fresh stamp
         for k, episode in targets.items():
             self.rewind_row(k, episode, tick)
         self.tick = tick
-        return targets, None
+        self.reach.update(reach)
+        return targets, sorted(hand, key=lambda h: h[:2]), None
 
     def resume(self, progress: list):
         """A restarted batched world continues where its learners are (msg_docs/
@@ -362,6 +393,37 @@ class BatchWorldSim:
                    "learning_seed": learning_seed}
         self.worlds[k].episodes_done.append(summary)
         return summary
+
+
+class HeldSnapshots:
+    """What a batched world keeps of each robot's ``q_table`` snapshots for a restarted
+    learner (msg_docs/recovery.md): per robot and trial the newest and the newest of an
+    earlier episode, each as (header, payload) -- the payload is what the world hands
+    back (the node: the message's bytes; in memory: the Snapshot).  Two, because
+    learners lost at once can need the snapshot before a robot's newest
+    (BatchWorldSim.replay_for_restarted)."""
+
+    def __init__(self):
+        self._kept = {}         # (robot, trial) -> [(header, payload)], newest first
+
+    def add(self, robot: int, header: dict, payload) -> None:
+        """Keep a snapshot of ``robot`` (its header's trial and episode; one of an
+        episode held replaces it, one older than both held is not kept)."""
+        key, episode = (int(robot), int(header["trial"])), header["episode"]
+        others = [h for h in self._kept.get(key, ()) if h[0]["episode"] != episode]
+        self._kept[key] = sorted(others + [(header, payload)],
+                                 key=lambda h: -h[0]["episode"])[:2]
+
+    def newest(self, robot: int, trial: int):
+        """(header, payload) of the robot's newest snapshot of the trial, or None."""
+        kept = self._kept.get((robot, trial))
+        return kept[0] if kept else None
+
+    def ending(self, robot: int, trial: int, episode: int):
+        """(header, payload) of the robot's snapshot of the trial that ends ``episode``,
+        or None when the world does not hold it."""
+        return next((h for h in self._kept.get((robot, trial), ())
+                     if h[0]["episode"] == episode), None)
 
 
 class DropCounts:
@@ -527,24 +589,11 @@ class BatchLearnerCore:
         if episode >= self.cfg.n_episodes or snapshot_gap(self.params, self.algorithm,
                                                           episode):
             return
-        ints, rows = self.rows.ints[k], self.rows
-        bases = [K.START0, K.START0 + 5]
-        keys = [(ints[b + K.ST_TRIAL], ints[b + K.ST_EPISODE]) if ints[b + K.ST_VALID]
-                else (-2, -2) for b in bases]
-        if (trial, episode) in keys:
-            return
-        slot = min((0, 1), key=lambda s: keys[s])
-        b = bases[slot]
-        ints[b + K.ST_VALID], ints[b + K.ST_TRIAL], ints[b + K.ST_EPISODE] = 1, trial, episode
-        ints[b + K.ST_EPOCH], ints[b + K.ST_TICK] = ints[K.LAST_STAMP], -1
-        memory = rows.sv_ints[k, slot]
-        memory[:] = 0
-        memory[K.TRIAL], memory[K.EPISODE] = trial, episode
-        memory[K.DECISIONS] = int(header["decisions"])
         seed = trial_seeds(self.base_seed, trial)[1]
-        rows.sv_keys[k, slot] = rng.stream_key(np.uint64(seed), np.uint64(self.robot_id))
-        rows.sv_q[k, slot, 0] = table
-        rows.sv_lat_have[k, slot] = False
+        key = np.uint64(rng.stream_key(np.uint64(seed), np.uint64(self.robot_id)))
+        if K.keep_start(self._cfg_t, self._rows_t, k, trial, episode,
+                        int(header["decisions"]), key, np.array(table, dtype=np.float64)) < 0:
+            return          # its own start of that episode: kept
         # a record of that start already taken (the replay's, or the abandoned attempt's
         # re-sent one): the newest goes back there now, as it would on arrival
         pending = ([self._current] if self._current is not None else []) + list(self._records)

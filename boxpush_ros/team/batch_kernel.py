@@ -73,8 +73,9 @@ ST_VALID, ST_TRIAL, ST_EPISODE, ST_EPOCH, ST_TICK = range(5)
 N_INTS = START0 + 2 * 5
 NONE = -1            # trial / episode / tick not known yet
 
-# restart points (LearnerCore._restart_point)
-POINT_NONE, POINT_SKIP, POINT_WAIT, POINT_REWIND, POINT_LOST = range(5)
+# restart points (LearnerCore._restart_point); POINT_AFRESH: a replay of the row's
+# trial's first episode whose start it did not keep (every row can begin it: from nothing)
+POINT_NONE, POINT_SKIP, POINT_WAIT, POINT_REWIND, POINT_LOST, POINT_AFRESH = range(6)
 
 RING = 8             # peers' deltas kept per row and robot (a few ticks' worth)
 
@@ -284,7 +285,13 @@ def _accept_steps(cfg, rows, rec, present):
             # got: older records are an attempt the world abandoned (it re-sent them
             # before it saw this learner's ready), LearnerCore._drop_superseded
             ints[k, MIN_STAMP] = stamp
-        if _restart_point(cfg, ints, k, rec, stamp) == POINT_REWIND:
+        point = _restart_point(cfg, ints, k, rec, stamp)
+        if point == POINT_AFRESH:
+            # the trial's start is the same for every row (nothing learnt yet): kept
+            # now, as if the row had saved it, and the replay goes back there
+            _keep_start(cfg, rows, k, ints[k, TRIAL], 0, 0, rows.keys[k])
+            point = POINT_REWIND
+        if point == POINT_REWIND:
             _rewind(cfg, rows, k, rec, stamp)
 
 
@@ -366,8 +373,13 @@ def _restart_point(cfg, ints, k, rec, stamp):
     if slot < 0 and ints[k, LAST_TICK] != NONE \
             and _lt(trial, episode, 0, ints[k, TRIAL], ints[k, EPISODE], 0):
         # an earlier episode than the row's, at a later stamp, whose start it did not
-        # keep: the world went back further than the row can (two learners lost at once,
-        # msg_docs/recovery.md), LearnerCore's 'lost': not followed (the world gives up)
+        # keep: the world went back further than the row can.  Its trial's first
+        # episode it can begin afresh; another one, LearnerCore's 'lost': not followed
+        # until a hand-back gives the row that start (the world hands every robot that
+        # cannot return there its snapshot before, msg_docs/recovery.md, "Several
+        # batched learners lost at once"), or the world gives up
+        if episode == 0 and trial == ints[k, TRIAL]:
+            return POINT_AFRESH
         return POINT_LOST
     if ints[k, LAST_TICK] == NONE:
         # a fresh row starts a trial; a restored one the episode after its snapshot
@@ -383,20 +395,56 @@ def _restart_point(cfg, ints, k, rec, stamp):
     return POINT_NONE
 
 
+@njit(inline="always")
+def _older_slot(ints, k):
+    """The kept-start slot a new start replaces: a free one, else the older episode's
+    (a row keeps the two newest starts)."""
+    b0, b1 = START0, START0 + 5
+    if not ints[k, b0 + ST_VALID]:
+        return 0
+    if not ints[k, b1 + ST_VALID]:
+        return 1
+    if _lt(ints[k, b1 + ST_TRIAL], ints[k, b1 + ST_EPISODE], 0,
+           ints[k, b0 + ST_TRIAL], ints[k, b0 + ST_EPISODE], 0):
+        return 1
+    return 0
+
+
+@njit
+def _keep_start(cfg, rows, k, trial, episode, decisions, key):
+    """Row k keeps a start of (trial, episode) it did not save itself: the memory at
+    the start of the episode after a snapshot (its table, which the caller writes into
+    the returned slot, and decision counter; the rest as at any episode start under the
+    readings a snapshot holds everything of, learner.snapshot_gap): a hand-back
+    (BatchLearnerCore._keep_handed_back), or the trial's first episode (table zeros).
+    It takes the slot _save_start would, dated at the row's last stamp, so that the
+    replay's first record, later, rewinds the row there (_rewind).  -1, and nothing
+    changes, when the row kept that start already (its own is kept, as LearnerCore's)."""
+    ints = rows.ints
+    if _start_slot(ints, k, trial, episode) >= 0:
+        return -1
+    slot = _older_slot(ints, k)
+    base = START0 + 5 * slot
+    ints[k, base + ST_VALID], ints[k, base + ST_TRIAL] = 1, trial
+    ints[k, base + ST_EPISODE], ints[k, base + ST_EPOCH] = episode, ints[k, LAST_STAMP]
+    ints[k, base + ST_TICK] = -1
+    rows.sv_ints[k, slot, :] = 0
+    rows.sv_ints[k, slot, TRIAL], rows.sv_ints[k, slot, EPISODE] = trial, episode
+    rows.sv_ints[k, slot, DECISIONS] = decisions
+    rows.sv_keys[k, slot] = key
+    rows.sv_q[k, slot] = 0.0
+    if cfg.own_pair:
+        rows.sv_replicas[k, slot] = 0.0
+    rows.sv_lat_have[k, slot] = False
+    return slot
+
+
 @njit
 def _save_start(cfg, rows, k, stamp, tick):
     """Keep row k's memory at the start of its episode (the two newest starts)."""
     ints = rows.ints
     trial, episode = ints[k, TRIAL], ints[k, EPISODE]
-    slot = 0
-    b0, b1 = START0, START0 + 5
-    if not ints[k, b0 + ST_VALID]:
-        slot = 0
-    elif not ints[k, b1 + ST_VALID]:
-        slot = 1
-    elif _lt(ints[k, b1 + ST_TRIAL], ints[k, b1 + ST_EPISODE], 0,
-             ints[k, b0 + ST_TRIAL], ints[k, b0 + ST_EPISODE], 0):
-        slot = 1
+    slot = _older_slot(ints, k)
     base = START0 + 5 * slot
     ints[k, base + ST_VALID], ints[k, base + ST_TRIAL] = 1, trial
     ints[k, base + ST_EPISODE], ints[k, base + ST_EPOCH], ints[k, base + ST_TICK] = \
@@ -523,7 +571,7 @@ def _run_row(cfg, c, rows, k, rec, values, have):
             if point == POINT_SKIP:
                 rows.dropped[k, BEFORE_START] += 1
                 return True
-            if point == POINT_WAIT or point == POINT_LOST:
+            if point == POINT_WAIT or point >= POINT_LOST:
                 # a restarted row waits for its episode-start snapshot; a replay it
                 # cannot return to is not followed (the world gives up on it)
                 return False
@@ -1080,6 +1128,17 @@ def rewind_kept(cfg_t, rows_t, k, rec):
         return False
     _rewind(cfg, rows, k, rec, stamp)
     return True
+
+
+@njit
+def keep_start(cfg_t, rows_t, k, trial, episode, decisions, key, table):
+    """_keep_start with the start's table (a hand-back's, BatchLearnerCore.
+    _keep_handed_back): the slot it took, or -1 (the row kept that start already)."""
+    rows = Rows(*rows_t)
+    slot = _keep_start(Config(*cfg_t), rows, k, trial, episode, decisions, key)
+    if slot >= 0:
+        rows.sv_q[k, slot, 0] = table
+    return slot
 
 
 @njit
