@@ -903,6 +903,11 @@ SEVERAL_LOST = [
     # the world goes back to episode 1 for learner 0 and hands learner 2 its snapshot
     # before (the one that ends episode 0)
     ((2, 0), True, 2, {0: 1}, [2, 1], [(0, 0, 0), (2, 0, 0)]),
+    # learner 1's newest lost: trial 0 back to episode 1; then learner 2, whose newest
+    # snapshot starts episode 2, joins there with its older one (before: the world
+    # refused, "trial 0 is in episode 1, and the world holds a snapshot of its episode
+    # 1": the container test's learners variant, once in 4 runs)
+    ((1, 2), True, 2, {1: 1}, [1, 1], [(2, 0, 0)]),
     # the same two at once: one replay, learner 2 handed its older snapshot at once
     ((2, 0), False, 2, {0: 1}, [1], [(0, 0, 0), (2, 0, 0)]),
     # the world holds no snapshot of learner 0's trial 0: its first episode, which

@@ -255,7 +255,8 @@ class BatchWorldSim:
         robots, planned together; ``held`` the snapshots the world keeps.  Every active
         row goes back to the **earliest** episode any restarted robot can return to: the
         episode after the newest snapshot of its trial the world holds of it (the trial's
-        first episode without one), all at one fresh tick.  Each robot that cannot
+        first episode without one), or the row's own episode when that is earlier (an
+        earlier replay took it back), all at one fresh tick.  Each robot that cannot
         return to that episode's start is handed the snapshot that ends the episode
         before it (not always its newest): every restarted robot, and a robot whose row
         began later than that episode in an earlier replay or lost the older start in
@@ -271,12 +272,11 @@ class BatchWorldSim:
             if row.done:
                 continue
             trial = row.trial
+            # (not later than the trial's episode now: a replay for another robot may
+            # have taken it back before this one's newest snapshot)
             newest = [held.newest(r, trial) for r in restarted]
-            episode = min((0 if h is None else int(h[0]["episode"]) + 1 for h in newest),
-                          default=row.episode)
-            if episode > row.episode:
-                return {}, [], (f"trial {row.trial} is in episode {row.episode}, and the "
-                                f"world holds a snapshot of its episode {episode - 1}")
+            episode = min([row.episode] + [0 if h is None else int(h[0]["episode"]) + 1
+                                           for h in newest])
             for r in range(self.spec.n_robots):
                 can = max(self.reach.get((r, trial), -1), row.episode - 1)
                 if r not in restarted and can <= episode:
