@@ -507,13 +507,20 @@ def test_batched_learner_killed_and_restarted_equals_train(how, algorithm, tmp_p
     from boxpush_ros.nodes.launch import run_team_processes
     from test_recovery import KillOnce
     from test_ros_team import assert_matches_engine
-    # by hand: late enough that both trials' first snapshots are with the world
+    # by hand: late enough that both trials' first snapshots are with the world.  The
+    # kill is meant mid-run, and lands a moment after the launcher sees the summaries:
+    # ROS_SHORT's runs (1,000 ticks, ~1-3 s) could end within that moment under load (the
+    # kill then came after the learner had finished); these last 3-4 times as long, and
+    # trial 1 ends after trial 0 (the last snapshots assert_matches_engine reads)
+    params = ROS_SHORT.with_overrides(dict(episodes=6, max_iterations=500))
     fault = KillOnce(1, after=3 if how == "by_hand" else 1, restart=how == "by_hand")
-    run = run_team_processes(ROS_SHORT, algorithm, trials=2, timeout=240, batch=True,
+    run = run_team_processes(params, algorithm, trials=2, timeout=240, batch=True,
                              log_dir=str(tmp_path), fault=fault,
                              respawn=1 if how == "respawn" else 0)
     assert fault.killed_at is not None, "the run ended before the fault"
-    assert_matches_engine(run, ROS_SHORT, algorithm, 2)
+    assert fault.exited_before is None, \
+        f"learner 1 had exited ({fault.exited_before}) before the kill: not mid-run"
+    assert_matches_engine(run, params, algorithm, 2)
     if how == "respawn":
         assert run.restarts == {"batch_learner_1": 1}
     log = "".join(open(p).read() for p in glob.glob(str(tmp_path / "*world_sim*.log")))

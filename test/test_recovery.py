@@ -236,10 +236,12 @@ class KillOnce:
         self.which, self.after, self.sig, self.restart = which, after, sig, restart
         self.killed_at = None
         self.episodes_at_kill = None
+        self.exited_before = None   # the victim's exit code if it had ended before the kill
 
     def __call__(self, team, monitor):
         if self.killed_at is None and len(monitor.episodes) >= self.after:
             k = self.which % len(team.procs)
+            self.exited_before = team.procs[k].poll()
             team.procs[k].send_signal(self.sig)
             team.procs[k].wait(timeout=10)
             self.killed_at = time.monotonic()
