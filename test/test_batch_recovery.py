@@ -489,6 +489,12 @@ def test_batched_world_resume_refuses_rows_it_cannot_replay():
 
 # --- over ROS: separate processes ---------------------------------------------------
 ROS_SHORT = ModelParams().with_overrides(dict(episodes=3, max_iterations=250))
+# A fault the launcher injects lands a moment after it sees the summaries that trigger
+# it; under load a ROS_SHORT run (1,000 ticks, ~1-3 s) could end within that moment (a
+# kill then came after the learner had finished).  These runs last 3-4 times as long,
+# and their trial 1 still ends after trial 0 (the last snapshots assert_matches_engine
+# reads), for both algorithms the faulted tests run.
+ROS_FAULTED = ROS_SHORT.with_overrides(dict(episodes=6, max_iterations=500))
 
 
 @pytest.mark.ros
@@ -507,12 +513,9 @@ def test_batched_learner_killed_and_restarted_equals_train(how, algorithm, tmp_p
     from boxpush_ros.nodes.launch import run_team_processes
     from test_recovery import KillOnce
     from test_ros_team import assert_matches_engine
-    # by hand: late enough that both trials' first snapshots are with the world.  The
-    # kill is meant mid-run, and lands a moment after the launcher sees the summaries:
-    # ROS_SHORT's runs (1,000 ticks, ~1-3 s) could end within that moment under load (the
-    # kill then came after the learner had finished); these last 3-4 times as long, and
-    # trial 1 ends after trial 0 (the last snapshots assert_matches_engine reads)
-    params = ROS_SHORT.with_overrides(dict(episodes=6, max_iterations=500))
+    # by hand: late enough that both trials' first snapshots are with the world; mid-run
+    # (ROS_FAULTED)
+    params = ROS_FAULTED
     fault = KillOnce(1, after=3 if how == "by_hand" else 1, restart=how == "by_hand")
     run = run_team_processes(params, algorithm, trials=2, timeout=240, batch=True,
                              log_dir=str(tmp_path), fault=fault,
@@ -738,10 +741,10 @@ def test_batched_member_stopped_for_60_s_recovers_exactly(which, tmp_path):
     from test_recovery import StopFor
     from test_ros_team import assert_matches_engine
     stall = StopFor(which, 60.0, after=2)
-    run = run_team_processes(ROS_SHORT, "cooperative", trials=2, timeout=400, batch=True,
+    run = run_team_processes(ROS_FAULTED, "cooperative", trials=2, timeout=400, batch=True,
                              log_dir=str(tmp_path), fault=stall)
     assert stall.resumed_at is not None, "the run ended before the stall was over"
-    assert_matches_engine(run, ROS_SHORT, "cooperative", 2)
+    assert_matches_engine(run, ROS_FAULTED, "cooperative", 2)
 
 
 @pytest.mark.ros
