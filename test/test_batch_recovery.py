@@ -844,16 +844,13 @@ def test_experiment_respawns_a_batched_world_and_learner_lost_together(tmp_path,
     assert "restored " in learner and ".journal" in learner, learner[-2000:]
 
 
-class SeveralLostBatchLoopback(BatchLoopback):
-    """Batched learners lost while the world lives (a container of learners killed:
-    msg_docs/recovery.md, "Several batched learners lost at once").  Once trial 0 is a
-    tick into its episode ``at``, learner ``robots[0]`` is replaced (a new identity,
-    nothing kept); with ``apart``, ``robots[1]`` is replaced after the first one answered
-    the world's replay (its rows began there) and before the world steps on, else both
-    at once (one replay for both).  ``lost[robot]``: how many of its newest snapshots of
-    trial 0 never reached the world (it holds an older one, or none).  The world's
-    hand-backs (BatchWorldSim.replay_for_restarted) go out on ``restore`` as messages,
-    in any order with the records."""
+class LosesLearners:
+    """What a loopback that loses learners while the world lives does (this file's
+    batched one, test_recovery_several.py's K = 1 one): it keeps every snapshot
+    published and those lost in flight; :meth:`lose` replaces learners and plans one
+    replay for them with the snapshots the world holds.  ``lost[robot]``: how many of
+    its newest snapshots of trial 0 never reached the world (it holds an older one, or
+    none)."""
 
     robots, apart, at, lost = (2, 0), True, 2, {0: 1}
 
@@ -867,6 +864,35 @@ class SeveralLostBatchLoopback(BatchLoopback):
     def on_snapshot(self, robot, snapshot):
         super().on_snapshot(robot, snapshot)
         self.history.append((robot, snapshot))
+
+    def lose(self, robots):
+        """Replace ``robots``' learners (``new_learner(old, its snapshots of trial 0)``;
+        messages in flight to them lost) and plan the world's one replay for them: its
+        hand-backs, [(robot, trial, Snapshot)]."""
+        for robot in robots:
+            self.stage += 1
+            self.queue = [m for m in self.queue if m[0] != robot]
+            mine = [s for r, s in self.history if r == robot and int(s.header["trial"]) == 0]
+            self.learners[robot] = self.new_learner(self.learners[robot], mine)
+            self.missing.update(id(s) for s in mine[len(mine) - self.lost.get(robot, 0):])
+        introduce(self.learners)
+        targets, hand, refused = self.world.replay_for_restarted(
+            robots, held_of(self.history, self.missing))
+        assert not refused, refused
+        self.targets.append(targets)
+        self.handed.append(sorted({(r, t, int(s.header["episode"])) for r, t, s in hand}))
+        return hand
+
+
+class SeveralLostBatchLoopback(LosesLearners, BatchLoopback):
+    """Batched learners lost while the world lives (a container of learners killed:
+    msg_docs/recovery.md, "Several batched learners lost at once").  Once trial 0 is a
+    tick into its episode ``at``, learner ``robots[0]`` is replaced (a new identity,
+    nothing kept); with ``apart``, ``robots[1]`` is replaced after the first one answered
+    the world's replay (its rows began there) and before the world steps on, else both
+    at once (one replay for both).  ``lost``: :class:`LosesLearners`.  The world's
+    hand-backs (BatchWorldSim.replay_for_restarted) go out on ``restore`` as messages,
+    in any order with the records."""
 
     def on_command(self, robot, rows):
         if self.apart and self.stage == 1 and robot == self.robots[0]:
@@ -885,22 +911,12 @@ class SeveralLostBatchLoopback(BatchLoopback):
             return
         super().publish_record(data)
 
+    @staticmethod
+    def new_learner(old, _snapshots):
+        return BatchLearnerCore(old.params, old.algorithm, old.robot_id, old.k, old.base_seed)
+
     def replace(self, robots):
-        for robot in robots:
-            self.stage += 1
-            self.queue = [m for m in self.queue if m[0] != robot]
-            old = self.learners[robot]
-            self.learners[robot] = BatchLearnerCore(old.params, old.algorithm, robot, old.k,
-                                                    old.base_seed)
-            mine = [s for r, s in self.history if r == robot and int(s.header["trial"]) == 0]
-            self.missing.update(id(s) for s in mine[len(mine) - self.lost.get(robot, 0):])
-        introduce(self.learners)
-        targets, hand, refused = self.world.replay_for_restarted(
-            robots, held_of(self.history, self.missing))
-        assert not refused, refused
-        self.targets.append(targets)
-        self.handed.append(sorted({(r, t, int(s.header["episode"])) for r, t, s in hand}))
-        for robot, _trial, snap in hand:
+        for robot, _trial, snap in self.lose(robots):
             self.queue.append((robot, "restore", None, snap))
         BatchLoopback.publish_record(self, self.world.record())
 

@@ -56,9 +56,9 @@ from ..team import batch_checkpoint
 from ..team.learner import Snapshot
 from . import qos
 from . import world_sim as single_world
-from .handshake import (NOT_READY_LOG_S, announce_ready, endpoints_matched, learner_graph_text,
-                        learners_matched, not_ready_line, ready_identity, waiting_line,
-                        world_graph_text)
+from .handshake import (NOT_READY_LOG_S, announce_ready, endpoints_matched, handed_back_text,
+                        learner_graph_text, learners_matched, not_ready_line, ready_identity,
+                        take_restarted, waiting_line, world_graph_text)
 from . import learner as single_learner
 from .recording import listen_for_bag, open_world_bag, write_record
 from .ros_params import NodeParam, output_file_parameter, read_config, read_team_key, \
@@ -275,15 +275,11 @@ class BatchWorldSimNode(Node):
         replay every active world's episode from its start for all of them together,
         handing back the snapshots BatchWorldSim.replay_for_restarted names (to those
         robots, and to any other robot that cannot return to that start by itself)."""
-        if not self.restarted or self.step_pub.get_subscription_count() < self.n_robots \
-                or any(self.restore_pubs[r].get_subscription_count() < 1
-                       for r in self.restarted):
+        taken = take_restarted(self)
+        if taken is None:
             return
-        robots = sorted(self.restarted)
-        self.restarted.clear()
+        robots, who = taken
         targets, hand, reason = self.world.replay_for_restarted(robots, self.snapshots)
-        who = f"robot{'s' if len(robots) > 1 else ''} {', '.join(map(str, robots))} " \
-              "restarted (new identity)"
         if reason:
             self.stop(f"{who}: {reason}")
             return
@@ -291,11 +287,9 @@ class BatchWorldSimNode(Node):
             data = integrity.sign_array(self.key, P.robot_topic(robot, "restore"), data)
             self.restore_pubs[robot].publish(data)
             self.handed_back.setdefault(robot, {})[trial] = data
-        others = sorted({r for r, _t, _d in hand} - set(robots))
         self.get_logger().warn(
             f"{who}: replaying {len(targets)} trial(s) from the start of their episodes "
-            f"({len(hand)} snapshot(s) handed back"
-            f"{f', to robot(s) {others} too' if others else ''}), tick {self.world.tick}")
+            f"({handed_back_text(hand, robots)}), tick {self.world.tick}")
         self.rejoining = True
         self.recent_records.clear()         # the abandoned attempt's records
         self.publish_record(self.world.record())

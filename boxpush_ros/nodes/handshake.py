@@ -117,3 +117,26 @@ def learners_matched(node, observers: int) -> bool:
     readers (one per robot) and the episode topic's ``observers`` matched."""
     return len(node.ready_robots) >= node.n_robots and endpoints_matched(
         readers=[(node.step_pub, node.n_robots), (node.episode_pub, observers)])
+
+
+def take_restarted(node):
+    """The world's restarted robots (new identities, ``node.restarted``) whose replay can
+    start now: every learner's step reader and each of theirs ``restore`` reader is
+    matched here (a ``ready`` says it sees our writers, not that ours see its readers).
+    Then they are taken out of ``node.restarted``, planned together (msg_docs/
+    recovery.md, "Several learners lost at once"): (robots, the log's "robots 0, 2
+    restarted (new identity)"); else None.  The K = 1 and the batched world call it."""
+    if not node.restarted or node.step_pub.get_subscription_count() < node.n_robots \
+            or any(node.restore_pubs[r].get_subscription_count() < 1 for r in node.restarted):
+        return None
+    robots = sorted(node.restarted)
+    node.restarted.clear()
+    return robots, (f"robot{'s' if len(robots) > 1 else ''} {', '.join(map(str, robots))} "
+                    "restarted (new identity)")
+
+
+def handed_back_text(hand, robots) -> str:
+    """A replay's hand-backs [(robot, trial, payload)] in the world's log line."""
+    others = sorted({r for r, _t, _d in hand} - set(robots))
+    return (f"{len(hand)} snapshot(s) handed back"
+            + (f", to robot(s) {others} too" if others else ""))

@@ -31,12 +31,12 @@ from ..core.params import ModelParams
 from ..team import cdr
 from ..team import integrity
 from ..team import protocol as P
-from ..team.learner import snapshot_gap
 from ..team.tool_topics import ToolEncoders
-from ..team.world_sim import WorldSim, resume_gap
+from ..team.world_sim import HeldSnapshots, WorldSim, resume_gap
 from . import qos, scene
 from .recording import listen_for_bag, open_world_bag, write_record
-from .handshake import learners_matched, ready_identity, waiting_line, world_graph_text
+from .handshake import (handed_back_text, learners_matched, ready_identity, take_restarted,
+                        waiting_line, world_graph_text)
 from .ros_params import NodeParam, read_config, read_team_key, team_parameters
 from .runner import spin_node
 from .status import DropReport, dropped_text
@@ -116,7 +116,7 @@ class WorldSimNode(Node):
     # what a rejoin (nodes/runner.py: a new DDS participant after a stall) carries over:
     # the world, the team's identities, progress records and snapshots, the open bag
     CARRIED = ("world", "dropped", "started", "ready_robots", "identity", "progress",
-               "snapshots", "restarted", "handed_back", "recent_steps", "bag",
+               "snapshots", "last_table", "restarted", "handed_back", "recent_steps", "bag",
                "tables_recorded")
 
     def __init__(self, carry: dict | None = None, **node_kwargs):
@@ -132,11 +132,12 @@ class WorldSimNode(Node):
             self.started = False
             self.ready_robots = set()
             # Recovery (msg_docs/recovery.md): each learner's identity (its ready stamp),
-            # its progress record, and its last Q-table snapshot (bytes), handed back on
+            # its progress record, and its last Q-table snapshots (bytes), handed back on
             # restart.
             self.identity = {}
             self.progress = {}
-            self.snapshots = {}
+            self.snapshots = HeldSnapshots()    # each robot's last two per trial (bytes)
+            self.last_table = {}                # robot -> the last one received (bytes)
             self.restarted = set()  # robots restarted whose replay waits for their readers
             self.handed_back = {}   # robot -> snapshot bytes sent on its restore topic
             # the last step records, re-sent in order when the world waits: a learner
@@ -237,9 +238,9 @@ class WorldSimNode(Node):
         self.try_start()
 
     def on_table(self, robot: int, data: bytes):
-        """Keep each robot's last snapshot: a restarted learner gets it back."""
-        kept = self.snapshots.get(robot)
-        if kept is not None and kept[1] == data:
+        """Keep each robot's last two snapshots of a trial (HeldSnapshots): a restarted
+        learner, or one that cannot return to a replay's start, gets one back."""
+        if self.last_table.get(robot) == data:
             return      # the same one again (latched: re-delivered after a rejoin)
         bad = integrity.check_array(self.key, P.robot_topic(robot, "q_table"), data)
         if bad:         # (not recorded: the bag's snapshots are the analysis's)
@@ -256,36 +257,33 @@ class WorldSimNode(Node):
         if header["robot"] != robot or not math.isfinite(header["trial"] + header["episode"]):
             self.dropped["bad_table"] += 1
             return
-        self.snapshots[robot] = (header, data)
+        self.snapshots.add(robot, header, data)
+        self.last_table[robot] = data
 
     def replay_for_restarted(self):
-        """A learner came back (new identity): once its readers are matched here too
-        (its ``ready`` says it sees our writers, not that ours see its readers), hand it
-        its episode-start snapshot and replay, for the whole team, the episode that
-        snapshot starts."""
-        if not self.restarted or self.step_pub.get_subscription_count() < self.n_robots \
-                or any(self.restore_pubs[r].get_subscription_count() < 1
-                       for r in self.restarted):
+        """Learners came back (new identities): once their readers are matched here too
+        (``take_restarted``), replay, for the whole team and all of them together, the
+        episode
+        WorldSim.replay_for_restarted plans, handing back the snapshots it names (to
+        those robots, and to any other robot that cannot return to that start by
+        itself)."""
+        taken = take_restarted(self)
+        if taken is None:
             return
-        robot = min(self.restarted)
-        self.restarted.discard(robot)
-        kept = self.snapshots.get(robot)
-        target = (self.world.first_trial, 0) if kept is None else \
-            self.world.episode_after(int(kept[0]["trial"]), int(kept[0]["episode"]))
-        if target is None:     # its last snapshot is the run's last: nothing to replay
+        robots, who = taken
+        target, hand, reason = self.world.replay_for_restarted(robots, self.snapshots)
+        if reason:
+            self.stop(f"{who}: {reason}")
             return
-        gap = snapshot_gap(self.world.params, self.world.algorithm, target[1])
-        if gap:
-            self.stop(f"robot {robot} restarted (new identity) and cannot rejoin trial "
-                      f"{target[0]} episode {target[1]} exactly: {gap}")
+        if target is None:      # the run is done: nothing to replay
             return
-        if kept is not None:     # signed for the restore topic (team key)
-            data = integrity.sign_array(self.key, P.robot_topic(robot, "restore"), kept[1])
+        for robot, _trial, data in hand:    # signed for its restore topic (team key)
+            data = integrity.sign_array(self.key, P.robot_topic(robot, "restore"), data)
             self.restore_pubs[robot].publish(data)
             self.handed_back[robot] = data
-        self.get_logger().warn(f"robot {robot} restarted (new identity): replaying trial "
-                               f"{target[0]} episode {target[1]} from its start")
-        self.world.rewind_to(*target, self.world.tick + 1)   # a fresh stamp
+        self.get_logger().warn(
+            f"{who}: replaying trial {target[0]} episode {target[1]} from its start "
+            f"({handed_back_text(hand, robots)}), tick {self.world.tick}")
         self.rejoining = True
         self.recent_steps.clear()           # the abandoned attempt's records
         self.publish_observation(self.world.observation())

@@ -39,7 +39,8 @@ from ..core.world import N_ACTIONS
 from . import batch_kernel as K
 from . import protocol as P
 from .learner import Snapshot, introduce, progress_of, snapshot_gap
-from .world_sim import SNAPSHOT_AND_BEFORE, episode_ticks, resume_gap, resume_point
+from .world_sim import (SNAPSHOT_AND_BEFORE, HeldSnapshots, episode_ticks, plan_replay,  # noqa: F401
+                        resume_gap, resume_point)
 
 
 @dataclass
@@ -262,7 +263,8 @@ class BatchWorldSim:
         began later than that episode in an earlier replay or lost the older start in
         one (``self.reach``; a living row keeps its current and previous episode's
         start).  The trial's first episode needs no snapshot: every row can begin it
-        afresh (the kernel's ``POINT_AFRESH``).  Returns ({row: episode},
+        afresh (the kernel's ``POINT_AFRESH``).  The rule is ``world_sim.plan_replay``,
+        row by row (the K = 1 world's replay calls the same).  Returns ({row: episode},
         [(robot, trial, payload handed back)], None), or ({}, [], reason) when that is
         not exact: the world holds no such snapshot, or a snapshot does not hold all it
         carries (``snapshot_gap``).  Nothing changes in that case."""
@@ -271,32 +273,13 @@ class BatchWorldSim:
         for k, row in enumerate(self.worlds):
             if row.done:
                 continue
-            trial = row.trial
-            # (not later than the trial's episode now: a replay for another robot may
-            # have taken it back before this one's newest snapshot)
-            newest = [held.newest(r, trial) for r in restarted]
-            episode = min([row.episode] + [0 if h is None else int(h[0]["episode"]) + 1
-                                           for h in newest])
-            for r in range(self.spec.n_robots):
-                can = max(self.reach.get((r, trial), -1), row.episode - 1)
-                if r not in restarted and can <= episode:
-                    reach[(r, trial)] = can         # it goes back there by itself
-                    continue
-                reach[(r, trial)] = episode
-                if episode == 0:
-                    continue                        # a trial's first episode: afresh
-                got = held.ending(r, trial, episode - 1)
-                if got is None:
-                    return {}, [], (
-                        f"trial {trial} goes back to episode {episode}, and the world "
-                        f"holds no snapshot of robot {r}'s episode {episode - 1} (it "
-                        f"{'restarted' if r in restarted else f'can return to episode {can}'}"
-                        f" only)")
-                hand.append((r, trial, got[1]))
-            gap = snapshot_gap(self.params, self.algorithm, episode)
-            if gap:
-                return {}, [], (f"cannot rejoin trial {row.trial} episode {episode} "
-                                f"exactly: {gap}")
+            episode, got, left, reason = plan_replay(self.params, self.algorithm, restarted,
+                                                     row.trial, row.episode, held,
+                                                     self.reach)
+            if reason:
+                return {}, [], reason
+            hand += got
+            reach.update(left)
             targets[k] = episode
         tick = max([self.tick] + [self.worlds[k].tick for k in targets]) + 1  # a fresh stamp
         for k, episode in targets.items():
@@ -393,37 +376,6 @@ class BatchWorldSim:
                    "learning_seed": learning_seed}
         self.worlds[k].episodes_done.append(summary)
         return summary
-
-
-class HeldSnapshots:
-    """What a batched world keeps of each robot's ``q_table`` snapshots for a restarted
-    learner (msg_docs/recovery.md): per robot and trial the newest and the newest of an
-    earlier episode, each as (header, payload) -- the payload is what the world hands
-    back (the node: the message's bytes; in memory: the Snapshot).  Two, because
-    learners lost at once can need the snapshot before a robot's newest
-    (BatchWorldSim.replay_for_restarted)."""
-
-    def __init__(self):
-        self._kept = {}         # (robot, trial) -> [(header, payload)], newest first
-
-    def add(self, robot: int, header: dict, payload) -> None:
-        """Keep a snapshot of ``robot`` (its header's trial and episode; one of an
-        episode held replaces it, one older than both held is not kept)."""
-        key, episode = (int(robot), int(header["trial"])), header["episode"]
-        others = [h for h in self._kept.get(key, ()) if h[0]["episode"] != episode]
-        self._kept[key] = sorted(others + [(header, payload)],
-                                 key=lambda h: -h[0]["episode"])[:2]
-
-    def newest(self, robot: int, trial: int):
-        """(header, payload) of the robot's newest snapshot of the trial, or None."""
-        kept = self._kept.get((robot, trial))
-        return kept[0] if kept else None
-
-    def ending(self, robot: int, trial: int, episode: int):
-        """(header, payload) of the robot's snapshot of the trial that ends ``episode``,
-        or None when the world does not hold it."""
-        return next((h for h in self._kept.get((robot, trial), ())
-                     if h[0]["episode"] == episode), None)
 
 
 class DropCounts:

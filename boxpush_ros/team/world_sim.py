@@ -76,6 +76,9 @@ class WorldSim:
         self.done = False
         self._start_trial()
         self.episode_start_tick = self.tick   # the tick of the episode's first observation
+        # (robot, trial) -> the earliest episode of the trial that robot can still return
+        # to, as a replay left it (plan_replay)
+        self.reach = {}
 
     # --- lifecycle ---------------------------------------------------------------
     def _start_trial(self):
@@ -101,6 +104,27 @@ class WorldSim:
         if trial + 1 < self.first_trial + self.trials:
             return trial + 1, 0
         return None
+
+    def replay_for_restarted(self, restarted, held: "HeldSnapshots"):
+        """Learners came back with new identities (msg_docs/recovery.md, "A learner
+        restarts", "Several learners lost at once"): ``restarted`` the robots, planned
+        together; ``held`` the snapshots the world keeps.  The world goes back to the
+        start of the earliest episode of its trial any restarted robot can return to,
+        at a fresh tick, and names the snapshots to hand back (:func:`plan_replay`, the
+        rule the batched world applies to each of its rows).  Returns ((trial,
+        episode), [(robot, trial, payload handed back)], None); (None, [], None) when the
+        run is done (nothing to replay); (None, [], reason) when the replay would not be
+        exact.  Nothing changes unless it replays."""
+        if self.done:
+            return None, [], None
+        episode, hand, reach, reason = plan_replay(self.params, self.algorithm, restarted,
+                                                   self.trial, self.episode, held,
+                                                   self.reach)
+        if reason:
+            return None, [], reason
+        self.rewind_to(self.trial, episode, self.tick + 1)    # a fresh stamp
+        self.reach.update(reach)
+        return (self.trial, episode), hand, None
 
     def rewind_to(self, trial: int, episode: int, tick: int):
         """Return to the start of ``episode`` of ``trial`` (recovery, msg_docs/recovery.md),
@@ -279,6 +303,82 @@ class WorldSim:
         else:
             self.done = True
             self.over = False
+
+
+# --- learners restarted while the world lives (msg_docs/recovery.md): one rule, used by
+# WorldSim (K = 1) and by each row of BatchWorldSim (team/batch.py) ----------------------
+class HeldSnapshots:
+    """What a world keeps of each robot's ``q_table`` snapshots for restarted learners
+    (msg_docs/recovery.md): per robot and trial the newest and the newest of an
+    earlier episode, each as (header, payload) -- the payload is what the world hands
+    back (the node: the message's bytes; in memory: the Snapshot).  Two, because
+    learners lost at once can need the snapshot before a robot's newest
+    (:func:`plan_replay`)."""
+
+    def __init__(self):
+        self._kept = {}         # (robot, trial) -> [(header, payload)], newest first
+
+    def add(self, robot: int, header: dict, payload) -> None:
+        """Keep a snapshot of ``robot`` (its header's trial and episode; one of an
+        episode held replaces it, one older than both held is not kept)."""
+        key, episode = (int(robot), int(header["trial"])), header["episode"]
+        others = [h for h in self._kept.get(key, ()) if h[0]["episode"] != episode]
+        self._kept[key] = sorted(others + [(header, payload)],
+                                 key=lambda h: -h[0]["episode"])[:2]
+
+    def newest(self, robot: int, trial: int):
+        """(header, payload) of the robot's newest snapshot of the trial, or None."""
+        kept = self._kept.get((robot, trial))
+        return kept[0] if kept else None
+
+    def ending(self, robot: int, trial: int, episode: int):
+        """(header, payload) of the robot's snapshot of the trial that ends ``episode``,
+        or None when the world does not hold it."""
+        return next((h for h in self._kept.get((robot, trial), ())
+                     if h[0]["episode"] == episode), None)
+
+
+def plan_replay(params: ModelParams, algorithm: str, restarted, trial: int, episode: int,
+                held: HeldSnapshots, reach: dict):
+    """Where one trial, now in ``episode``, goes back to for the ``restarted`` robots
+    (planned together), and what the world hands back (msg_docs/recovery.md, "Several
+    learners lost at once").  The trial goes back to the **earliest** episode any
+    restarted robot can return to: the episode after the newest snapshot of the trial
+    ``held`` has of it (the trial's first episode without one), or ``episode`` when that
+    is earlier (an earlier replay took it back).  Each robot that cannot return to that
+    episode's start by itself is handed the snapshot that ends the episode before it
+    (not always its newest): every restarted robot, and one whose learner began later
+    than that episode in an earlier replay or lost the older start in one (``reach``:
+    (robot, trial) -> the earliest episode a replay left it able to return to; a living
+    learner keeps its current and previous episode's start).  A trial's first episode
+    needs no snapshot: it is begun afresh.  Returns (episode, [(robot, trial, payload)],
+    {(robot, trial): the earliest episode it can return to after this replay}, None), or
+    (episode, [], {}, reason) when the replay would not be exact: the world holds no
+    such snapshot, or a snapshot does not hold all the learner carries into that episode
+    (``snapshot_gap``)."""
+    restarted = set(restarted)
+    newest = [held.newest(r, trial) for r in sorted(restarted)]
+    target = min([episode] + [0 if h is None else int(h[0]["episode"]) + 1 for h in newest])
+    hand, left = [], {}
+    for r in range(get_spec(algorithm).n_robots):
+        can = max(reach.get((r, trial), -1), episode - 1)
+        if r not in restarted and can <= target:
+            left[(r, trial)] = can          # it goes back there by itself
+            continue
+        left[(r, trial)] = target
+        if target == 0:
+            continue                        # a trial's first episode: afresh
+        got = held.ending(r, trial, target - 1)
+        if got is None:
+            return target, [], {}, (
+                f"trial {trial} goes back to episode {target}, and the world holds no "
+                f"snapshot of robot {r}'s episode {target - 1} (it "
+                f"{'restarted' if r in restarted else f'can return to episode {can}'} only)")
+        hand.append((r, trial, got[1]))
+    gap = snapshot_gap(params, algorithm, target)
+    if gap:
+        return target, [], {}, f"cannot rejoin trial {trial} episode {target} exactly: {gap}"
+    return target, hand, left, None
 
 
 # --- a restarted world resumes (msg_docs/recovery.md): one rule for a world, used by
