@@ -849,10 +849,10 @@ class LosesLearners:
     batched one, test_recovery_several.py's K = 1 one): it keeps every snapshot
     published and those lost in flight; :meth:`lose` replaces learners and plans one
     replay for them with the snapshots the world holds.  ``lost[robot]``: how many of
-    its newest snapshots of trial 0 never reached the world (it holds an older one, or
-    none)."""
+    its newest snapshots of trial ``trial`` (0) never reached the world (it holds an
+    older one, or none)."""
 
-    robots, apart, at, lost = (2, 0), True, 2, {0: 1}
+    robots, apart, at, lost, trial = (2, 0), True, 2, {0: 1}, 0
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
@@ -866,13 +866,14 @@ class LosesLearners:
         self.history.append((robot, snapshot))
 
     def lose(self, robots):
-        """Replace ``robots``' learners (``new_learner(old, its snapshots of trial 0)``;
+        """Replace ``robots``' learners (``new_learner(old, its snapshots of the trial)``;
         messages in flight to them lost) and plan the world's one replay for them: its
         hand-backs, [(robot, trial, Snapshot)]."""
         for robot in robots:
             self.stage += 1
             self.queue = [m for m in self.queue if m[0] != robot]
-            mine = [s for r, s in self.history if r == robot and int(s.header["trial"]) == 0]
+            mine = [s for r, s in self.history
+                    if r == robot and int(s.header["trial"]) == self.trial]
             self.learners[robot] = self.new_learner(self.learners[robot], mine)
             self.missing.update(id(s) for s in mine[len(mine) - self.lost.get(robot, 0):])
         introduce(self.learners)
@@ -886,7 +887,7 @@ class LosesLearners:
 
 class SeveralLostBatchLoopback(LosesLearners, BatchLoopback):
     """Batched learners lost while the world lives (a container of learners killed:
-    msg_docs/recovery.md, "Several batched learners lost at once").  Once trial 0 is a
+    msg_docs/recovery.md, "Several learners lost at once").  Once trial 0 is a
     tick into its episode ``at``, learner ``robots[0]`` is replaced (a new identity,
     nothing kept); with ``apart``, ``robots[1]`` is replaced after the first one answered
     the world's replay (its rows began there) and before the world steps on, else both

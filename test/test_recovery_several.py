@@ -38,7 +38,8 @@ class SeveralLostLoopback(LosesLearners, Loopback):
     def on_command(self, robot, cmd):
         w = self.world
         now = cmd.stamp_ns == w.tick * w.tick_ns
-        if self.stage == 0 and w.episode == self.at and w.step_index >= 2 and not w.done:
+        if self.stage == 0 and (w.trial, w.episode) == (self.trial, self.at) \
+                and w.step_index >= 2 and not w.done:
             self.replace(self.robots[:1] if self.apart else self.robots)
         elif self.apart and self.stage == 1 and robot == self.robots[0] and now:
             # the first one answered the replay: the second one is lost before the
@@ -61,21 +62,23 @@ class SeveralLostLoopback(LosesLearners, Loopback):
         self.publish_observation(self.world.observation())
 
 
-def run_lost(algorithm, robots, apart, at, lost, checkpoint=False, params=SHORT):
-    """The team of :class:`SeveralLostLoopback` for this case, delivery interleaved by a
-    seed of it: (team, world, finals)."""
+def run_lost(algorithm, robots, apart, at, lost, checkpoint=False, params=SHORT, trial=0):
+    """The team of :class:`SeveralLostLoopback` for this case (``trial`` + 1 trials, the
+    loss in trial ``trial``), delivery interleaved by a seed of it: (team, world,
+    finals)."""
     class Lost(SeveralLostLoopback):
         pass
     Lost.robots, Lost.apart, Lost.at, Lost.lost = robots, apart, at, lost
-    Lost.checkpoint = checkpoint
-    team = Lost(params, algorithm, interleave=random.Random(at + 7 * apart))
+    Lost.checkpoint, Lost.trial = checkpoint, trial
+    team = Lost(params, algorithm, trials=trial + 1,
+                interleave=random.Random(at + 7 * apart))
     world, _learners, finals = team.run()
     return team, world, finals
 
 
-def assert_equals_engine(params, algorithm, world, finals):
+def assert_equals_engine(params, algorithm, world, finals, trials=1):
     """The last version of each episode and the final tables are the engine's."""
-    ref = run_comparison(params, [algorithm], 1, 0)
+    ref = run_comparison(params, [algorithm], trials, 0)
     assert world.done
     done = {(e["trial"], e["episode"]): e for e in world.episodes_done}   # last version
     got = [done[k] for k in sorted(done)]
@@ -83,7 +86,8 @@ def assert_equals_engine(params, algorithm, world, finals):
         np.testing.assert_array_equal([e[f] for e in got], ref.episodes[f].ravel(),
                                       err_msg=f)
     for i in range(world.spec.n_robots):
-        np.testing.assert_array_equal(finals[i], ref.q_tables[0, world.spec.table_of_robot[i]])
+        np.testing.assert_array_equal(finals[i],
+                                      ref.q_tables[trials - 1, world.spec.table_of_robot[i]])
 
 
 # (robots, apart, at, lost, the replays' episodes, what the last replay hands back:
@@ -156,6 +160,21 @@ def test_a_first_episode_replay_a_restored_learner_cannot_begin_stops(robots, lo
         run_lost("cooperative", robots, True, 1 if robots == (2, 0) else 2, lost)
 
 
+@pytest.mark.parametrize("algorithm", ["cooperative", "shared", "separate"])
+def test_a_learner_restored_ahead_of_the_world_rejoins_a_later_trials_first_episode(
+        algorithm):
+    """Trial 1 of 2, episode 1: learner 2 is lost and respawned with its checkpoint, the
+    snapshot ending trial 1's episode 0, which never reached the world.  The world holds
+    none of trial 1 of it, so it replays trial 1's first episode and hands back the
+    snapshot that ends trial 0 (the K = 1 world's rule before did too); the learner
+    takes it instead of its checkpoint and the run equals the engine's.  Without it the
+    learner waited for a restore that never came."""
+    team, world, finals = run_lost(algorithm, (2,), False, 1, {2: 1}, checkpoint=True,
+                                   trial=1)
+    assert team.targets == [(1, 0)] and team.handed == [[(2, 0, world.n_episodes - 1)]]
+    assert_equals_engine(SHORT, algorithm, world, finals, trials=2)
+
+
 def test_held_snapshots_keep_the_newest_and_the_newest_of_an_earlier_episode():
     held = HeldSnapshots()
     for episode in (0, 1, 1, 2):
@@ -190,3 +209,26 @@ def test_a_replay_the_world_holds_no_snapshot_for_is_refused_and_changes_nothing
         "trial 0 goes back to episode 1, and the world holds no snapshot of robot 2's "
         "episode 0 (it can return to episode 2 only)")
     assert (world.episode, world.tick) == (2, 600)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_k1_learners_container_killed_and_respawned_equals_train(tmp_path):
+    """Over ROS: SIGKILL of a single-trial cooperative team's ``learners`` container
+    mid-run (every learner lost at once, the world alive).  The launcher's respawn starts
+    the same command again; the learners take up their checkpoints, the world replays
+    for all of them together and hands back the snapshots each needs; the run equals
+    train's."""
+    from boxpush_ros.nodes.launch import run_team_processes
+    from test_container import SHORT as CONTAINER_SHORT
+    from test_recovery import KillOnce
+    from test_ros_team import assert_matches_engine
+    fault = KillOnce(0, after=3)
+    run = run_team_processes(CONTAINER_SHORT, "cooperative", trials=2, timeout=120,
+                             batch=False, layout="learners", log_dir=str(tmp_path),
+                             fault=fault, respawn=1)
+    assert fault.killed_at is not None, "the run ended before the fault"
+    assert run.restarts == {"container_0": 1}
+    assert_matches_engine(run, CONTAINER_SHORT, "cooperative", 2)
+    log = "".join(p.read_text() for p in tmp_path.glob("world_sim*.log"))
+    assert "restarted (new identity): replaying trial 0 episode" in log, log[-2000:]

@@ -252,7 +252,7 @@ class BatchWorldSim:
 
     def replay_for_restarted(self, restarted, held: "HeldSnapshots"):
         """Learners came back with new identities (msg_docs/recovery.md, "A batched
-        learner restarts", "Several batched learners lost at once"): ``restarted`` the
+        learner restarts", "Several learners lost at once"): ``restarted`` the
         robots, planned together; ``held`` the snapshots the world keeps.  Every active
         row goes back to the **earliest** episode any restarted robot can return to: the
         episode after the newest snapshot of its trial the world holds of it (the trial's

@@ -122,6 +122,13 @@ class WorldSim:
                                                    self.reach)
         if reason:
             return None, [], reason
+        if episode == 0 and self.trial > self.first_trial:
+            # a trial's first episode: a restarted learner that restored a snapshot of
+            # this trial from its own checkpoint (one the world never got) begins it from
+            # its snapshot that ends the trial before, which the world hands back
+            last = (self.trial - 1, self.n_episodes - 1)
+            hand = [(r, last[0], got[1]) for r in sorted(set(restarted))
+                    if (got := held.ending(r, *last)) is not None]
         self.rewind_to(self.trial, episode, self.tick + 1)    # a fresh stamp
         self.reach.update(reach)
         return (self.trial, episode), hand, None
