@@ -217,8 +217,9 @@ def test_k1_learners_container_killed_and_respawned_equals_train(tmp_path):
     """Over ROS: SIGKILL of a single-trial cooperative team's ``learners`` container
     mid-run (every learner lost at once, the world alive).  The launcher's respawn starts
     the same command again; the learners take up their checkpoints, the world replays
-    for all of them together and hands back the snapshots each needs; the run equals
-    train's."""
+    for them (together, or one by one as their readers match: in the runs seen while
+    this was written, one by one, every newest snapshot held) and hands back the
+    snapshots each needs; the run equals train's."""
     from boxpush_ros.nodes.launch import run_team_processes
     from test_container import SHORT as CONTAINER_SHORT
     from test_recovery import KillOnce
