@@ -185,6 +185,8 @@ def test_held_snapshots_keep_the_newest_and_the_newest_of_an_earlier_episode():
     assert held.ending(1, 0, 1)[1] == ("t0", 1)
     assert held.ending(1, 0, 0) is None and held.newest(0, 0) is None
     assert held.newest(1, 1)[1] == ("t1", 0)
+    held.forget_before(1)       # (the K = 1 world: trials in sequence)
+    assert held.newest(1, 0) is None and held.newest(1, 1)[1] == ("t1", 0)
 
 
 def test_a_replay_the_world_holds_no_snapshot_for_is_refused_and_changes_nothing():

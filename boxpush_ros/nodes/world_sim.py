@@ -258,6 +258,7 @@ class WorldSimNode(Node):
             self.dropped["bad_table"] += 1
             return
         self.snapshots.add(robot, header, data)
+        self.snapshots.forget_before(self.world.trial - 1)  # (what a replay can need)
         self.last_table[robot] = data
 
     def replay_for_restarted(self):

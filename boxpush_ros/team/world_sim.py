@@ -333,6 +333,12 @@ class HeldSnapshots:
         self._kept[key] = sorted(others + [(header, payload)],
                                  key=lambda h: -h[0]["episode"])[:2]
 
+    def forget_before(self, trial: int) -> None:
+        """Drop what is held of the trials before ``trial`` (a K = 1 world runs its
+        trials in sequence: it needs the current one's and the one before's only)."""
+        for key in [k for k in self._kept if k[1] < trial]:
+            del self._kept[key]
+
     def newest(self, robot: int, trial: int):
         """(header, payload) of the robot's newest snapshot of the trial, or None."""
         kept = self._kept.get((robot, trial))
