@@ -146,18 +146,19 @@ def test_hand_backs_to_living_robots_are_needed(monkeypatch):
         run_lost("cooperative", (2, 0), True, 2, {0: 1})
 
 
+@pytest.mark.parametrize("algorithm", ["cooperative", "shared", "separate"])
 @pytest.mark.parametrize("robots, lost", [((2, 0), {0: 1}), ((1, 0), {1: 1, 0: 2})])
-def test_a_first_episode_replay_a_restored_learner_cannot_begin_stops(robots, lost):
-    """Open (msg_docs/recovery.md): the world goes back to the trial's first episode
-    (it holds no snapshot of the second restarted learner) and hands nothing back, as
-    for a batched row; a living K = 1 learner that began from a hand-back of that trial
-    (the first replay's) keeps no start of that episode and cannot begin it afresh
-    (``LearnerCore._beginning`` has no fresh memory, unlike the batch kernel's
-    ``POINT_AFRESH``): it does not follow (``lost``) and the team stops, never a wrong
-    result."""
-    with pytest.raises(Stalled, match=f"robot {robots[0]} waits for nothing it can follow: "
-                                      "the world replays trial 0 episode 0"):
-        run_lost("cooperative", robots, True, 1 if robots == (2, 0) else 2, lost)
+def test_a_first_episode_replay_a_restored_learner_begins_afresh(algorithm, robots, lost):
+    """The world goes back to the trial's first episode (it holds no snapshot of the
+    second restarted learner) and hands nothing back, as for a batched row; a living K = 1
+    learner that began from a hand-back of that trial (the first replay's) keeps no start
+    of that episode and begins it afresh (``LearnerCore._beginning``'s fresh memory, as
+    the batch kernel's ``POINT_AFRESH``).  Before, it did not follow (``lost``) and the
+    team stopped."""
+    team, world, finals = run_lost(algorithm, robots, True, 1 if robots == (2, 0) else 2,
+                                   lost)
+    assert (0, 0) in team.targets
+    assert_equals_engine(SHORT, algorithm, world, finals)
 
 
 @pytest.mark.parametrize("algorithm", ["cooperative", "shared", "separate"])

@@ -213,6 +213,7 @@ class LearnerCore:
         # snapshot when it came after the learner had begun (on an abandoned attempt's
         # re-sent records)
         self._origin = self.memory.copy()
+        self._fresh = self.memory.copy()    # a trial's first episode can begin from it
         self._handed = None
 
     # --- the carried state, by name ---------------------------------------------------
@@ -483,10 +484,12 @@ class LearnerCore:
         """A memory to begin a replay of episode ``key`` from when I kept no start of it
         (msg_docs/recovery.md): the world's hand-back of my snapshot (it came after I had
         begun on an abandoned attempt's re-sent records), else the memory I was created
-        or restored with, if that can begin there exactly; else None."""
+        or restored with, if that can begin there exactly, else a fresh memory for a
+        trial's first episode (a replay of it that I began from a snapshot of that trial:
+        as the batch kernel's POINT_AFRESH); else None."""
         if snapshot_gap(self.params, self.algorithm, key[1]):
             return None
-        for m in (self._handed, self._origin):
+        for m in (self._handed, self._origin, self._fresh):
             if m is not None and self._can_begin(m, key):
                 return m
         return None
