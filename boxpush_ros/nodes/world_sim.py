@@ -264,9 +264,8 @@ class WorldSimNode(Node):
     def replay_for_restarted(self):
         """Learners came back (new identities): once their readers are matched here too
         (``take_restarted``), replay, for the whole team and all of them together, the
-        episode
-        WorldSim.replay_for_restarted plans, handing back the snapshots it names (to
-        those robots, and to any other robot that cannot return to that start by
+        episode WorldSim.replay_for_restarted plans, handing back the snapshots it names
+        (to those robots, and to any other robot that cannot return to that start by
         itself)."""
         taken = take_restarted(self)
         if taken is None:
