@@ -355,8 +355,7 @@ class LearnerNode(Node):
                     self.last_waiting_log = now
                 return
             stuck = now - self.last_advance
-            if stuck >= WAITING_LOG_S and self.ready_sent \
-                    and now - self.last_waiting_log >= WAITING_LOG_S:
+            if stuck >= WAITING_LOG_S and now - self.last_waiting_log >= WAITING_LOG_S:
                 # what it waits for, and what its DDS sees, while it waits (step records
                 # may keep coming: the world re-sends them while it waits too)
                 self.get_logger().warn(
@@ -372,11 +371,13 @@ class LearnerNode(Node):
             where = f"; state (the one it started from) in {self.checkpoint}"
         else:
             where = "; no episode finished, nothing to save"
+        # (not ready: what it still waited for, too)
+        graph = self.graph_text() if self.ready_sent \
+            else self.not_ready_text(time.monotonic() - self.started_at)
         self.get_logger().error(
             f"robot {self.robot_id}: no step record from world_sim for {waited:.0f} s "
             f"(world_timeout), giving up at trial {self.core.trial} episode {self.core.episode}"
-            f"{where}; it waited for {self.core.waiting_for()}; "
-            f"{self.graph_text() if self.ready_sent else self.not_ready_text(time.monotonic() - self.started_at)}; dropped: "
+            f"{where}; it waited for {self.core.waiting_for()}; {graph}; dropped: "
             f"{self.drop_report.close()}")
         self.finished.set_result(1)
 
